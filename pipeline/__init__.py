@@ -1,0 +1,1 @@
+"""Orchestration of elastomap: the command line, configuration, reading studies, artifacts."""

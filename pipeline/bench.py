@@ -1,0 +1,103 @@
+"""``elastomap bench rect``: the paper's synthetic experiment for one method and condition."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.progress import ProgressBar
+from stages import rect_benchmark as rect
+from stages.identify import IdentifierSettings, identify
+from stages.identify.crb import cramer_rao_bound, fisher_information
+from stages.noise import noise_std
+
+
+def run_rect(
+    method: str,
+    noise: str,
+    snr_db: float,
+    seed: int,
+    *,
+    h: float = 2.0,
+    theta0: float = 75.0,
+    passes: int | None = None,
+    crb: bool = False,
+    show_progress: bool = False,
+) -> tuple[dict, np.ndarray]:
+    """Run one cell; returns (the JSON record of SPEC section 6, the history (iterations, Ne))."""
+    if noise == "none":
+        snr_db = float("inf")
+    elif not np.isfinite(snr_db):
+        raise ValueError(f"--snr must be a finite number of dB for {noise} noise")
+    data = rect.simulate(h)
+    U, V = rect.noisy_measurements(data, noise, snr_db, seed)
+    problem = rect.identification_problem(data, U, V)
+    settings = IdentifierSettings(theta0=theta0, passes=passes)
+    bar = ProgressBar(f"{method} {noise} {snr_db:g} dB", enabled=show_progress)
+    start = time.perf_counter()
+    result = identify(method, problem, settings, progress=bar)
+    seconds = time.perf_counter() - start
+    bar.close()
+    regions, failed = rect.region_scores(result.E, data.model.mesh)
+    failed |= bool(result.diagnostics.get("diverged"))
+    record = {
+        "method": method,
+        "noise": noise,
+        "snr_db": None if noise == "none" else snr_db,
+        "seed": seed,
+        "h": h,
+        "theta0": theta0,
+        "failed": failed,
+        "regions": regions,
+        "seconds": seconds,
+        "n_elements": data.model.mesh.n_elements,
+        "diagnostics": {k: v for k, v in result.diagnostics.items() if isinstance(v, (bool, int, float, str, list))},
+        "median_relative_error": float(np.median(np.abs(result.E / data.E - 1))),
+    }
+    if crb:
+        record["crb"] = crb_by_region(data, noise, snr_db)
+    return record, result.history
+
+
+def crb_by_region(data: rect.RectData, noise: str, snr_db: float) -> dict:
+    """Median relative CRB std per region (inf where not identifiable; noise-free gives 0)."""
+    if noise == "none":
+        return {name: 0.0 for name in rect.REGIONS}
+    free = np.setdiff1d(np.arange(data.model.n_dofs), data.prescribed)
+    problem = rect.identification_problem(data, data.U, data.V)
+    fisher = fisher_information(
+        problem, data.E, noise_std(data.U[:, free], snr_db), noise_std(data.V[:, free], snr_db)
+    )
+    rel = cramer_rao_bound(fisher).std / data.E
+    return {name: float(np.median(rel[data.model.mesh.regions == i])) for i, name in enumerate(rect.REGIONS)}
+
+
+def format_table(record: dict) -> str:
+    """The per-region table of one cell, as text."""
+    snr = "noise-free" if record["noise"] == "none" else f"{record['snr_db']:g} dB {record['noise']}"
+    lines = [
+        f"rect h={record['h']:g}  {record['method'].upper()}  {snr}  seed {record['seed']}  "
+        f"({record['n_elements']} elements, {record['seconds']:.1f} s)",
+        f"{'region':<8}{'true':>8}{'mean':>10}{'std':>10}{'rmse':>10}" + ("{:>12}".format("crb (rel)") if "crb" in record else ""),
+    ]
+    for name, r in record["regions"].items():
+        row = f"{name:<8}{r['true']:>8.1f}{r['mean']:>10.2f}{r['std']:>10.2f}{r['rmse']:>10.2f}"
+        if "crb" in record:
+            row += f"{record['crb'][name]:>12.3f}"
+        lines.append(row)
+    lines.append("FAILED" + (f": {record['diagnostics'].get('reason')}" if record["diagnostics"].get("reason") else "") if record["failed"] else "ok")
+    return "\n".join(lines)
+
+
+def write_json(record: dict, history: np.ndarray, path: str | Path) -> None:
+    """Write the record, and the history beside it as NumPy (``history_path``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    history_path = path.with_name(path.stem + "_history.npy")
+    np.save(history_path, history)
+    record = dict(record, history_path=str(history_path))
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2, allow_nan=True))
+    tmp.replace(path)

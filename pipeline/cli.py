@@ -1,0 +1,65 @@
+"""The ``elastomap`` command line."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from stages.identify.settings import METHODS
+from stages.noise import NOISE_KINDS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="elastomap", description="Myocardial stiffness maps from cardiac MR motion (LS, EKF, FSDI, NPFSI)."
+    )
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks instead of one-line errors")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    bench = commands.add_parser("bench", help="run a synthetic benchmark")
+    bench_kinds = bench.add_subparsers(dest="benchmark", required=True)
+    rect = bench_kinds.add_parser("rect", help="the paper's synthetic experiment (SPEC section 6)")
+    rect.add_argument("--method", choices=METHODS, required=True)
+    rect.add_argument("--noise", choices=NOISE_KINDS, default="none")
+    rect.add_argument("--snr", type=float, default=float("inf"), metavar="DB", help="SNR in dB of the noise")
+    rect.add_argument("--seed", type=int, default=0)
+    rect.add_argument("--h", type=float, default=2.0, help="node spacing of the structured mesh (2: 224 elements)")
+    rect.add_argument("--theta0", type=float, default=75.0, metavar="KPA", help="initial modulus of every element")
+    rect.add_argument("--passes", type=int, default=None, help="passes over the frames (default: per method)")
+    rect.add_argument("--crb", action="store_true", help="also compute the Cramér-Rao bound per region")
+    rect.add_argument("--json", metavar="FILE", help="write the result as JSON (and the history beside it)")
+    rect.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "bench":
+            return bench_rect(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as error:
+        if args.debug:
+            raise
+        print(f"elastomap: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def bench_rect(args) -> int:
+    from pipeline.bench import format_table, run_rect, write_json
+
+    record, history = run_rect(
+        args.method,
+        args.noise,
+        args.snr,
+        args.seed,
+        h=args.h,
+        theta0=args.theta0,
+        passes=args.passes,
+        crb=args.crb,
+        show_progress=not args.quiet and sys.stderr.isatty(),
+    )
+    print(format_table(record))
+    if args.json:
+        write_json(record, history, args.json)
+    return 0

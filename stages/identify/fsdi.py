@@ -1,0 +1,99 @@
+"""FSDI: the H-infinity full-state-derivative-information identifier (paper eqs. (15)-(17)).
+
+Continuous form: theta' = Sigma^-1 A_c^T (x' - B),  Sigma' = A_c^T A_c - gamma^-2 Q,  Sigma(0) = Q0.
+
+Discrete form implemented: one step per frame interval on the integrated regression rows
+r_k(theta) = A(T_k) theta - b_k of ``ls`` (A_c theta = x' - B integrated over the interval):
+
+    Sigma_k = Sigma_{k-1} + J_k^T J_k - gamma^-2 Q_k,
+    theta_k = theta_{k-1} - Sigma_k^-1 J_k^T r_k(theta_{k-1}),
+
+with the paper's choice Q_k = J_k^T J_k (for which gamma* = 1, eq. (18)), so
+Sigma_k = Sigma_{k-1} + (1 - gamma^-2) J_k^T J_k; gamma -> infinity gives recursive least
+squares. With ``quadrature="hermite"`` T_k is the Hermite integral of the frames and
+J_k = A_k (the paper's linear filter); with ``"model"`` T_k is the model's motion between the
+frames at theta_{k-1} and J_k its Gauss-Newton Jacobian (see ``ls``), which makes the filter
+exact on noise-free Newmark data. The existence condition Sigma_k > 0 is checked at every
+step by its Cholesky factor, which also gives the solve.
+
+The rows are in velocity units, so the prior weight is Q0 = (sigma_b / (prior_std theta0))^2 I
+with sigma_b = sqrt(2) sigma_V the noise std of b_k: a Gaussian prior of relative std
+prior_std in the rows' units. Each pass restarts Sigma at Q0 around the latest estimate, so
+passes converge like Gauss-Newton iterations.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as la
+import scipy.sparse as sp
+
+from stages.identify.bridge import NewmarkBridge
+from stages.identify.problem import DiscreteForm, IdentificationProblem
+from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
+
+DEFAULT_PASSES = 3
+
+
+def fsdi_step(Sigma: np.ndarray, theta: np.ndarray, J: np.ndarray, r: np.ndarray, gamma: float):
+    """One FSDI update on a linearised row block (J (nf, Ne) dense, r (nf,)).
+
+    Returns (Sigma, theta); raises numpy.linalg.LinAlgError when Sigma is not > 0.
+    """
+    Sigma = Sigma + (1.0 - gamma**-2) * (J.T @ J)
+    factor = la.cho_factor(Sigma)
+    return Sigma, theta - la.cho_solve(factor, J.T @ r)
+
+
+def fsdi_prior_information(problem: IdentificationProblem, settings: IdentifierSettings) -> np.ndarray:
+    """Q0 = (sigma_b / (prior_std theta0))^2 I, (Ne, Ne)."""
+    _, sigma_v = measurement_noise(problem, settings)
+    q0 = 2.0 * sigma_v**2 / (settings.prior_std * settings.theta0) ** 2
+    return q0 * np.eye(problem.n_elements)
+
+
+def linearised_rows(form: DiscreteForm, k: int, theta: np.ndarray, settings: IdentifierSettings):
+    """(J_k dense (nf, Ne), r_k (nf,)) at theta for the step k -> k+1."""
+    P, f = form.problem, form.problem.free
+    if settings.quadrature == "hermite":
+        A, b = form.regression(k)
+        return A.toarray(), A @ theta - b
+    bridge = NewmarkBridge(P, np.maximum(theta, 1e-12 * settings.theta0), settings.substeps)
+    moved = bridge.advance(k, P.U[k, f], P.V[k, f], sensitivities=True)
+    A, b = form.regression(k, moved.sum_u, moved.sum_v)
+    scaled_K = sp.diags(form.inv_mass) @ bridge.K_ff
+    J = A.toarray() + scaled_K @ (moved.dsum_u + P.beta * moved.dsum_v) + P.alpha * moved.dsum_v
+    return J, A @ theta - b
+
+
+def identify_fsdi(
+    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
+) -> IdentificationResult:
+    form = DiscreteForm.build(problem)
+    Q0 = fsdi_prior_information(problem, settings)
+    theta = np.full(problem.n_elements, float(settings.theta0))
+    history = []
+    diagnostics = {"diverged": False, "reason": ""}
+    passes = settings.passes or DEFAULT_PASSES
+    for p in range(passes):
+        Sigma = Q0.copy()
+        for k in range(problem.n_frames - 1):
+            if settings.quadrature == "model" and np.any(theta <= 0):
+                diagnostics.update(diverged=True, reason=f"non-positive modulus at frame {k} of pass {p + 1}")
+                break
+            J, r = linearised_rows(form, k, theta, settings)
+            try:
+                Sigma, theta = fsdi_step(Sigma, theta, J, r, settings.gamma)
+            except la.LinAlgError:
+                diagnostics.update(diverged=True, reason=f"existence condition Sigma > 0 failed at frame {k + 1}")
+                break
+            reason = check_estimate(theta, k + 1, p)
+            if reason:
+                diagnostics.update(diverged=True, reason=reason)
+                break
+            history.append(theta.copy())
+            if progress is not None:
+                progress(len(history), passes * (problem.n_frames - 1))
+        if diagnostics["diverged"]:
+            break
+    E = history[-1] if history else theta
+    return IdentificationResult("fsdi", E, np.array(history), diagnostics, settings.to_dict())
