@@ -35,10 +35,20 @@ def solve_static(
     u = np.zeros(n)
     u[prescribed] = values
     rhs = np.asarray(f, dtype=np.float64)[free] - K[free][:, prescribed] @ u[prescribed]
-    lu = spla.splu(K[free][:, free].tocsc())
+    singular = "static system is singular: constrain the rigid-body motion"
+    try:
+        lu = spla.splu(K[free][:, free].tocsc())
+    except RuntimeError as error:  # SuperLU: "Factor is exactly singular"
+        raise np.linalg.LinAlgError(singular) from error
+    # In floating point an unconstrained rigid mode rarely gives an exactly zero pivot (and
+    # so no inf/nan): it leaves a pivot at round-off level, ~1e-16 of the largest, and a
+    # solution of ~1e15. Well-posed stiffness blocks keep their pivots far above 1e-11.
+    pivots = np.abs(lu.U.diagonal())
+    if pivots.size and not pivots.min() > 1e-11 * pivots.max():
+        raise np.linalg.LinAlgError(singular)
     u[free] = lu.solve(rhs)
     if not np.all(np.isfinite(u)):
-        raise np.linalg.LinAlgError("static system is singular: constrain the rigid-body motion")
+        raise np.linalg.LinAlgError(singular)
     return u
 
 

@@ -1,0 +1,45 @@
+"""``elastomap bench rect`` writes the SPEC section 6 record and prints the table."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from pipeline.cli import main
+
+
+def test_bench_rect_json_has_the_spec_fields_and_recovers_noise_free(tmp_path, capsys):
+    out = tmp_path / "ls.json"
+    assert main(["bench", "rect", "--method", "ls", "--noise", "none", "--h", "4", "--json", str(out), "-q"]) == 0
+    printed = capsys.readouterr().out
+    assert "normal" in printed and "hard" in printed and "soft" in printed
+    record = json.loads(out.read_text())
+    for key in ("method", "noise", "snr_db", "seed", "h", "failed", "regions", "seconds", "history_path"):
+        assert key in record
+    assert record["failed"] is False
+    for name, true in (("normal", 75.0), ("hard", 105.0), ("soft", 45.0)):
+        region = record["regions"][name]
+        assert set(region) >= {"mean", "std", "rmse", "true"}
+        assert region["true"] == true
+        assert abs(region["mean"] - true) < 1e-4 * true
+    history = np.load(record["history_path"])
+    assert history.shape[1] == 56
+
+
+def test_bench_rect_noisy_ls_reports_its_collapse_honestly(tmp_path):
+    out = tmp_path / "ls20.json"
+    main(["bench", "rect", "--method", "ls", "--noise", "gaussian", "--snr", "20", "--h", "4", "--json", str(out), "-q"])
+    record = json.loads(out.read_text())
+    # Noisy displacements inside the regressor (errors in variables) drive LS far from the truth.
+    assert record["failed"] is True
+
+
+def test_bench_rejects_noise_without_a_finite_snr(capsys):
+    assert main(["bench", "rect", "--method", "ls", "--noise", "gaussian", "--h", "4", "-q"]) == 2
+    assert "--snr" in capsys.readouterr().err
+
+
+def test_python_dash_m_pipeline_runs_the_same_cli():
+    done = subprocess.run([sys.executable, "-m", "pipeline", "bench", "rect", "--help"], capture_output=True, text=True)
+    assert done.returncode == 0
+    assert "--method" in done.stdout and "--crb" in done.stdout
