@@ -31,7 +31,7 @@ from stages.identify.bridge import NewmarkBridge
 from stages.identify.problem import DiscreteForm, IdentificationProblem
 from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
 
-DEFAULT_PASSES = 3
+DEFAULT_PASSES = 4
 
 
 def fsdi_step(Sigma: np.ndarray, theta: np.ndarray, J: np.ndarray, r: np.ndarray, gamma: float):
