@@ -16,7 +16,7 @@ from stages.conventions import element_dofs
 from stages.fem.assembly import ElasticModel, assemble, pressure_load
 from stages.fem.elasticity import plane_strain_matrix, strain_displacement
 from stages.fem.elements import physical_gradients, triangle_quadrature
-from stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, edges_within, rectangle_mesh, to_quadratic
+from stages.fem.mesh import Mesh, circle_projection, annulus_mesh, boundary_edges, edges_within, rectangle_mesh, to_quadratic
 from stages.fem.solvers import solve_static
 
 
@@ -37,15 +37,7 @@ def all_boundary_nodes(mesh):
 
 
 def ring_project(a, b):
-    def project(points, on_boundary):
-        out = points.copy()
-        r = np.hypot(*points.T)
-        for R in (a, b):
-            sel = on_boundary & (np.abs(r - R) < 0.25 * (b - a))
-            out[sel] *= (R / r[sel])[:, None]
-        return out
-
-    return project
+    return circle_projection((a, b))
 
 
 def rel_max_diff(A, B):

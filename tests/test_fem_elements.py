@@ -13,6 +13,7 @@ from stages.fem.elements import physical_gradients, shape_functions, triangle_qu
 from stages.fem.mesh import (
     Mesh,
     annulus_mesh,
+    circle_projection,
     boundary_edges,
     edges_within,
     rectangle_mesh,
@@ -244,13 +245,7 @@ def test_to_quadratic_shares_one_midside_node_per_edge_between_neighbours(builde
 def test_to_quadratic_projection_puts_boundary_midside_nodes_on_the_circles():
     a, b = 1.0, 2.0
 
-    def project(points, on_boundary):
-        out = points.copy()
-        r = np.hypot(*points.T)
-        for R in (a, b):
-            sel = on_boundary & (np.abs(r - R) < 0.25 * (b - a))
-            out[sel] *= (R / r[sel])[:, None]
-        return out
+    project = circle_projection((a, b))
 
     m1 = annulus_mesh(a, b, 2, 12)
     m2 = to_quadratic(m1, project=project)

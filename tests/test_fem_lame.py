@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from stages.fem.assembly import ElasticModel, pressure_load
-from stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, edges_within, to_quadratic
+from stages.fem.mesh import Mesh, circle_projection, annulus_mesh, boundary_edges, edges_within, to_quadratic
 from stages.fem.solvers import solve_static
 
 A_IN, B_OUT, P, E = 1.0, 2.0, 1.0, 1.0
@@ -33,13 +33,7 @@ def exact_ur(r, nu):
     return P * A_IN**2 * (1 + nu) * (1 - 2 * nu) / d * r + P * A_IN**2 * B_OUT**2 * (1 + nu) / d / r
 
 
-def project_onto_circles(points, on_boundary):
-    out = points.copy()
-    r = np.hypot(*points.T)
-    for R in (A_IN, B_OUT):
-        sel = on_boundary & (np.abs(r - R) < 0.25 * (B_OUT - A_IN))
-        out[sel] *= (R / r[sel])[:, None]
-    return out
+project_onto_circles = circle_projection((A_IN, B_OUT))
 
 
 def uniform_diagonal_ring(n_radial, n_circ):

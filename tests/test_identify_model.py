@@ -137,3 +137,34 @@ def test_npfsi_with_a_fixed_weight_too_large_stops_and_reports_the_frame(small_p
     result = identify("npfsi", small_problem, IdentifierSettings(q_form="fixed", error_weight=8.0, gamma=3.0))
     assert result.diagnostics["diverged"]
     assert "existence condition" in result.diagnostics["reason"] and "frame" in result.diagnostics["reason"]
+
+
+def test_continuous_identification_form_reproduces_the_newmark_acceleration(small_rect, small_problem):
+    # Newmark enforces M a + C v + K u = R at every step, so x' = (V, A) of the data must
+    # equal F x + A_c(x) theta + B_c w with the true moduli (paper eq. (8)).
+    from stages.fem.assembly import rayleigh_damping
+    from stages.fem.solvers import newmark_average_acceleration
+    from stages.identify.problem import continuous_form
+
+    model, E = small_rect.model, small_rect.E
+    M = model.mass(lumped=True)
+    K = model.stiffness(E)
+    motion = rect.boundary_motion(model.mesh)
+    dofs = np.sort(small_rect.prescribed)
+
+    def prescribed(t):
+        u, v = motion(t)
+        return u, v, np.zeros_like(u)
+
+    traj = newmark_average_acceleration(
+        M, rayleigh_damping(M, K, rect.ALPHA, rect.BETA), K, small_rect.times[:12], substeps=10,
+        prescribed=dofs, prescribed_motion=prescribed,
+    )
+    f = small_problem.free
+    for k in (3, 11):
+        form = continuous_form(small_problem, traj.U[k], traj.V[k])
+        x = np.concatenate([traj.U[k, f], traj.V[k, f]])
+        xdot = form.F @ x + form.A_c @ E + form.B_c_w
+        np.testing.assert_allclose(xdot[: len(f)], traj.V[k, f], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(xdot[len(f):], traj.A[k, f], rtol=1e-8, atol=1e-9 * np.abs(traj.A[k, f]).max())
+    assert form.F.shape == (2 * len(f), 2 * len(f)) and form.A_c.shape == (2 * len(f), len(E))

@@ -236,3 +236,23 @@ def edges_within(edges: np.ndarray, node_set: np.ndarray) -> np.ndarray:
     member = np.zeros(int(max(edges.max(), np.max(node_set))) + 1, dtype=bool)
     member[node_set] = True
     return edges[member[edges].all(axis=1)]
+
+
+def circle_projection(radii, center=(0.0, 0.0)) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """A ``project`` for :func:`to_quadratic` that puts boundary midside nodes on circles.
+
+    Each boundary midside point moves radially onto the nearest of ``radii`` around
+    ``center`` (curved 6-node edges on a ring); interior points stay where they are.
+    """
+    radii = np.asarray(radii, dtype=np.float64)
+    c = np.asarray(center, dtype=np.float64)
+
+    def project(points: np.ndarray, on_boundary: np.ndarray) -> np.ndarray:
+        out = points.copy()
+        d = points[on_boundary] - c
+        r = np.hypot(d[:, 0], d[:, 1])
+        target = radii[np.argmin(np.abs(r[:, None] - radii[None, :]), axis=1)]
+        out[on_boundary] = c + d * (target / r)[:, None]
+        return out
+
+    return project

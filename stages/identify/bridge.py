@@ -140,9 +140,11 @@ class NewmarkBridge:
         nf = len(f)
         lead = 2 * nf if state_tangent else 0
 
-        def forcing(u_f, up, v_f, vp):
-            g = self._sensitivity_force(u_f, up, v_f, vp)
-            return g if not lead else np.hstack([np.zeros((nf, lead)), g])
+        def tangent_rhs(u_f, up, v_f, vp, su, sv):
+            """-(dK/dtheta u + beta dK/dtheta v) - alpha M sv - K (su + beta sv), one sparse product."""
+            rhs = -(P.alpha * self.m[:, None]) * sv - self.K_ff @ (su + P.beta * sv)
+            rhs[:, lead:] += self._sensitivity_force(u_f, up, v_f, vp)
+            return rhs
 
         if sensitivities:
             ne = P.n_elements
@@ -151,8 +153,7 @@ class NewmarkBridge:
             if lead:
                 su = np.hstack([np.eye(nf), np.zeros((nf, nf)), su])
                 sv = np.hstack([np.zeros((nf, nf)), np.eye(nf), sv])
-            sa = (forcing(u_f, up, v_f, vp) - P.alpha * self.m[:, None] * sv
-                  - P.beta * (self.K_ff @ sv) - self.K_ff @ su) / self.m[:, None]
+            sa = tangent_rhs(u_f, up, v_f, vp, su, sv) / self.m[:, None]
             ssum = np.zeros_like(su)
             ssum_v = np.zeros_like(su)
         sum_u = np.zeros(P.model.n_dofs)
@@ -174,9 +175,7 @@ class NewmarkBridge:
                 # Differentiate M a + C v + K u = R at the new step; dK/dtheta u = G(u).
                 su_pred = su + h * sv + 0.25 * h * h * sa
                 sv_pred = sv + 0.5 * h * sa
-                rhs = (forcing(u_f, up, v_f, vp) - P.alpha * self.m[:, None] * sv_pred
-                       - P.beta * (self.K_ff @ sv_pred) - self.K_ff @ su_pred)
-                sa = self.solve(rhs)
+                sa = self.solve(tangent_rhs(u_f, up, v_f, vp, su_pred, sv_pred))
                 su_new = su_pred + 0.25 * h * h * sa
                 sv_new = sv_pred + 0.5 * h * sa
                 ssum += 0.5 * h * (su + su_new)

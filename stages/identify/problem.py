@@ -130,6 +130,38 @@ class IdentificationProblem:
         return np.concatenate([self.U[k, self.free], self.V[k, self.free]])
 
 
+@dataclass(frozen=True)
+class ContinuousForm:
+    """Paper eq. (8) on the free dofs at one instant: x' = F x + A_c(x) theta + B_c w.
+
+    Attributes
+    ----------
+    F : sparse (2nf, 2nf)
+        [[0, I], [0, -alpha I]].
+    A_c : sparse (2nf, Ne)
+        [[0], [-m^-1 G_f(U + beta V)]] (G_f on the full displacement, prescribed dofs included).
+    B_c_w : ndarray (2nf,)
+        [[0], [m^-1 R_f]].
+    """
+
+    F: sp.csr_matrix
+    A_c: sp.csr_matrix
+    B_c_w: np.ndarray
+
+
+def continuous_form(problem: IdentificationProblem, U: np.ndarray, V: np.ndarray, R: np.ndarray | None = None) -> ContinuousForm:
+    """F, A_c(x), B_c w of paper eq. (8) for the full-dof state (U, V) (n_dofs,) and load R."""
+    f, nf = problem.free, problem.n_free
+    inv_m = 1.0 / problem.mass_diagonal()
+    eye = sp.identity(nf, format="csr")
+    zero = sp.csr_matrix((nf, nf))
+    F = sp.bmat([[zero, eye], [zero, -problem.alpha * eye]], format="csr")
+    G = problem.model.g_matrix(np.asarray(U) + problem.beta * np.asarray(V))[f]
+    A_c = sp.vstack([sp.csr_matrix((nf, problem.n_elements)), -sp.diags(inv_m) @ G], format="csr")
+    R_f = np.zeros(nf) if R is None else np.asarray(R)[f]
+    return ContinuousForm(F, A_c, np.concatenate([np.zeros(nf), inv_m * R_f]))
+
+
 def hermite_moments(dt: float, weight) -> tuple[np.ndarray, np.ndarray]:
     """Weights of int_0^dt w(s) U(s) ds and int_0^dt w(s) U'(s) ds on the cubic Hermite
     interpolant, as coefficients of (U_k, V_k, U_{k+1}, V_{k+1}); also the linear
