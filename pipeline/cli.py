@@ -28,6 +28,21 @@ def build_parser() -> argparse.ArgumentParser:
     rect.add_argument("--crb", action="store_true", help="also compute the Cramér-Rao bound per region")
     rect.add_argument("--json", metavar="FILE", help="write the result as JSON (and the history beside it)")
     rect.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    phantom = commands.add_parser("phantom", help="render a synthetic ventricle study with a stiff infarct")
+    phantom.add_argument("out", help="study folder to write (replaced if it exists)")
+    phantom.add_argument("--size", type=int, default=112, help="image size in pixels (square)")
+    phantom.add_argument("--spacing", type=float, default=1.0, help="pixel spacing in mm")
+    phantom.add_argument("--frames", type=int, default=20)
+    phantom.add_argument("--frame-interval", type=float, default=0.04, help="seconds between frames")
+    phantom.add_argument("--infarct-center-deg", type=float, default=45.0)
+    phantom.add_argument("--infarct-width-deg", type=float, default=80.0)
+    phantom.add_argument("--infarct-ratio", type=float, default=3.0, help="infarct modulus / normal modulus")
+    phantom.add_argument("--shape-irregularity", type=float, default=0.0, help="mild non-circularity, 0 to 0.15")
+    phantom.add_argument("--snr-db", type=float, default=25.0)
+    phantom.add_argument("--tags", action="store_true", help="SPAMM-like tag lines that move with the tissue")
+    phantom.add_argument("--venc", type=float, default=None, help="velocity encoding in mm/s (default: from the motion)")
+    phantom.add_argument("--seed", type=int, default=0)
+    phantom.add_argument("-v", "--verbose", action="store_true", help="print the time of each step")
     return parser
 
 
@@ -37,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "bench":
             return bench_rect(args)
+        if args.command == "phantom":
+            return phantom(args)
     except (ValueError, FileNotFoundError, RuntimeError) as error:
         if args.debug:
             raise
@@ -62,4 +79,33 @@ def bench_rect(args) -> int:
     print(format_table(record))
     if args.json:
         write_json(record, history, args.json)
+    return 0
+
+
+def phantom(args) -> int:
+    from pipeline.phantom import make_phantom
+    from pipeline.progress import ProgressBar
+
+    bar = ProgressBar("writing frames", enabled=sys.stderr.isatty())
+    times = make_phantom(
+        args.out,
+        size=args.size,
+        spacing=args.spacing,
+        frames=args.frames,
+        frame_interval_s=args.frame_interval,
+        infarct_center_deg=args.infarct_center_deg,
+        infarct_width_deg=args.infarct_width_deg,
+        infarct_ratio=args.infarct_ratio,
+        shape_irregularity=args.shape_irregularity,
+        snr_db=args.snr_db,
+        tags=args.tags,
+        venc_mm_s=args.venc,
+        seed=args.seed,
+        progress=bar,
+    )
+    bar.close()
+    total = sum(times.values())
+    print(f"wrote {args.out} ({args.size}x{args.size}, {args.frames} frames) in {total:.1f} s")
+    if args.verbose:
+        print("  " + ", ".join(f"{name} {seconds:.2f} s" for name, seconds in times.items()))
     return 0

@@ -1,0 +1,169 @@
+"""``elastomap phantom OUT``: render a synthetic study folder (SPEC sections 4 and 7)."""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+
+from stages.phantom.physics import (
+    DENSITY_KG_MM3,
+    ENDO_RADIUS_MM,
+    EPI_RADIUS_MM,
+    NORMAL_KPA,
+    POISSON,
+    PhantomGeometry,
+    simulate_filling,
+)
+from stages.phantom.render import RenderSettings, encode_velocity_png, render_frames
+
+MAGNITUDE_FULL_SCALE = 1.5  # magnitude value stored as 65535 in the 16-bit PNGs
+
+
+def make_phantom(
+    out: str | Path,
+    *,
+    size: int = 112,
+    spacing: float = 1.0,
+    frames: int = 20,
+    frame_interval_s: float = 0.04,
+    infarct_center_deg: float = 45.0,
+    infarct_width_deg: float = 80.0,
+    infarct_ratio: float = 3.0,
+    shape_irregularity: float = 0.0,
+    snr_db: float = 25.0,
+    tags: bool = False,
+    venc_mm_s: float | None = None,
+    seed: int = 0,
+    progress=None,
+) -> dict:
+    """Simulate, render and write one study; returns the timings (s) of the three steps.
+
+    ``progress(done, total)`` is called as the frames are written.
+    """
+    out = Path(out)
+    if size * spacing < 2 * EPI_RADIUS_MM * 1.35:
+        raise ValueError(
+            f"--size {size} at --spacing {spacing} mm covers {size * spacing:g} mm: too small for a ring of "
+            f"{2 * EPI_RADIUS_MM:g} mm diameter and its motion (need at least {2 * EPI_RADIUS_MM * 1.35:.0f} mm)"
+        )
+    times = {}
+    start = time.perf_counter()
+    center = ((size - 1) * spacing / 2, (size - 1) * spacing / 2)
+    geometry = PhantomGeometry(center, infarct_center_deg, infarct_width_deg, infarct_ratio, shape_irregularity)
+    motion = simulate_filling(geometry, frames=frames, frame_interval_s=frame_interval_s)
+    times["fem"] = time.perf_counter() - start
+    start = time.perf_counter()
+    settings = RenderSettings(size=size, spacing_mm=spacing, snr_db=snr_db, tags=tags, venc_mm_s=venc_mm_s)
+    mesh = motion.mesh
+    study = render_frames(
+        mesh.nodes, mesh.elements, mesh.boundary["endo"], mesh.boundary["epi"], motion.U, motion.V,
+        settings, rng=np.random.default_rng(seed), E_element=motion.E,
+    )
+    times["render"] = time.perf_counter() - start
+    start = time.perf_counter()
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    for sub in ("magnitude", "velocity_x", "velocity_y", "truth"):
+        (tmp / sub).mkdir(parents=True)
+    magnitude16 = np.clip(np.rint(study.magnitude / MAGNITUDE_FULL_SCALE * 65535), 0, 65535).astype(np.uint16)
+    vx = encode_velocity_png(study.velocity[:, 0], study.venc_mm_s)
+    vy = encode_velocity_png(study.velocity[:, 1], study.venc_mm_s)
+    for t in range(frames):
+        iio.imwrite(tmp / "magnitude" / f"frame_{t:03d}.png", magnitude16[t])
+        iio.imwrite(tmp / "velocity_x" / f"frame_{t:03d}.png", vx[t])
+        iio.imwrite(tmp / "velocity_y" / f"frame_{t:03d}.png", vy[t])
+        if progress is not None:
+            progress(t + 1, frames)
+    wall0 = study.myocardium_mask[0]
+    infarct = wall0 & (np.abs(np.nan_to_num(study.modulus_map) - NORMAL_KPA) > 1e-6 * NORMAL_KPA)
+    iio.imwrite(tmp / "infarct_mask.png", (infarct * 255).astype(np.uint8))
+    iio.imwrite(tmp / "myocardium_mask.png", (wall0 * 255).astype(np.uint8))
+    meta = {
+        "pixel_spacing_mm": [spacing, spacing],
+        "frame_interval_s": frame_interval_s,
+        "venc_mm_s": study.venc_mm_s,
+        "pressure_kpa": [float(p) for p in motion.pressure_kpa],
+        "reference_frame": 0,
+        "description": "elastomap synthetic short-axis phantom: passive filling of a ring with a stiff infarct",
+    }
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
+    np.save(tmp / "truth" / "myocardium_mask.npy", study.myocardium_mask)
+    # float16 keeps the committed sample study under 5 MB; its relative resolution (5e-4, i.e.
+    # 2 um of a 4 mm displacement) is far below any tracking tolerance.
+    np.save(tmp / "truth" / "displacement.npy", study.truth_displacement.astype(np.float16))
+    np.save(tmp / "truth" / "velocity.npy", study.truth_velocity.astype(np.float16))
+    np.save(tmp / "truth" / "youngs_modulus.npy", study.modulus_map.astype(np.float32))
+    np.savez(tmp / "truth" / "mesh.npz", nodes=mesh.nodes, triangles=mesh.elements, E=motion.E,
+             endo=mesh.boundary["endo"], epi=mesh.boundary["epi"])
+    params = {
+        "size": size, "spacing_mm": spacing, "frames": frames, "frame_interval_s": frame_interval_s,
+        "infarct_center_deg": infarct_center_deg, "infarct_width_deg": infarct_width_deg,
+        "infarct_ratio": infarct_ratio, "shape_irregularity": shape_irregularity, "snr_db": snr_db,
+        "tags": tags, "venc_mm_s": study.venc_mm_s, "seed": seed,
+        "normal_modulus_kpa": NORMAL_KPA, "poisson_ratio": POISSON, "density_kg_mm3": DENSITY_KG_MM3,
+        "endo_radius_mm": ENDO_RADIUS_MM, "epi_radius_mm": EPI_RADIUS_MM, "center_mm": list(center),
+        "peak_pressure_kpa": float(motion.pressure_kpa[-1]),
+        "truth_displacement": "Lagrangian: displacement (mm) of the material point at each frame-0 pixel centre, "
+        "relative to frame 0, on the reference grid (zero outside the frame-0 wall)",
+        "truth_velocity": "Eulerian: tissue velocity (mm/s) at each pixel centre of frame t inside the frame-t wall",
+        "truth_myocardium_mask": "Eulerian: pixel centres inside the deformed wall at each frame",
+        "truth_precision": "displacement and velocity stored as float16 (relative resolution 5e-4)",
+        "fem": "6-node triangles, Newmark average acceleration, statically determinate epicardial support",
+    }
+    (tmp / "truth" / "params.json").write_text(json.dumps(params, indent=2))
+    write_preview(tmp / "preview.png", study, infarct, spacing)
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    times["write"] = time.perf_counter() - start
+    return times
+
+
+def write_preview(path: Path, study, infarct: np.ndarray, spacing: float) -> None:
+    """One picture of the study: magnitude, velocity and truth at the first, middle and last frames."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    T = len(study.magnitude)
+    frames = [0, T // 2, T - 1]
+    extent = [-0.5 * spacing, (study.magnitude.shape[2] - 0.5) * spacing, (study.magnitude.shape[1] - 0.5) * spacing, -0.5 * spacing]
+    fig, axes = plt.subplots(2, 4, figsize=(16, 8))
+    for ax, t in zip(axes[0, :3], frames):
+        ax.imshow(study.magnitude[t], cmap="gray", extent=extent)
+        ax.set_title(f"magnitude, frame {t}")
+    v = study.velocity[T // 2]
+    vmax = study.venc_mm_s
+    im = axes[0, 3].imshow(v[0], cmap="RdBu_r", vmin=-vmax, vmax=vmax, extent=extent)
+    axes[0, 3].set_title(f"velocity x, frame {T // 2} (mm/s)")
+    fig.colorbar(im, ax=axes[0, 3], fraction=0.046)
+    im = axes[1, 0].imshow(study.modulus_map, cmap="viridis", extent=extent)
+    axes[1, 0].contour(np.arange(infarct.shape[1]) * spacing, np.arange(infarct.shape[0]) * spacing, infarct, levels=[0.5], colors="r", linewidths=1)
+    axes[1, 0].set_title("truth modulus (kPa), infarct in red")
+    fig.colorbar(im, ax=axes[1, 0], fraction=0.046)
+    disp = np.hypot(*study.truth_displacement[-1])
+    disp[~study.myocardium_mask[0]] = np.nan
+    im = axes[1, 1].imshow(disp, cmap="magma", extent=extent)
+    axes[1, 1].set_title(f"truth |displacement|, frame {T - 1} (mm)")
+    fig.colorbar(im, ax=axes[1, 1], fraction=0.046)
+    axes[1, 2].imshow(study.magnitude[0], cmap="gray", extent=extent)
+    for t, color in zip(frames, ("c", "y", "m")):
+        axes[1, 2].contour(np.arange(infarct.shape[1]) * spacing, np.arange(infarct.shape[0]) * spacing,
+                           study.myocardium_mask[t], levels=[0.5], colors=color, linewidths=0.8)
+    axes[1, 2].set_title("wall outline at frames " + ", ".join(map(str, frames)))
+    speed = np.hypot(*study.truth_velocity[T // 2])
+    speed[~study.myocardium_mask[T // 2]] = np.nan
+    im = axes[1, 3].imshow(speed, cmap="magma", extent=extent)
+    axes[1, 3].set_title(f"truth |velocity|, frame {T // 2} (mm/s)")
+    fig.colorbar(im, ax=axes[1, 3], fraction=0.046)
+    for ax in axes.ravel():
+        ax.set_xlabel("x (mm)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
