@@ -1,0 +1,52 @@
+"""The segment stage against the phantoms' truth masks, and its errors."""
+import imageio.v3 as iio
+import numpy as np
+import pytest
+from skimage.draw import disk
+
+from pipeline.phantom import make_phantom
+from stages.segment import segment
+
+
+def dice(a, b):
+    return 2 * (a & b).sum() / (a.sum() + b.sum())
+
+
+@pytest.mark.parametrize(
+    "options,minimum",
+    [
+        ({}, 0.90),
+        ({"tags": True}, 0.90),
+        ({"shape_irregularity": 0.08, "tags": True, "infarct_center_deg": 200.0}, 0.90),
+        ({"snr_db": 15.0}, 0.85),
+        ({"snr_db": 15.0, "tags": True, "shape_irregularity": 0.08}, 0.85),
+    ],
+)
+def test_segmentation_dice_against_the_phantom_truth_in_every_frame(tmp_path, options, minimum):
+    # measured on 20-frame phantoms: min Dice 0.98 (25 dB), 0.955 (tags, irregular), 0.96 (15 dB, tags)
+    make_phantom(tmp_path / "s", frames=8, seed=5, **options)
+    mag = np.stack([iio.imread(p) for p in sorted((tmp_path / "s" / "magnitude").glob("*.png"))]).astype(float)
+    truth = np.load(tmp_path / "s" / "truth" / "myocardium_mask.npy")
+    result = segment(mag)
+    scores = [dice(result.myocardium[t], truth[t]) for t in range(len(truth))]
+    assert min(scores) >= minimum, scores
+    assert result.endo.shape == result.epi.shape == (8, 180, 2)
+
+
+def test_a_constant_frame_is_a_clear_error_naming_the_frame():
+    frames = np.random.default_rng(0).random((3, 64, 64))
+    frames[2] = 0.5
+    ring = np.zeros((64, 64))
+    ring[disk((32, 32), 22)] = 0.5
+    ring[disk((32, 32), 14)] = 1.0
+    frames[:2] = ring
+    with pytest.raises(ValueError, match="frame 2"):
+        segment(frames)
+
+
+def test_an_image_without_a_wall_ring_is_rejected():
+    image = np.full((1, 64, 64), 0.1)
+    image[0][disk((32, 32), 14)] = 1.0  # a bright pool with nothing around it but background
+    image[0][disk((10, 10), 4)] = 0.5
+    with pytest.raises(ValueError, match="frame 0"):
+        segment(image)
