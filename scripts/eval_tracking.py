@@ -1,0 +1,53 @@
+"""Endpoint error of each tracker against a phantom's truth, over the wall and all frames.
+
+    python scripts/eval_tracking.py [STUDY ...]     (default: sample_data/phantom_default)
+
+Prints mean and 95th percentile of the endpoint error (mm) per tracker, with the truth's
+wall masks and with the segmented ones. Only the ``velocity`` tracker exists yet.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from stages.phantom.render import decode_velocity_png  # noqa: E402
+from stages.segment import segment  # noqa: E402
+from stages.track import TRACKERS, TrackSettings, track_velocity  # noqa: E402
+
+
+def evaluate(study: Path) -> None:
+    meta = json.loads((study / "meta.json").read_text())
+    v = np.stack(
+        [np.stack([decode_velocity_png(iio.imread(p), meta["venc_mm_s"]) for p in sorted((study / f"velocity_{a}").glob("*.png"))])
+         for a in "xy"], axis=1)
+    mag = np.stack([iio.imread(p) for p in sorted((study / "magnitude").glob("*.png"))]).astype(float)
+    truth_u = np.load(study / "truth" / "displacement.npy").astype(float)
+    truth_masks = np.load(study / "truth" / "myocardium_mask.npy")
+    peak = np.hypot(truth_u[:, 0], truth_u[:, 1])[:, truth_masks[0]].max()
+    print(f"{study}  (peak truth displacement {peak:.2f} mm)")
+    print(f"{'tracker':<10}{'masks':<12}{'mean EPE mm':>12}{'p95 EPE mm':>12}")
+    for tracker in TRACKERS:
+        for label, masks in (("truth", truth_masks), ("segmented", segment(mag).myocardium)):
+            out = track_velocity(v, masks, meta["frame_interval_s"], tuple(meta["pixel_spacing_mm"]), TrackSettings(tracker=tracker))
+            both = truth_masks[0] & masks[0]
+            d = out.displacement - truth_u
+            epe = np.hypot(d[:, 0], d[:, 1])[:, both]
+            print(f"{tracker:<10}{label:<12}{epe.mean():>12.3f}{np.percentile(epe, 95):>12.3f}")
+
+
+def main(argv=None):
+    studies = [Path(p) for p in (argv if argv is not None else sys.argv[1:])] or [
+        Path(__file__).resolve().parents[1] / "sample_data" / "phantom_default"
+    ]
+    for study in studies:
+        evaluate(study)
+
+
+if __name__ == "__main__":
+    main()

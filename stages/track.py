@@ -1,0 +1,103 @@
+"""The ``track`` stage: Lagrangian wall motion from phase-contrast velocity maps.
+
+``velocity`` tracker: every pixel centre X of the reference (frame 0) wall is carried along
+its trajectory by the measured tissue velocity, x(t + dt) = x(t) + int v(x(s), s) ds, with
+Heun's rule between frames (the velocity linear in time between frames). The velocity is
+sampled by mask-normalised bilinear interpolation (only wall pixels of each frame enter, so
+the zero velocity of the blood pool does not leak into edge pixels) after a light Gaussian
+smoothing within the wall (normalised convolution) that averages the phase noise.
+
+Output, on the reference grid: displacement (T, 2, H, W) mm of the material point that sits at
+each frame-0 wall pixel, relative to frame 0, and its velocity (T, 2, H, W) mm/s; component 0
+along columns (x), 1 along rows (y); zero outside the frame-0 wall.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+TRACKERS = ("velocity",)
+
+
+@dataclass(frozen=True)
+class TrackSettings:
+    tracker: str = "velocity"
+    smoothing_mm: float = 1.0
+
+    def __post_init__(self):
+        if self.tracker not in TRACKERS:
+            raise ValueError(f"tracker must be one of {TRACKERS}, got {self.tracker!r}")
+        if self.smoothing_mm < 0:
+            raise ValueError(f"smoothing_mm must be >= 0, got {self.smoothing_mm}")
+
+
+@dataclass(frozen=True)
+class Tracking:
+    displacement: np.ndarray  # (T, 2, H, W) mm
+    velocity: np.ndarray  # (T, 2, H, W) mm/s
+
+
+def masked_smooth(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised convolution of (2, H, W) over the mask: returns (field * weight, weight)."""
+    w = mask.astype(np.float64)
+    if sigma_px > 0:
+        w_s = ndimage.gaussian_filter(w, sigma_px)
+        f_s = np.stack([ndimage.gaussian_filter(c * w, sigma_px) for c in field])
+    else:
+        w_s, f_s = w, field * w
+    return f_s, w_s
+
+
+def sample_masked(weighted: np.ndarray, weight: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Bilinear sample of weighted / weight at (rows, cols): (n, 2)."""
+    coords = [rows, cols]
+    w = ndimage.map_coordinates(weight, coords, order=1, mode="nearest")
+    v = np.stack([ndimage.map_coordinates(c, coords, order=1, mode="nearest") for c in weighted], axis=1)
+    return v / np.maximum(w, 1e-6)[:, None]
+
+
+def track_velocity(
+    velocity: np.ndarray, masks: np.ndarray, frame_interval_s: float, spacing_mm=(1.0, 1.0), settings=TrackSettings()
+) -> Tracking:
+    """Integrate pixel trajectories of the frame-0 wall through the velocity maps.
+
+    Parameters
+    ----------
+    velocity : (T, 2, H, W) mm/s, component 0 along columns (x), 1 along rows (y).
+    masks : (T, H, W) bool wall mask of every frame (Eulerian).
+    """
+    velocity = np.asarray(velocity, dtype=np.float64)
+    masks = np.asarray(masks, dtype=bool)
+    T, _, H, W = velocity.shape
+    if masks.shape != (T, H, W):
+        raise ValueError(f"masks must have shape {(T, H, W)} to match the velocity, got {masks.shape}")
+    if not masks[0].any():
+        raise ValueError("the reference (frame 0) wall mask is empty: nothing to track")
+    row_mm, col_mm = spacing_mm
+    sigma = settings.smoothing_mm / min(row_mm, col_mm)
+    smoothed = [masked_smooth(velocity[t], masks[t], sigma) for t in range(T)]
+    rows0, cols0 = np.nonzero(masks[0])
+    r, c = rows0.astype(np.float64), cols0.astype(np.float64)
+    dt = frame_interval_s
+    positions = [(r.copy(), c.copy())]
+    samples = [sample_masked(*smoothed[0], r, c)]
+    for t in range(T - 1):
+        v0 = samples[-1]
+        # Heun: predict with v(t), correct with the mean of v(t) and v(t+1) at the predicted point.
+        rp = r + dt * v0[:, 1] / row_mm
+        cp = c + dt * v0[:, 0] / col_mm
+        v1 = sample_masked(*smoothed[t + 1], rp, cp)
+        r = r + dt * 0.5 * (v0[:, 1] + v1[:, 1]) / row_mm
+        c = c + dt * 0.5 * (v0[:, 0] + v1[:, 0]) / col_mm
+        positions.append((r.copy(), c.copy()))
+        samples.append(sample_masked(*smoothed[t + 1], r, c))
+    displacement = np.zeros((T, 2, H, W))
+    out_velocity = np.zeros((T, 2, H, W))
+    for t, ((rt, ct), vt) in enumerate(zip(positions, samples)):
+        displacement[t, 0, rows0, cols0] = (ct - cols0) * col_mm
+        displacement[t, 1, rows0, cols0] = (rt - rows0) * row_mm
+        out_velocity[t, 0, rows0, cols0] = vt[:, 0]
+        out_velocity[t, 1, rows0, cols0] = vt[:, 1]
+    return Tracking(displacement.astype(np.float32), out_velocity.astype(np.float32))
