@@ -28,6 +28,18 @@ def build_parser() -> argparse.ArgumentParser:
     rect.add_argument("--crb", action="store_true", help="also compute the Cramér-Rao bound per region")
     rect.add_argument("--json", metavar="FILE", help="write the result as JSON (and the history beside it)")
     rect.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    run = commands.add_parser("run", help="run the pipeline on a study folder")
+    run.add_argument("study", help="study folder (SPEC section 4)")
+    run.add_argument("--out", required=True, help="output folder (one subfolder per stage)")
+    run.add_argument("--until", choices=("load", "segment", "track", "mesh"), default="mesh",
+                     help="stop after this stage (identification and the report are not built yet)")
+    run.add_argument("--force", action="store_true", help="recompute every stage")
+    run.add_argument("--use-mask", action="store_true", help="use myocardium_mask.png as the reference wall")
+    run.add_argument("--tracker", choices=("velocity",), default="velocity")
+    run.add_argument("--element-size-mm", type=float, default=3.0)
+    run.add_argument("--element-order", type=int, choices=(1, 2), default=1)
+    run.add_argument("-q", "--quiet", action="store_true")
+
     phantom = commands.add_parser("phantom", help="render a synthetic ventricle study with a stiff infarct")
     phantom.add_argument("out", help="study folder to write (replaced if it exists)")
     phantom.add_argument("--size", type=int, default=112, help="image size in pixels (square)")
@@ -54,6 +66,13 @@ def main(argv: list[str] | None = None) -> int:
             return bench_rect(args)
         if args.command == "phantom":
             return phantom(args)
+        if args.command == "run":
+            from pipeline.run import run_pipeline
+
+            run_pipeline(args.study, args.out, until=args.until, force=args.force, use_mask=args.use_mask,
+                         tracker=args.tracker, element_size_mm=args.element_size_mm,
+                         element_order=args.element_order, log=None if args.quiet else print)
+            return 0
     except (ValueError, FileNotFoundError, RuntimeError) as error:
         if args.debug:
             raise
