@@ -31,11 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="run the pipeline on a study folder")
     run.add_argument("study", help="study folder (SPEC section 4)")
     run.add_argument("--out", required=True, help="output folder (one subfolder per stage)")
-    run.add_argument("--until", choices=("load", "segment", "track", "mesh"), default="mesh",
+    run.add_argument("--until", choices=("load", "segment", "track", "mesh", "sample"), default="sample",
                      help="stop after this stage (identification and the report are not built yet)")
     run.add_argument("--force", action="store_true", help="recompute every stage")
     run.add_argument("--use-mask", action="store_true", help="use myocardium_mask.png as the reference wall")
-    run.add_argument("--tracker", choices=("velocity",), default="velocity")
+    run.add_argument("--tracker", choices=("velocity", "flow"), default="velocity",
+                     help="velocity: integrate the phase-contrast maps (most accurate); flow: image motion only")
     run.add_argument("--element-size-mm", type=float, default=3.0)
     run.add_argument("--element-order", type=int, choices=(1, 2), default=1)
     run.add_argument("-q", "--quiet", action="store_true")

@@ -12,10 +12,11 @@ from pipeline.export import write_vtu
 from pipeline.study import load_study
 from stages.fem.mesh import Mesh
 from stages.mesh import MeshSettings, WallContours, contours_from_mask, label_regions, mesh_wall
+from stages.sample import sample_kinematics
 from stages.segment import SegmentSettings, segment
-from stages.track import TrackSettings, track_velocity
+from stages.track import TrackSettings, track_flow, track_velocity
 
-STAGES = ("load", "segment", "track", "mesh")
+STAGES = ("load", "segment", "track", "mesh", "sample")
 
 
 def study_stamp(path: Path) -> list:
@@ -83,10 +84,14 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
     track_settings = TrackSettings(tracker=tracker)
     key_track = fingerprint("track", key_seg, asdict(track_settings))
     if force or status["segment"] == "ran" or not store.is_current("track", key_track):
-        if sequence.velocity is None:
-            raise ValueError("the velocity tracker needs phase-contrast velocity frames (velocity_x/, velocity_y/)")
-        tracked = track_velocity(sequence.velocity, masks, float(sequence.times[1] - sequence.times[0]),
-                                 sequence.spacing_mm, track_settings)
+        dt = float(sequence.times[1] - sequence.times[0])
+        if tracker == "velocity":
+            if sequence.velocity is None:
+                raise ValueError("the velocity tracker needs phase-contrast velocity frames (velocity_x/, velocity_y/); "
+                                 "use --tracker flow for magnitude-only studies")
+            tracked = track_velocity(sequence.velocity, masks, dt, sequence.spacing_mm, track_settings)
+        else:
+            tracked = track_flow(sequence.magnitude, masks, dt, sequence.spacing_mm)
         with store.stage("track", key_track, asdict(track_settings)) as folder:
             np.save(folder / "displacement.npy", tracked.displacement)
             np.save(folder / "velocity.npy", tracked.velocity)
@@ -118,6 +123,21 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
         status["mesh"] = "reused"
     data = np.load(store.root / "mesh" / "mesh.npz")
     log_stage(log, "mesh", status, store, f"{len(data['nodes'])} nodes, {len(data['triangles'])} elements")
+    if stop < 4:
+        return status
+
+    key_sample = fingerprint("sample", key_track, key_mesh)
+    if force or status["track"] == "ran" or status["mesh"] == "ran" or not store.is_current("sample", key_sample):
+        velocity = np.load(store.root / "track" / "velocity.npy")
+        U, Udot = sample_kinematics(data["nodes"], displacement, velocity, masks[0], sequence.spacing_mm)
+        with store.stage("sample", key_sample, {}) as folder:
+            np.savez(folder / "kinematics.npz", U=U, Udot=Udot)
+            debug_sample(folder / "sample.png", sequence, data["nodes"], data["triangles"], U)
+        status["sample"] = "ran"
+    else:
+        status["sample"] = "reused"
+    U = np.load(store.root / "sample" / "kinematics.npz")["U"]
+    log_stage(log, "sample", status, store, f"peak nodal displacement {np.abs(U).max():.2f} mm")
     return status
 
 
@@ -177,6 +197,18 @@ def debug_track(path, sequence, masks, displacement):
     axes[0].quiver(cols[keep] * c, rows[keep] * r, displacement[t, 0, rows[keep], cols[keep]],
                    displacement[t, 1, rows[keep], cols[keep]], color="y", angles="xy", scale_units="xy", scale=0.25)
     axes[0].set_title(f"displacement frame {t} (arrows x4)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def debug_sample(path, sequence, nodes, triangles, U):
+    plt, fig, axes = _figure(1, (6, 6))
+    u = U[-1].reshape(-1, 2)
+    axes[0].imshow(sequence.magnitude[-1], cmap="gray", extent=_extent(sequence))
+    axes[0].triplot(nodes[:, 0], nodes[:, 1], triangles[:, :3], color="c", lw=0.3)
+    axes[0].triplot(nodes[:, 0] + u[:, 0], nodes[:, 1] + u[:, 1], triangles[:, :3], color="y", lw=0.4)
+    axes[0].set_title("mesh at the reference (cyan) and moved by U at the last frame (yellow)")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)

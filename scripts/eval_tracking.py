@@ -3,7 +3,7 @@
     python scripts/eval_tracking.py [STUDY ...]     (default: sample_data/phantom_default)
 
 Prints mean and 95th percentile of the endpoint error (mm) per tracker, with the truth's
-wall masks and with the segmented ones. Only the ``velocity`` tracker exists yet.
+wall masks and with the segmented ones.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stages.phantom.render import decode_velocity_png  # noqa: E402
 from stages.segment import segment  # noqa: E402
-from stages.track import TRACKERS, TrackSettings, track_velocity  # noqa: E402
+from stages.track import TRACKERS, TrackSettings, track_flow, track_velocity  # noqa: E402
 
 
 def evaluate(study: Path) -> None:
@@ -34,7 +34,11 @@ def evaluate(study: Path) -> None:
     print(f"{'tracker':<10}{'masks':<12}{'mean EPE mm':>12}{'p95 EPE mm':>12}")
     for tracker in TRACKERS:
         for label, masks in (("truth", truth_masks), ("segmented", segment(mag).myocardium)):
-            out = track_velocity(v, masks, meta["frame_interval_s"], tuple(meta["pixel_spacing_mm"]), TrackSettings(tracker=tracker))
+            spacing = tuple(meta["pixel_spacing_mm"])
+            if tracker == "velocity":
+                out = track_velocity(v, masks, meta["frame_interval_s"], spacing, TrackSettings(tracker=tracker))
+            else:
+                out = track_flow(mag, masks, meta["frame_interval_s"], spacing)
             both = truth_masks[0] & masks[0]
             d = out.displacement - truth_u
             epe = np.hypot(d[:, 0], d[:, 1])[:, both]

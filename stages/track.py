@@ -7,6 +7,13 @@ sampled by mask-normalised bilinear interpolation (only wall pixels of each fram
 the zero velocity of the blood pool does not leak into edge pixels) after a light Gaussian
 smoothing within the wall (normalised convolution) that averages the phase noise.
 
+``flow`` tracker: image motion alone, for magnitude-only studies: OpenCV's DIS optical flow
+from the reference frame to every frame (dense inverse search, variational refinement),
+which gives the Lagrangian displacement of each reference pixel directly; the velocity is
+its central difference in time. A uniform wall gives the flow only its edges (the aperture
+problem: circumferential motion is invisible), so it is far less accurate than the velocity
+tracker on phase-contrast input; tags restore texture.
+
 Output, on the reference grid: displacement (T, 2, H, W) mm of the material point that sits at
 each frame-0 wall pixel, relative to frame 0, and its velocity (T, 2, H, W) mm/s; component 0
 along columns (x), 1 along rows (y); zero outside the frame-0 wall.
@@ -18,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-TRACKERS = ("velocity",)
+TRACKERS = ("velocity", "flow")
 
 
 @dataclass(frozen=True)
@@ -101,3 +108,29 @@ def track_velocity(
         out_velocity[t, 0, rows0, cols0] = vt[:, 0]
         out_velocity[t, 1, rows0, cols0] = vt[:, 1]
     return Tracking(displacement.astype(np.float32), out_velocity.astype(np.float32))
+
+
+def to_uint8(frames: np.ndarray) -> np.ndarray:
+    lo, hi = np.percentile(frames, [0.5, 99.5])
+    return np.clip((frames - lo) / max(hi - lo, 1e-12) * 255, 0, 255).astype(np.uint8)
+
+
+def track_flow(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: float, spacing_mm=(1.0, 1.0)) -> Tracking:
+    """Lagrangian displacement by DIS optical flow from frame 0 to each frame (see module docstring)."""
+    import cv2
+
+    magnitude = np.asarray(magnitude, dtype=np.float64)
+    T, H, W = magnitude.shape
+    wall = np.asarray(masks, dtype=bool)[0]
+    if not wall.any():
+        raise ValueError("the reference (frame 0) wall mask is empty: nothing to track")
+    images = to_uint8(magnitude)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    displacement = np.zeros((T, 2, H, W))
+    for t in range(1, T):
+        flow = dis.calc(images[0], images[t], None)  # (H, W, 2) as [dx, dy] in pixels
+        displacement[t, 0] = flow[..., 0] * spacing_mm[1]
+        displacement[t, 1] = flow[..., 1] * spacing_mm[0]
+    displacement[:, :, ~wall] = 0
+    velocity = np.gradient(displacement, frame_interval_s, axis=0)
+    return Tracking(displacement.astype(np.float32), velocity.astype(np.float32))

@@ -30,7 +30,10 @@ def test_run_until_mesh_writes_every_stage_with_the_spec_arrays(tmp_path):
     mesh = np.load(out / "mesh" / "mesh.npz")
     assert set(mesh.files) >= {"nodes", "triangles", "endo", "epi"}
     assert meshio.read(out / "mesh" / "mesh.vtu").cells[0].data.shape == mesh["triangles"].shape
-    for stage in ("load", "segment", "track", "mesh"):
+    assert main(["run", str(SAMPLE), "--out", str(out), "--until", "sample", "-q"]) == 0
+    kin = np.load(out / "sample" / "kinematics.npz")
+    assert kin["U"].shape == kin["Udot"].shape == (20, 2 * len(mesh["nodes"]))
+    for stage in ("load", "segment", "track", "mesh", "sample"):
         assert (out / stage / "stage.json").exists()
         assert list((out / stage).glob("*.png")), stage
 

@@ -66,3 +66,29 @@ def test_velocity_tracking_on_the_default_phantom_meets_the_endpoint_error_targe
     # Targets: mean <= 0.25 mm, 95th percentile <= 0.6 mm; measured 0.011 and 0.032 mm.
     assert epe.mean() <= 0.25 and np.percentile(epe, 95) <= 0.6
     assert epe.mean() < 0.05
+
+
+def test_flow_tracker_recovers_a_known_translation_of_a_textured_image():
+    from scipy import ndimage
+
+    from stages.track import track_flow
+
+    rng = np.random.default_rng(0)
+    base = ndimage.gaussian_filter(rng.random((96, 96)), 2.0)
+    frames = np.stack([ndimage.shift(base, (0.0, 0.0)), ndimage.shift(base, (-1.5, 2.0), mode="reflect")])
+    masks = np.zeros((2, 96, 96), bool)
+    masks[:, 30:66, 30:66] = True
+    out = track_flow(frames, masks, 0.05)
+    inner = masks[0]
+    # measured: within 0.05 px of (dx, dy) = (2.0, -1.5) in the interior
+    assert abs(np.median(out.displacement[1, 0][inner]) - 2.0) < 0.1
+    assert abs(np.median(out.displacement[1, 1][inner]) + 1.5) < 0.1
+    assert np.all(out.displacement[:, :, ~inner] == 0)
+
+
+@pytest.mark.skipif(not SAMPLE.exists(), reason="sample_data/phantom_default is not in this checkout")
+def test_pipeline_runs_the_flow_tracker_on_magnitude_alone(tmp_path):
+    from pipeline.run import run_pipeline
+
+    status = run_pipeline(SAMPLE, tmp_path / "out", until="track", tracker="flow", log=None)
+    assert status["track"] == "ran"
