@@ -35,8 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="stop after this stage (identification and the report are not built yet)")
     run.add_argument("--force", action="store_true", help="recompute every stage")
     run.add_argument("--use-mask", action="store_true", help="use myocardium_mask.png as the reference wall")
-    run.add_argument("--tracker", choices=("velocity", "flow"), default="velocity",
-                     help="velocity: integrate the phase-contrast maps (most accurate); flow: image motion only")
+    run.add_argument("--tracker", choices=("velocity", "flow", "fused"), default="velocity",
+                     help="velocity: integrate the phase-contrast maps (most accurate); flow: image motion only; "
+                     "fused: registration to images and velocities (torch/kornia)")
     run.add_argument("--element-size-mm", type=float, default=3.0)
     run.add_argument("--element-order", type=int, choices=(1, 2), default=1)
     run.add_argument("-q", "--quiet", action="store_true")

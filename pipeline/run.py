@@ -90,8 +90,14 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
                 raise ValueError("the velocity tracker needs phase-contrast velocity frames (velocity_x/, velocity_y/); "
                                  "use --tracker flow for magnitude-only studies")
             tracked = track_velocity(sequence.velocity, masks, dt, sequence.spacing_mm, track_settings)
-        else:
+        elif tracker == "flow":
             tracked = track_flow(sequence.magnitude, masks, dt, sequence.spacing_mm)
+        else:
+            if sequence.velocity is None:
+                raise ValueError("the fused tracker needs phase-contrast velocity frames; use --tracker flow")
+            from stages.track_fused import track_fused
+
+            tracked = track_fused(sequence.magnitude, sequence.velocity, masks, dt, sequence.spacing_mm)
         with store.stage("track", key_track, asdict(track_settings)) as folder:
             np.save(folder / "displacement.npy", tracked.displacement)
             np.save(folder / "velocity.npy", tracked.velocity)

@@ -37,8 +37,12 @@ def evaluate(study: Path) -> None:
             spacing = tuple(meta["pixel_spacing_mm"])
             if tracker == "velocity":
                 out = track_velocity(v, masks, meta["frame_interval_s"], spacing, TrackSettings(tracker=tracker))
-            else:
+            elif tracker == "flow":
                 out = track_flow(mag, masks, meta["frame_interval_s"], spacing)
+            else:
+                from stages.track_fused import track_fused
+
+                out = track_fused(mag / mag.max(), v, masks, meta["frame_interval_s"], spacing)
             both = truth_masks[0] & masks[0]
             d = out.displacement - truth_u
             epe = np.hypot(d[:, 0], d[:, 1])[:, both]

@@ -14,6 +14,8 @@ its central difference in time. A uniform wall gives the flow only its edges (th
 problem: circumferential motion is invisible), so it is far less accurate than the velocity
 tracker on phase-contrast input; tags restore texture.
 
+``fused`` tracker: see ``track_fused`` (torch and kornia, the ``[torch]`` extra).
+
 Output, on the reference grid: displacement (T, 2, H, W) mm of the material point that sits at
 each frame-0 wall pixel, relative to frame 0, and its velocity (T, 2, H, W) mm/s; component 0
 along columns (x), 1 along rows (y); zero outside the frame-0 wall.
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-TRACKERS = ("velocity", "flow")
+TRACKERS = ("velocity", "flow", "fused")
 
 
 @dataclass(frozen=True)

@@ -92,3 +92,26 @@ def test_pipeline_runs_the_flow_tracker_on_magnitude_alone(tmp_path):
 
     status = run_pipeline(SAMPLE, tmp_path / "out", until="track", tracker="flow", log=None)
     assert status["track"] == "ran"
+
+
+@pytest.mark.skipif(not SAMPLE.exists(), reason="sample_data/phantom_default is not in this checkout")
+def test_fused_registration_is_no_worse_than_the_velocity_tracker_on_the_phantom():
+    pytest.importorskip("kornia")
+    from stages.track_fused import track_fused
+
+    meta = json.loads((SAMPLE / "meta.json").read_text())
+    v = np.stack(
+        [np.stack([decode_velocity_png(iio.imread(p), meta["venc_mm_s"]) for p in sorted((SAMPLE / f"velocity_{a}").glob("*.png"))])
+         for a in "xy"], axis=1)
+    mag = np.stack([iio.imread(p) for p in sorted((SAMPLE / "magnitude").glob("*.png"))]).astype(float)
+    truth_u = np.load(SAMPLE / "truth" / "displacement.npy").astype(float)
+    masks = segment(mag).myocardium
+    both = np.load(SAMPLE / "truth" / "myocardium_mask.npy")[0] & masks[0]
+
+    def mean_epe(displacement):
+        d = displacement - truth_u
+        return np.hypot(d[:, 0], d[:, 1])[:, both].mean()
+
+    fused = mean_epe(track_fused(mag / mag.max(), v, masks, meta["frame_interval_s"], iterations=10).displacement)
+    plain = mean_epe(track_velocity(v, masks, meta["frame_interval_s"]).displacement)
+    assert fused <= 1.1 * plain  # measured 0.011 against 0.011 mm
