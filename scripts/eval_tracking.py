@@ -7,26 +7,21 @@ wall masks and with the segmented ones.
 """
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
-import imageio.v3 as iio
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stages.phantom.render import decode_velocity_png  # noqa: E402
+from pipeline.study import load_study  # noqa: E402
 from stages.segment import segment  # noqa: E402
 from stages.track import TRACKERS, TrackSettings, track_flow, track_velocity  # noqa: E402
 
 
 def evaluate(study: Path) -> None:
-    meta = json.loads((study / "meta.json").read_text())
-    v = np.stack(
-        [np.stack([decode_velocity_png(iio.imread(p), meta["venc_mm_s"]) for p in sorted((study / f"velocity_{a}").glob("*.png"))])
-         for a in "xy"], axis=1)
-    mag = np.stack([iio.imread(p) for p in sorted((study / "magnitude").glob("*.png"))]).astype(float)
+    sequence = load_study(study)
+    v, mag, dt, spacing = sequence.velocity, sequence.magnitude, float(sequence.times[1]), sequence.spacing_mm
     truth_u = np.load(study / "truth" / "displacement.npy").astype(float)
     truth_masks = np.load(study / "truth" / "myocardium_mask.npy")
     peak = np.hypot(truth_u[:, 0], truth_u[:, 1])[:, truth_masks[0]].max()
@@ -34,15 +29,14 @@ def evaluate(study: Path) -> None:
     print(f"{'tracker':<10}{'masks':<12}{'mean EPE mm':>12}{'p95 EPE mm':>12}")
     for tracker in TRACKERS:
         for label, masks in (("truth", truth_masks), ("segmented", segment(mag).myocardium)):
-            spacing = tuple(meta["pixel_spacing_mm"])
             if tracker == "velocity":
-                out = track_velocity(v, masks, meta["frame_interval_s"], spacing, TrackSettings(tracker=tracker))
+                out = track_velocity(v, masks, dt, spacing, TrackSettings(tracker=tracker))
             elif tracker == "flow":
-                out = track_flow(mag, masks, meta["frame_interval_s"], spacing)
+                out = track_flow(mag, masks, dt, spacing)
             else:
                 from stages.track_fused import track_fused
 
-                out = track_fused(mag / mag.max(), v, masks, meta["frame_interval_s"], spacing)
+                out = track_fused(mag, v, masks, dt, spacing)
             both = truth_masks[0] & masks[0]
             d = out.displacement - truth_u
             epe = np.hypot(d[:, 0], d[:, 1])[:, both]

@@ -1,13 +1,11 @@
 """The velocity tracker: exact on known flows, within the targets on the committed phantom."""
-import json
 from pathlib import Path
 
-import imageio.v3 as iio
 import numpy as np
 import pytest
 from skimage.draw import disk
 
-from stages.phantom.render import decode_velocity_png
+from pipeline.study import load_study
 from stages.segment import segment
 from stages.track import TrackSettings, track_velocity
 
@@ -51,15 +49,12 @@ def test_unknown_tracker_is_rejected():
 
 @pytest.mark.skipif(not SAMPLE.exists(), reason="sample_data/phantom_default is not in this checkout")
 def test_velocity_tracking_on_the_default_phantom_meets_the_endpoint_error_targets():
-    meta = json.loads((SAMPLE / "meta.json").read_text())
-    v = np.stack(
-        [np.stack([decode_velocity_png(iio.imread(p), meta["venc_mm_s"]) for p in sorted((SAMPLE / f"velocity_{a}").glob("*.png"))])
-         for a in "xy"], axis=1)
-    mag = np.stack([iio.imread(p) for p in sorted((SAMPLE / "magnitude").glob("*.png"))]).astype(float)
+    study = load_study(SAMPLE)
+    v, mag, dt = study.velocity, study.magnitude, float(study.times[1])
     truth_u = np.load(SAMPLE / "truth" / "displacement.npy").astype(float)
     truth_wall = np.load(SAMPLE / "truth" / "myocardium_mask.npy")[0]
     masks = segment(mag).myocardium
-    out = track_velocity(v, masks, meta["frame_interval_s"])
+    out = track_velocity(v, masks, dt)
     both = truth_wall & masks[0]
     d = out.displacement - truth_u
     epe = np.hypot(d[:, 0], d[:, 1])[:, both]
@@ -99,11 +94,8 @@ def test_fused_registration_is_no_worse_than_the_velocity_tracker_on_the_phantom
     pytest.importorskip("kornia")
     from stages.track_fused import track_fused
 
-    meta = json.loads((SAMPLE / "meta.json").read_text())
-    v = np.stack(
-        [np.stack([decode_velocity_png(iio.imread(p), meta["venc_mm_s"]) for p in sorted((SAMPLE / f"velocity_{a}").glob("*.png"))])
-         for a in "xy"], axis=1)
-    mag = np.stack([iio.imread(p) for p in sorted((SAMPLE / "magnitude").glob("*.png"))]).astype(float)
+    study = load_study(SAMPLE)
+    v, mag, dt = study.velocity, study.magnitude, float(study.times[1])
     truth_u = np.load(SAMPLE / "truth" / "displacement.npy").astype(float)
     masks = segment(mag).myocardium
     both = np.load(SAMPLE / "truth" / "myocardium_mask.npy")[0] & masks[0]
@@ -112,6 +104,6 @@ def test_fused_registration_is_no_worse_than_the_velocity_tracker_on_the_phantom
         d = displacement - truth_u
         return np.hypot(d[:, 0], d[:, 1])[:, both].mean()
 
-    fused = mean_epe(track_fused(mag / mag.max(), v, masks, meta["frame_interval_s"], iterations=10).displacement)
-    plain = mean_epe(track_velocity(v, masks, meta["frame_interval_s"]).displacement)
+    fused = mean_epe(track_fused(mag, v, masks, dt, iterations=10).displacement)
+    plain = mean_epe(track_velocity(v, masks, dt).displacement)
     assert fused <= 1.1 * plain  # measured 0.011 against 0.011 mm
