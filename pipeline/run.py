@@ -14,7 +14,7 @@ from stages.fem.mesh import Mesh
 from stages.mesh import MeshSettings, WallContours, contours_from_mask, label_regions, mesh_wall
 from stages.sample import sample_kinematics
 from stages.segment import SegmentSettings, segment
-from stages.track import TrackSettings, track_flow, track_velocity
+from stages.track import TrackSettings, track_flow, track_velocity, unwrap_velocity
 
 STAGES = ("load", "segment", "track", "mesh", "sample")
 
@@ -85,11 +85,14 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
     key_track = fingerprint("track", key_seg, asdict(track_settings))
     if force or status["segment"] == "ran" or not store.is_current("track", key_track):
         dt = float(sequence.times[1] - sequence.times[0])
+        velocity = sequence.velocity
+        if velocity is not None and sequence.venc_mm_s is not None:
+            velocity = unwrap_velocity(velocity, masks, sequence.venc_mm_s)
         if tracker == "velocity":
             if sequence.velocity is None:
                 raise ValueError("the velocity tracker needs phase-contrast velocity frames (velocity_x/, velocity_y/); "
                                  "use --tracker flow for magnitude-only studies")
-            tracked = track_velocity(sequence.velocity, masks, dt, sequence.spacing_mm, track_settings)
+            tracked = track_velocity(velocity, masks, dt, sequence.spacing_mm, track_settings)
         elif tracker == "flow":
             tracked = track_flow(sequence.magnitude, masks, dt, sequence.spacing_mm)
         else:
@@ -97,7 +100,7 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
                 raise ValueError("the fused tracker needs phase-contrast velocity frames; use --tracker flow")
             from stages.track_fused import track_fused
 
-            tracked = track_fused(sequence.magnitude, sequence.velocity, masks, dt, sequence.spacing_mm)
+            tracked = track_fused(sequence.magnitude, velocity, masks, dt, sequence.spacing_mm)
         with store.stage("track", key_track, asdict(track_settings)) as folder:
             np.save(folder / "displacement.npy", tracked.displacement)
             np.save(folder / "velocity.npy", tracked.velocity)

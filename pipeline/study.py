@@ -14,7 +14,8 @@ FRAME_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
 @dataclass(frozen=True)
 class ImageSequence:
     """magnitude (T, H, W) float32; velocity (T, 2, H, W) float32 mm/s or None; spacing (row, col) mm;
-    times (T,) s; pressure_kpa (T,) or None; masks on the image grid where the study has them."""
+    times (T,) s; pressure_kpa (T,) or None; masks on the image grid where the study has them;
+    venc_mm_s where the velocity is phase-encoded (then it may be wrapped)."""
 
     magnitude: np.ndarray
     velocity: np.ndarray | None
@@ -24,6 +25,7 @@ class ImageSequence:
     infarct_mask: np.ndarray | None
     myocardium_mask: np.ndarray | None
     source: str
+    venc_mm_s: float | None = None
 
 
 def frame_files(folder: Path) -> list[Path]:
@@ -114,4 +116,5 @@ def load_study(path: str | Path) -> ImageSequence:
         infarct_mask=read_mask(path / "infarct_mask.png", magnitude.shape[1:]),
         myocardium_mask=read_mask(path / "myocardium_mask.png", magnitude.shape[1:]),
         source=str(path.resolve()),
+        venc_mm_s=float(meta["venc_mm_s"]) if "venc_mm_s" in meta else None,
     )

@@ -136,3 +136,38 @@ def track_flow(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: float
     displacement[:, :, ~wall] = 0
     velocity = np.gradient(displacement, frame_interval_s, axis=0)
     return Tracking(displacement.astype(np.float32), velocity.astype(np.float32))
+
+
+def unwrap_velocity(velocity: np.ndarray, masks: np.ndarray, venc_mm_s: float) -> np.ndarray:
+    """Undo phase wrapping (|v| > VENC) of phase-contrast velocity inside the wall.
+
+    Per frame and component the phase pi v / VENC is unwrapped spatially over the wall
+    (scikit-image's reliability-guided unwrapping on the masked map); the remaining global
+    2 pi ambiguity is resolved in time, choosing the offset that keeps the wall's median
+    velocity closest to the previous frame's (frame 0 closest to zero motion).
+
+    Parameters
+    ----------
+    velocity : (T, 2, H, W) mm/s, wrapped into [-VENC, VENC).
+    masks : (T, H, W) bool.
+    """
+    from skimage.restoration import unwrap_phase
+
+    velocity = np.asarray(velocity, dtype=np.float64)
+    if not venc_mm_s > 0:
+        raise ValueError(f"VENC must be > 0 mm/s, got {venc_mm_s}")
+    out = velocity.copy()
+    previous = np.zeros(2)
+    for t in range(len(velocity)):
+        wall = np.asarray(masks[t], bool)
+        if not wall.any():
+            continue
+        for c in range(2):
+            phase = np.ma.masked_array(np.pi * velocity[t, c] / venc_mm_s, mask=~wall)
+            unwrapped = np.asarray(unwrap_phase(phase).filled(0.0))
+            v = unwrapped * venc_mm_s / np.pi
+            k = np.round((previous[c] - np.median(v[wall])) / (2 * venc_mm_s))
+            v = v + 2 * venc_mm_s * k
+            out[t, c][wall] = v[wall]
+            previous[c] = np.median(v[wall])
+    return out

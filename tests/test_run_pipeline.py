@@ -93,3 +93,18 @@ def test_use_mask_takes_the_study_mask_as_the_reference_wall(tmp_path):
     run_pipeline(SAMPLE, out, until="segment", use_mask=True, log=None)
     mask = iio.imread(SAMPLE / "myocardium_mask.png") > 0
     assert np.array_equal(np.load(out / "segment" / "myocardium.npy")[0].astype(bool), mask)
+
+
+def test_wrapped_velocity_is_unwrapped_before_tracking(tmp_path):
+    from pipeline.phantom import make_phantom
+
+    study = tmp_path / "wrapped"
+    make_phantom(study, frames=10, venc_mm_s=4.0, seed=2)  # peak tissue speed about 8 mm/s
+    truth_v = np.load(study / "truth" / "velocity.npy").astype(float)
+    assert np.abs(truth_v).max() > 1.5 * 4.0  # the encoding really wraps
+    run_pipeline(study, tmp_path / "out", until="track", log=None)
+    truth = np.load(study / "truth" / "displacement.npy").astype(float)
+    wall = np.load(study / "truth" / "myocardium_mask.npy")[0] & np.load(tmp_path / "out" / "segment" / "myocardium.npy")[0].astype(bool)
+    d = np.load(tmp_path / "out" / "track" / "displacement.npy") - truth
+    epe = np.hypot(d[:, 0], d[:, 1])[:, wall]
+    assert epe.mean() <= 0.25 and np.percentile(epe, 95) <= 0.6
