@@ -42,7 +42,6 @@ def track_fused(
     dt = frame_interval_s
     row_mm, col_mm = spacing_mm
     wall = torch.as_tensor(np.asarray(masks[0], bool), device=device)
-    n_wall = wall.sum()
     dtype = torch.float64
     images = torch.as_tensor(np.asarray(magnitude, np.float64), device=device)[:, None]
     images = gaussian_blur2d(images, (7, 7), (1.0, 1.0))
