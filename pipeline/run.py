@@ -34,6 +34,8 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
     status = {}
     stop = STAGES.index(until)
 
+    # Each key folds in the upstream keys, so a stage is current exactly when everything it
+    # depends on is unchanged.
     key_load = fingerprint("load", study_stamp(study_path) if study_path.is_dir() else str(study_path))
     sequence = load_study(study_path)
     if force or not store.is_current("load", key_load):
@@ -57,7 +59,7 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
 
     seg_settings = SegmentSettings()
     key_seg = fingerprint("segment", key_load, asdict(seg_settings), use_mask)
-    if force or status["load"] == "ran" or not store.is_current("segment", key_seg):
+    if force or not store.is_current("segment", key_seg):
         result = segment(sequence.magnitude, seg_settings, spacing_mm=sequence.spacing_mm[1])
         masks = result.myocardium
         if use_mask:
@@ -83,7 +85,7 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
 
     track_settings = TrackSettings(tracker=tracker)
     key_track = fingerprint("track", key_seg, asdict(track_settings))
-    if force or status["segment"] == "ran" or not store.is_current("track", key_track):
+    if force or not store.is_current("track", key_track):
         dt = float(sequence.times[1] - sequence.times[0])
         velocity = sequence.velocity
         if velocity is not None and sequence.venc_mm_s is not None:
@@ -116,7 +118,7 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
 
     mesh_settings = MeshSettings(element_size_mm, element_order)
     key_mesh = fingerprint("mesh", key_seg, asdict(mesh_settings))
-    if force or status["segment"] == "ran" or not store.is_current("mesh", key_mesh):
+    if force or not store.is_current("mesh", key_mesh):
         contour_data = json.loads((store.root / "segment" / "contours.json").read_text())
         contours = WallContours(np.array(contour_data["endo_mm"]), np.array(contour_data["epi_mm"]))
         mesh = mesh_wall(contours, mesh_settings)
@@ -136,7 +138,7 @@ def run_pipeline(study_path, out, *, until="mesh", force=False, use_mask=False, 
         return status
 
     key_sample = fingerprint("sample", key_track, key_mesh)
-    if force or status["track"] == "ran" or status["mesh"] == "ran" or not store.is_current("sample", key_sample):
+    if force or not store.is_current("sample", key_sample):
         velocity = np.load(store.root / "track" / "velocity.npy")
         U, Udot = sample_kinematics(data["nodes"], displacement, velocity, masks[0], sequence.spacing_mm)
         with store.stage("sample", key_sample, {}) as folder:

@@ -8,6 +8,8 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
+from stages.phantom.render import decode_velocity_png
+
 FRAME_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
 
 
@@ -100,7 +102,7 @@ def load_study(path: str | Path) -> ImageSequence:
             if not raw:
                 if "venc_mm_s" not in meta:
                     raise ValueError("image-encoded velocity needs venc_mm_s in meta.json")
-                frames = (frames / full_scale * 2.0 - 1.0) * float(meta["venc_mm_s"])
+                frames = decode_velocity_png(frames, float(meta["venc_mm_s"]), full_scale=full_scale)
             parts.append(frames)
         velocity = np.stack(parts, axis=1).astype(np.float32)
     pressure = meta.get("pressure_kpa")

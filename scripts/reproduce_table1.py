@@ -131,6 +131,17 @@ def figures(records, histories, out):
 
     from stages import rect_benchmark as rect
 
+    def finish(fig, axes, ylabel, title, path):
+        for ax in axes:
+            ax.axhline(45, color="k", ls="--", lw=1, label="truth")
+            ax.set_xlabel("iteration (frame update)")
+            ax.legend()
+        axes[0].set_ylabel(ylabel)
+        fig.suptitle(title)
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+
     mesh = rect.rect_mesh(records[("ls", "none", None)]["h"])
     soft = mesh.regions == rect.REGIONS.index("soft")
 
@@ -141,28 +152,18 @@ def figures(records, histories, out):
             it = np.arange(1, len(H) + 1)
             ax.plot(it, H.mean(axis=1), color=color, label=method.upper())
             ax.fill_between(it, H.mean(axis=1) - H.std(axis=1), H.mean(axis=1) + H.std(axis=1), color=color, alpha=0.2)
-        ax.axhline(45, color="k", ls="--", lw=1, label="truth")
-        ax.set(title=f"soft region, 30 dB {noise}", xlabel="iteration (frame update)")
-        ax.legend()
-    axes[0].set_ylabel("Young's modulus (mean ± std)")
-    fig.suptitle("Fig. 3 analogue: convergence of the soft-region mean")
-    fig.tight_layout()
-    fig.savefig(out / "fig3_convergence.png", dpi=120)
-    plt.close(fig)
+        ax.set_title(f"soft region, 30 dB {noise}")
+    finish(fig, axes, "Young's modulus (mean ± std)", "Fig. 3 analogue: convergence of the soft-region mean",
+           out / "fig3_convergence.png")
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for ax, method in zip(axes, ("ekf", "npfsi")):
         for t0, color in zip(THETA0_SWEEP, ("tab:green", "tab:orange", "tab:purple")):
             H = histories[(method, "gaussian", 30.0, t0)][:, soft]
             ax.plot(np.arange(1, len(H) + 1), H.mean(axis=1), color=color, label=f"θ0 = {t0:g}")
-        ax.axhline(45, color="k", ls="--", lw=1)
-        ax.set(title=f"{method.upper()}, 30 dB Gaussian", xlabel="iteration (frame update)")
-        ax.legend()
-    axes[0].set_ylabel("soft-region mean modulus")
-    fig.suptitle("Fig. 4 analogue: sensitivity to the initial modulus")
-    fig.tight_layout()
-    fig.savefig(out / "fig4_initial_modulus.png", dpi=120)
-    plt.close(fig)
+        ax.set_title(f"{method.upper()}, 30 dB Gaussian")
+    finish(fig, axes, "soft-region mean modulus", "Fig. 4 analogue: sensitivity to the initial modulus",
+           out / "fig4_initial_modulus.png")
 
     element = int(np.flatnonzero(soft)[len(np.flatnonzero(soft)) // 2])
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
@@ -170,14 +171,9 @@ def figures(records, histories, out):
         for noise, color in (("gaussian", "tab:red"), ("poisson", "tab:blue")):
             H = histories[(method, noise, 30.0)][:, element]
             ax.plot(np.arange(1, len(H) + 1), H, color=color, label=f"30 dB {noise}")
-        ax.axhline(45, color="k", ls="--", lw=1)
-        ax.set(title=f"{method.upper()}: element {element} (soft)", xlabel="iteration (frame update)")
-        ax.legend()
-    axes[0].set_ylabel("Young's modulus")
-    fig.suptitle("Fig. 5 analogue: Gaussian vs Poisson noise for one element")
-    fig.tight_layout()
-    fig.savefig(out / "fig5_noise_types.png", dpi=120)
-    plt.close(fig)
+        ax.set_title(f"{method.upper()}: element {element} (soft)")
+    finish(fig, axes, "Young's modulus", "Fig. 5 analogue: Gaussian vs Poisson noise for one element",
+           out / "fig5_noise_types.png")
 
 
 if __name__ == "__main__":

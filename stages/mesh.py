@@ -136,23 +136,23 @@ def mesh_wall(contours: WallContours, settings: MeshSettings = MeshSettings()) -
     if settings.order == 2:
         mesh = to_quadratic(mesh, project=lambda p, on_b: _project_to_contours(p, on_b, contours))
         # Boundary sets in angular order, midsides included.
-        for name in ("endo", "epi"):
-            ids = mesh.boundary[name]
+        ordered = {}
+        for name, ids in mesh.boundary.items():
             d = mesh.nodes[ids] - center
-            mesh.boundary[name] = ids[np.argsort(np.arctan2(d[:, 1], d[:, 0]))]
+            ordered[name] = ids[np.argsort(np.arctan2(d[:, 1], d[:, 0]))]
+        mesh = replace(mesh, boundary=ordered)
     return mesh
 
 
 def _project_to_contours(points: np.ndarray, on_boundary: np.ndarray, contours: WallContours) -> np.ndarray:
+    """Boundary midside points onto the nearer of the two contours."""
     out = points.copy()
-    for polygon in (contours.endo, contours.epi):
-        near = on_boundary & (distance_to_polygon(points, polygon) < distance_to_polygon(points, _other(polygon, contours)))
-        out[near] = closest_on_polygon(points[near], polygon)
+    ids = np.flatnonzero(on_boundary)
+    on_endo = closest_on_polygon(points[ids], contours.endo)
+    on_epi = closest_on_polygon(points[ids], contours.epi)
+    nearer_endo = np.linalg.norm(points[ids] - on_endo, axis=1) < np.linalg.norm(points[ids] - on_epi, axis=1)
+    out[ids] = np.where(nearer_endo[:, None], on_endo, on_epi)
     return out
-
-
-def _other(polygon, contours):
-    return contours.epi if polygon is contours.endo else contours.endo
 
 
 def closest_on_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
