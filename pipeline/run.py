@@ -219,7 +219,7 @@ def debug_sample(path, sequence, nodes, triangles, U):
     axes[0].imshow(sequence.magnitude[-1], cmap="gray", extent=_extent(sequence))
     axes[0].triplot(nodes[:, 0], nodes[:, 1], triangles[:, :3], color="c", lw=0.3)
     axes[0].triplot(nodes[:, 0] + u[:, 0], nodes[:, 1] + u[:, 1], triangles[:, :3], color="y", lw=0.4)
-    axes[0].set_title("mesh at the reference (cyan) and moved by U at the last frame (yellow)")
+    axes[0].set_title("mesh: reference (cyan), moved by U, last frame (yellow)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
