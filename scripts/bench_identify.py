@@ -5,8 +5,10 @@
 For every method the structured update (block forms, Cholesky solves, symmetric downdates)
 and the dense reference (explicit inverses, full matrices; ``stages.identify.dense_reference``)
 run side by side on the same benchmark states, in one process, and the medians are printed
-with their ratio. The model's motion between frames (Newmark substeps and their tangent) is
-shared by both and timed separately.
+with their ratio. The model's motion between frames and its Jacobian: in modal coordinates
+(``modal``, what the EKF and the dense NPFSI use) against the tangent pushed through every
+substep (``dense_reference.ekf_transition``). The EKF's whole frame (motion, Jacobian,
+prediction, update) is timed both ways: the structured one against the plain reference.
 """
 from __future__ import annotations
 
@@ -48,16 +50,21 @@ def bench(h: float, n_frames: int) -> list[tuple[str, float, float]]:
     frames = np.linspace(20, P.n_frames - 3, n_frames).astype(int)
     settings = IdentifierSettings()
     form = DiscreteForm.build(P)
-    rows = {"model motion + tangent": [], "ekf": [], "ekf dense": [], "npfsi": [], "npfsi dense": [],
+    rows = {"model motion + tangent": [], "model motion + tangent dense": [], "ekf frame": [], "ekf frame dense": [],
+            "ekf": [], "ekf dense": [], "npfsi": [], "npfsi dense": [],
             "fsdi": [], "fsdi dense": [], "ls rows": []}
     for k in frames:
         z = np.concatenate([P.measurement(k), data.E])
         t, (x_pred, Jx, Jt) = timed(transition, P, k, z, settings.substeps)
         rows["model motion + tangent"].append(t)
+        t_ref, _ = timed(ref.ekf_transition, P, k, z, settings.substeps)
+        rows["model motion + tangent dense"].append(t_ref)
         Phi = np.block([[Jx, Jt], [np.zeros((ne, nx)), np.eye(ne)]])
         y = P.measurement(k + 1)
         rows["ekf"].append(timed(lambda: ekf_update(np.concatenate([x_pred, z[nx:]]), ekf_predict(Pcov, Jx, Jt, W), y, R))[0])
         rows["ekf dense"].append(timed(ref.ekf_step, z, Pcov, Phi, x_pred, y, R, W)[0])
+        rows["ekf frame"].append(t + rows["ekf"][-1])
+        rows["ekf frame dense"].append(t_ref + rows["ekf dense"][-1])
         Sigma = np.linalg.inv(Pcov)
 
         def structured():
@@ -91,11 +98,11 @@ def main(argv=None):
         med = dict(results)
         print(f"\nh = {h:g}: {ne} elements, {nf} free dofs, augmented state n = {n}; median seconds per frame")
         print(f"{'step':<26}{'structured':>12}{'dense ref':>12}{'ratio':>8}")
-        print(f"{'model motion + tangent':<26}{med['model motion + tangent']:>12.4f}{'(shared)':>12}")
         print(f"{'LS/FSDI rows + tangent':<26}{med['ls rows']:>12.4f}{'(shared)':>12}")
-        for name in ("ekf", "npfsi", "fsdi"):
+        for name, label in (("model motion + tangent", "model motion + Jacobian"), ("ekf", "EKF predict + update"),
+                            ("ekf frame", "EKF whole frame"), ("npfsi", "NPFSI update"), ("fsdi", "FSDI update")):
             a, b = med[name], med[name + " dense"]
-            print(f"{name.upper() + ' update':<26}{a:>12.4f}{b:>12.4f}{b / a:>8.1f}")
+            print(f"{label:<26}{a:>12.4f}{b:>12.4f}{b / a:>8.1f}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
 """The model between frames, its tangent, the Cramér-Rao bound, LS against a dense solve."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -9,6 +11,7 @@ from stages.identify import IdentificationProblem, IdentifierSettings, identify
 from stages.identify import dense_reference as ref
 from stages.identify.bridge import NewmarkBridge
 from stages.identify.crb import cramer_rao_bound, fisher_information
+from stages.identify.modal import modal_transition
 from stages.identify.problem import DiscreteForm
 
 
@@ -47,6 +50,23 @@ def test_bridge_tangent_matches_central_finite_differences(small_rect, small_pro
     shifted = bridge.advance(k, u0 + du, v0)
     base = bridge.advance(k, u0, v0)
     np.testing.assert_allclose(shifted.u_end - base.u_end, moved.du_end[:, : len(f)] @ du, rtol=1e-8, atol=1e-14)
+
+
+@pytest.mark.parametrize("alpha, beta", [(0.0, 0.0), (3.0, 2e-3)])
+def test_modal_jacobian_equals_the_tangent_sweep(small_rect, small_problem, alpha, beta):
+    """The modal transition (one eigendecomposition) against the tangent pushed through the substeps."""
+    problem = dataclasses.replace(small_problem, alpha=alpha, beta=beta)
+    f = problem.free
+    theta = small_rect.E * np.random.default_rng(1).uniform(0.5, 2.0, len(small_rect.E))
+    k = 31
+    bridge = NewmarkBridge(problem, theta, 7)
+    swept = bridge.advance(k, small_rect.U[k, f], small_rect.V[k, f], sensitivities=True, state_tangent=True)
+    x, Jx, Jt = modal_transition(bridge, k, small_rect.U[k, f], small_rect.V[k, f])
+    J = np.vstack([swept.du_end, swept.dv_end])
+    nx = 2 * len(f)
+    np.testing.assert_allclose(x, np.concatenate([swept.u_end, swept.v_end]), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(Jx, J[:, :nx], rtol=0, atol=1e-10 * np.abs(J[:, :nx]).max())
+    np.testing.assert_allclose(Jt, J[:, nx:], rtol=0, atol=1e-10 * np.abs(J[:, nx:]).max())
 
 
 def test_hermite_least_squares_equals_dense_lstsq_of_the_stacked_rows(small_rect, small_problem):

@@ -52,6 +52,7 @@ class BridgeResult:
     dv_end: np.ndarray | None = None
     dsum_u: np.ndarray | None = None
     dsum_v: np.ndarray | None = None
+    trajectory: np.ndarray | None = None  # (substeps + 1, n_dofs): u + beta v at each substep, all dofs
 
 
 class NewmarkBridge:
@@ -123,6 +124,7 @@ class NewmarkBridge:
         du0: np.ndarray | None = None,
         dv0: np.ndarray | None = None,
         state_tangent: bool = False,
+        trajectory: bool = False,
     ) -> BridgeResult:
         """Integrate from frame k (free-dof state u_f, v_f) to frame k+1.
 
@@ -131,6 +133,7 @@ class NewmarkBridge:
         With ``state_tangent`` as well, the tangents gain 2 nf leading columns: the
         derivatives with respect to the initial (u_f, v_f), so that the result's du_end,
         dv_end are the rows [d/du0, d/dv0, d/dtheta] of the transition's Jacobian.
+        With ``trajectory`` the result keeps u + beta v at every substep (``modal`` needs it).
         """
         P, f, pr = self.problem, self.problem.free, self.prescribed
         h = self.h
@@ -161,6 +164,7 @@ class NewmarkBridge:
         u_prev = np.empty(P.model.n_dofs)
         v_prev = np.empty(P.model.n_dofs)
         u_prev[f], u_prev[pr], v_prev[f], v_prev[pr] = u_f, up, v_f, vp
+        path = [u_prev + P.beta * v_prev] if trajectory else None
         for s in range(1, self.substeps + 1):
             p = s / self.substeps
             up, vp = self._boundary(k, p)
@@ -187,6 +191,9 @@ class NewmarkBridge:
             sum_u += 0.5 * h * (u_prev + u_next)
             sum_v += 0.5 * h * (v_prev + v_next)
             u_prev, v_prev = u_next, v_next
+            if trajectory:
+                path.append(u_next + P.beta * v_next)
+        path = np.array(path) if trajectory else None
         if sensitivities:
-            return BridgeResult(u_f, v_f, sum_u, sum_v, su, sv, ssum, ssum_v)
-        return BridgeResult(u_f, v_f, sum_u, sum_v)
+            return BridgeResult(u_f, v_f, sum_u, sum_v, su, sv, ssum, ssum_v, path)
+        return BridgeResult(u_f, v_f, sum_u, sum_v, trajectory=path)

@@ -33,6 +33,7 @@ import scipy.linalg as la
 
 from stages.identify.bridge import NewmarkBridge
 from stages.identify.ls_regularised import filter_prior_weight
+from stages.identify.modal import modal_transition
 from stages.identify.parametrisation import ModulusParametrisation
 from stages.identify.priors import initial_state_prior, parameter_information
 from stages.identify.problem import IdentificationProblem
@@ -60,24 +61,29 @@ def ekf_predict(P: np.ndarray, Jx: np.ndarray, Jt: np.ndarray, Qx: np.ndarray) -
 
 
 def ekf_update(z: np.ndarray, P: np.ndarray, y: np.ndarray, R: np.ndarray):
-    """Measurement update with H = [I 0], R (nx,) diagonal: returns (z, P)."""
+    """Measurement update with H = [I 0], R (nx,) diagonal: returns (z, P).
+
+    P^+ = P^- - W^T W is one symmetric rank-nx downdate (BLAS syrk on one triangle, then
+    mirrored): half the flops of the general product.
+    """
     nx = len(y)
     S = P[:nx, :nx].copy()
     S[np.diag_indices(nx)] += R
     L = la.cholesky(S, lower=True)
     W = la.solve_triangular(L, P[:nx, :], lower=True)
     z = z + W.T @ la.solve_triangular(L, y - z[:nx], lower=True)
-    P = P - W.T @ W
-    return z, 0.5 * (P + P.T)
+    # P is symmetric, so the transpose of a copy is the Fortran-ordered array syrk updates in place.
+    P = la.blas.dsyrk(-1.0, W, beta=1.0, c=np.array(P, order="C").T, trans=1, overwrite_c=1)
+    lower = np.tril_indices(len(P), -1)
+    P[lower] = P.T[lower]
+    return z, P.T
 
 
 def transition(problem: IdentificationProblem, k: int, z: np.ndarray, substeps: int):
-    """Mean and Jacobian blocks of the Newmark prediction from frame k: (x^-, Jx, Jt)."""
+    """Mean and Jacobian blocks of the Newmark prediction from frame k: (x^-, Jx, Jt), in the
+    model's modal coordinates (``modal``; the plain tangent sweep is ``dense_reference.ekf_transition``)."""
     nf = problem.n_free
-    bridge = NewmarkBridge(problem, z[2 * nf :], substeps)
-    moved = bridge.advance(k, z[:nf], z[nf : 2 * nf], sensitivities=True, state_tangent=True)
-    J = np.vstack([moved.du_end, moved.dv_end])  # (2nf, 2nf + Ne)
-    return np.concatenate([moved.u_end, moved.v_end]), J[:, : 2 * nf], J[:, 2 * nf :]
+    return modal_transition(NewmarkBridge(problem, z[2 * nf :], substeps), k, z[:nf], z[nf : 2 * nf])
 
 
 def identify_ekf(

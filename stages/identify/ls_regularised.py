@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as la
-import scipy.sparse as sp
 
 from stages.identify.bridge import NewmarkBridge
 from stages.identify.ls import pseudo_inverse
@@ -127,7 +126,6 @@ def identify_ls_regularised(
                    "ls_residual": settings.ls_residual, "prior": settings.prior}
     history = []
     F, g, chi2 = normal_equations(theta)
-    Q = sp.csr_matrix((ne, ne))
     iterations = max(settings.max_iterations, TV_ITERATIONS) if settings.prior == "tv" else settings.max_iterations
     damping = DAMPING_START
     for it in range(iterations):
@@ -139,8 +137,7 @@ def identify_ls_regularised(
                                                lambda w: parameter_information(mesh, settings, w, tv_at))
                 diagnostics["prior_weight_at_grid_end"] = at_end
                 diagnostics.setdefault("prior_weights", []).append(float(weight))
-            Q = parameter_information(mesh, settings, weight, tv_at)
-            Qd = Q.toarray()
+            Qd = parameter_information(mesh, settings, weight, tv_at).toarray()
         else:
             Qd = np.zeros((ne, ne))
         A, rhs = F + Qd, g - Qd @ offset

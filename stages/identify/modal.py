@@ -1,0 +1,115 @@
+"""The Jacobian of the Newmark frame transition in the model's modal coordinates.
+
+The EKF (and the dense NPFSI with its own regressor) need, every frame, the Jacobian of
+``bridge``'s ``substeps`` Newmark steps, Phi = [[dx/dx0, dx/dtheta], [0, I]] with
+x = (u_f, v_f). Pushing the identity through the substeps (``NewmarkBridge.advance`` with
+``state_tangent``) costs ``substeps`` solves with 2 nf + Ne right-hand sides: O(substeps nf^2 n)
+with a dense factor, most of the EKF's time. The structure allows far less.
+
+With the lumped mass m and Rayleigh damping C = alpha M + beta K_ff, the generalised
+eigenproblem K_ff phi_i = lambda_i M phi_i (Phi^T M Phi = I, one symmetric eigendecomposition
+of M^-1/2 K_ff M^-1/2) diagonalises M, C, K_ff and the substep matrix
+S = (1 + h alpha / 2) M + (h beta / 2 + h^2 / 4) K_ff at once. In modal coordinates
+(u = Phi xi) the tangent recursion of ``bridge`` splits into nf scalar recursions, one per mode:
+
+    a_0 = -alpha v_0 - lambda (u_0 + beta v_0) + f_0,
+    for s = 1..S:  u' = u + h v + h^2/4 a,  v' = v + h/2 a,
+                   a = (-alpha v' - lambda (u' + beta v') + f_s) / s_i,  s_i = 1 + h alpha/2 + (h beta/2 + h^2/4) lambda,
+                   u = u' + h^2/4 a,  v = v' + h/2 a,
+
+linear in (u_0, v_0, f_0 .. f_S). The input f_s = Phi^T g_s is the modal force of the
+modulus tangent, g_s = -G_f(w_s) with w_s = u_s + beta v_s the model's (full-dof) state at
+substep s; for the state tangent it is zero. Running the scalar recursion on unit inputs gives
+per mode the coefficients c (``modal_coefficients``), and then exactly (to round-off):
+
+    dx/dx0 = [[Phi diag(c_uu) Phi^T M, Phi diag(c_uv) Phi^T M],
+              [Phi diag(c_vu) Phi^T M, Phi diag(c_vv) Phi^T M]],
+    du/dtheta_e = Phi [sum_s c_u,s (Phi^T g_s)_e] = -Phi [phi_i,e^T K'_e (sum_s c_u,is w_s)_e]_i,
+
+the last because column e of G_f(w) is element e's unit-modulus force K'_e w_e: the mode-
+weighted trajectory W_u = C_u (nf, S+1) @ w (S+1, n_dofs) contracts with K'_e element by element
+(O(nf Ne nd^2)). Cost per frame: one dense eigendecomposition (about 9 nf^3 flops) and a few
+products of nf^3 and nf^2 Ne flops, against ``substeps`` (2 nf + Ne) nf^2 of the tangent sweep.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as la
+
+from stages.identify.bridge import NewmarkBridge
+
+ELEMENT_CHUNK = 256  # elements per block of the modal force contraction (bounds its memory)
+
+
+def mass_modes(bridge: NewmarkBridge) -> tuple[np.ndarray, np.ndarray]:
+    """(lambda (nf,), Phi (nf, nf)) with K_ff Phi = M Phi diag(lambda), Phi^T M Phi = I."""
+    scale = 1.0 / np.sqrt(bridge.m)
+    A = bridge.K_ff.toarray()
+    A *= scale[:, None]
+    A *= scale[None, :]
+    lam, V = la.eigh(A, overwrite_a=True, driver="evd")
+    return lam, scale[:, None] * V
+
+
+def modal_coefficients(lam: np.ndarray, h: float, substeps: int, alpha: float, beta: float) -> dict:
+    """Coefficients of the scalar recursions of the module docstring, per mode.
+
+    Returns ``uu``, ``uv``, ``vu``, ``vv`` (nf,): d(u_S, v_S)/d(u_0, v_0); ``force_u``,
+    ``force_v`` (nf, substeps + 1): d(u_S, v_S)/d f_s.
+    """
+    n_inputs = 2 + substeps + 1  # u_0, v_0, f_0 .. f_S
+    u = np.zeros((len(lam), n_inputs))
+    v = np.zeros_like(u)
+    u[:, 0] = 1.0
+    v[:, 1] = 1.0
+    damping = alpha + beta * lam
+    a = -damping[:, None] * v - lam[:, None] * u
+    a[:, 2] += 1.0
+    s_i = 1.0 + 0.5 * h * alpha + (0.5 * h * beta + 0.25 * h * h) * lam
+    for s in range(1, substeps + 1):
+        u_pred = u + h * v + 0.25 * h * h * a
+        v_pred = v + 0.5 * h * a
+        a = -damping[:, None] * v_pred - lam[:, None] * u_pred
+        a[:, 2 + s] += 1.0
+        a /= s_i[:, None]
+        u = u_pred + 0.25 * h * h * a
+        v = v_pred + 0.5 * h * a
+    return {"uu": u[:, 0], "uv": u[:, 1], "vu": v[:, 0], "vv": v[:, 1], "force_u": u[:, 2:], "force_v": v[:, 2:]}
+
+
+def modal_force_contraction(bridge: NewmarkBridge, modes_full: np.ndarray, weighted: np.ndarray) -> np.ndarray:
+    """[phi_i,e^T K'_e W_i,e]_(i, e), (nf, Ne): modes_full, weighted (nf, n_dofs)."""
+    model = bridge.problem.model
+    ne = model.mesh.n_elements
+    out = np.empty((modes_full.shape[0], ne))
+    for start in range(0, ne, ELEMENT_CHUNK):
+        block = slice(start, min(start + ELEMENT_CHUNK, ne))
+        dofs = model.dofs[block]
+        force = np.einsum("eab,ieb->iea", model.unit_stiffness[block], weighted[:, dofs], optimize=True)
+        out[:, block] = np.einsum("iea,iea->ie", modes_full[:, dofs], force)
+    return out
+
+
+def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.ndarray):
+    """Mean and Jacobian of ``bridge.advance`` from frame k: (x^- (2nf,), Jx (2nf, 2nf), Jt (2nf, Ne)).
+
+    Equal to the tangent sweep of ``advance(..., sensitivities=True, state_tangent=True)``
+    to round-off (tested), at a fraction of its cost (module docstring).
+    """
+    problem = bridge.problem
+    moved = bridge.advance(k, u_f, v_f, trajectory=True)
+    lam, modes = mass_modes(bridge)
+    c = modal_coefficients(lam, bridge.h, bridge.substeps, problem.alpha, problem.beta)
+    mass_modes_t = modes.T * bridge.m[None, :]  # Phi^T M, (nf, nf)
+    nf = len(lam)
+    Jx = np.empty((2 * nf, 2 * nf))
+    for rows, (first, second) in ((slice(0, nf), ("uu", "uv")), (slice(nf, 2 * nf), ("vu", "vv"))):
+        Jx[rows, :nf] = modes @ (c[first][:, None] * mass_modes_t)
+        Jx[rows, nf:] = modes @ (c[second][:, None] * mass_modes_t)
+    modes_full = np.zeros((nf, problem.model.n_dofs))
+    modes_full[:, problem.free] = modes.T
+    w = moved.trajectory  # (S+1, n_dofs): u_s + beta v_s
+    Jt = np.empty((2 * nf, problem.n_elements))
+    for rows, key in ((slice(0, nf), "force_u"), (slice(nf, 2 * nf), "force_v")):
+        Jt[rows] = -(modes @ modal_force_contraction(bridge, modes_full, c[key] @ w))
+    return np.concatenate([moved.u_end, moved.v_end]), Jx, Jt
