@@ -12,20 +12,27 @@ trabeculae in the pool, bright fat, coil shading), not only for phantoms:
    it), cut from neighbours by an opening, then re-grown at half-way between the pool's and
    the wall's intensities (the edge an observer draws); holes and the convex hull take in the
    papillary muscles and trabeculae, as expert endocardial contours do.
-3. Along rays from the pool's centre the endocardium is where the pool ends and the
-   epicardium where the profile first leaves the wall's intensity band (below a fraction of
-   it: lung, air; or above half-way to the blood: the right ventricle, fat), searched between
+3. Along rays from the pool's centre the blood's level and the wall's are measured per ray and
+   smoothed around the ring (coil shading). The endocardium is moved out from the pool's
+   half-way edge to where the fall to the wall is complete (expert contours lie on the wall side
+   of the blurred edge, trabeculae inside). The epicardium is where the profile first leaves the
+   wall's band: up towards the blood's level (right ventricle, fat), or down into a run of dark
+   (lung, air; a thin dark line at a fat border is not yet outside), searched between
    ``min_thickness_mm`` and ``max_thickness_mm``; rays with no exit or an implausible one take
-   the median thickness. Both radii are smoothed around the ring (circular median, then a
-   truncated Fourier series). Dark lines thinner than a few pixels (tags) are first filled by a
-   grey closing.
+   the median thickness. The wall's level is first taken just outside the pool, then re-measured
+   over the wall so found (trabeculae brighten the first guess, which lets the contours stop
+   short), and both contours sought again. Both radii are smoothed around the ring (circular
+   median, then a truncated Fourier series). Dark lines thinner than a few pixels (tags) are
+   first filled by a grey closing.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
+from scipy.special import ndtri
 from skimage import measure
 from skimage.feature import peak_local_max
 from skimage.filters import threshold_otsu
@@ -33,6 +40,7 @@ from skimage.morphology import convex_hull_image, disk
 
 N_ANGLES = 180
 HARMONICS = 8
+LEVEL_WINDOW = 31  # rays (62 degrees) over which the blood and wall levels are taken as constant
 
 
 @dataclass(frozen=True)
@@ -48,11 +56,13 @@ class SegmentSettings:
     from the wall's intensity to the blood's (right ventricle, fat: a thin fat layer blurred by
     the point spread and the smoothing peaks well below the blood's brightness);
     edge_smoothing_mm: the lighter smoothing of the image in which the epicardium is sought;
-    endo_outer_fraction, endo_shift_mm: the endocardium is moved out from the pool's half-way
-    edge to where the profile has fallen to within this fraction of the blood-wall contrast above
-    the wall (at most endo_shift_mm): expert contours lie on the wall side of the blurred edge
-    (on the real patient this raised the median endocardial Dice at ED from 0.87 to 0.905; endo_shift_mm 0
-    disables it)."""
+    endo_outer_fraction, endo_shift_mm, endo_wall_percentile: the endocardium is moved out from
+    the pool's half-way edge to where the profile has come down to within endo_outer_fraction of
+    the blood-wall contrast above the wall's endo_wall_percentile (the brighter part of a wall
+    textured by tags or noise, so that it does not pass for pool), less the distance our own
+    edge smoothing adds to that point, at most endo_shift_mm: expert contours lie on the wall side
+    of the blurred edge with the trabeculae inside (endo_shift_mm 0 disables it); dark_run_mm: the
+    length of dark beyond the wall that means lung or air rather than a thin dark line."""
 
     smoothing_mm: float = 1.5
     ray_step_px: float = 0.25
@@ -64,8 +74,10 @@ class SegmentSettings:
     dark_fraction: float = 0.6
     bright_fraction: float = 0.3
     edge_smoothing_mm: float = 0.7
-    endo_outer_fraction: float = 0.2
-    endo_shift_mm: float = 3.0
+    endo_outer_fraction: float = 0.05
+    endo_shift_mm: float = 7.0
+    endo_wall_percentile: float = 75.0
+    dark_run_mm: float = 3.0
 
     def __post_init__(self):
         if self.smoothing_mm < 0 or self.ray_step_px <= 0 or self.line_removal_mm < 0 or self.opening_mm < 0:
@@ -74,6 +86,12 @@ class SegmentSettings:
             raise ValueError("wall thickness range must satisfy 0 < min_thickness_mm < max_thickness_mm")
         if not 0 < self.dark_fraction < 1:
             raise ValueError(f"dark_fraction must lie in (0, 1), got {self.dark_fraction}")
+        if not 0 < self.endo_outer_fraction < 1:
+            raise ValueError(f"endo_outer_fraction must lie in (0, 1), got {self.endo_outer_fraction}")
+        if not 0 <= self.endo_wall_percentile <= 100:
+            raise ValueError(f"endo_wall_percentile must lie in [0, 100], got {self.endo_wall_percentile}")
+        if self.endo_shift_mm < 0 or self.dark_run_mm < 0:
+            raise ValueError("endo_shift_mm and dark_run_mm must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -93,6 +111,34 @@ def smooth_circular(radii: np.ndarray, window: int = 15, harmonics: int = HARMON
     spectrum = np.fft.rfft(med)
     spectrum[harmonics + 1 :] = 0
     return np.fft.irfft(spectrum, n=len(radii))
+
+
+def ray_level(profiles: np.ndarray, radii: np.ndarray, inner: np.ndarray, outer: np.ndarray,
+              percentile: float = 50.0) -> np.ndarray:
+    """Intensity level (N_ANGLES,) of each ray: a percentile of ``profiles`` (N_ANGLES, R), sampled at
+    ``radii`` (R,) px, between ``inner`` and ``outer`` (N_ANGLES,) px; NaN where none lies between."""
+    between = (radii[None] >= inner[:, None]) & (radii[None] <= outer[:, None])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # "All-NaN slice": a ray with nothing between
+        return np.nanpercentile(np.where(between, profiles, np.nan), percentile, axis=1)
+
+
+def ring_level(level: np.ndarray) -> np.ndarray:
+    """Per-ray levels (N_ANGLES,) smoothed around the ring, NaN rays filled from their neighbours:
+    coil shading varies slowly in angle, while a papillary muscle or a trabecula spoils a ray or two."""
+    known = np.flatnonzero(np.isfinite(level))
+    if len(known) == 0:
+        return level
+    filled = np.interp(np.arange(len(level)), known, level[known], period=len(level))
+    return smooth_circular(filled, window=LEVEL_WINDOW)
+
+
+def run_starts(condition: np.ndarray, length: int) -> np.ndarray:
+    """(N, R) bool: where ``condition`` (N, R) starts a run of at least ``length`` true samples along
+    each row; a run that reaches the row's end counts as long enough."""
+    padded = np.concatenate([condition, np.repeat(condition[:, -1:], length, axis=1)], axis=1).astype(int)
+    counts = np.concatenate([np.zeros((len(condition), 1), dtype=int), np.cumsum(padded, axis=1)], axis=1)
+    return (counts[:, length : length + condition.shape[1]] - counts[:, : condition.shape[1]]) == length
 
 
 def _window(shape, center_rc, half: int):
@@ -164,6 +210,14 @@ def _prepare(image: np.ndarray, settings: SegmentSettings, spacing_mm: float, sm
     return ndimage.gaussian_filter(image, sigma / spacing_mm)
 
 
+def roundness(mask: np.ndarray) -> float:
+    """Axis ratio times solidity of a mask (H, W) bool: 1 for a disc, less for a crescent (the right
+    ventricle) or a pool leaking into a neighbour. The axis ratio rather than a perimeter-based
+    circularity, since trabeculae make the edge ragged."""
+    props = measure.regionprops(mask.astype(np.uint8))[0]
+    return props.axis_minor_length / max(props.axis_major_length, 1e-9) * props.solidity
+
+
 def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(), *, spacing_mm: float = 1.0) -> tuple[int, int]:
     """(row, col) px of the left-ventricular pool in a smoothed sequence (T, H, W): see module docstring."""
     mean = frames.mean(axis=0)
@@ -176,13 +230,11 @@ def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(),
         pool = grow_pool(frames[0], peak, settings, spacing_mm, refine=False, hull=False)
         if pool is None or not area_mm2[0] < pool.sum() * spacing_mm**2 < area_mm2[1]:
             continue
-        props = measure.regionprops(pool.astype(np.uint8))[0]
-        # Axis ratio rather than perimeter-based circularity: trabeculae make the edge ragged.
-        roundness = props.axis_minor_length / max(props.axis_major_length, 1e-9)
-        areas = []
+        areas, shapes = [], []
         for frame in frames:
             grown = grow_pool(frame, peak, settings, spacing_mm, refine=False, hull=False)
             areas.append(0 if grown is None else grown.sum())
+            shapes.append(0.0 if grown is None else roundness(grown))
         # A single frame cannot show contraction; then roundness and contrast decide alone.
         contraction = 1 - min(areas) / max(max(areas), 1) if len(frames) > 1 else 0.3
         ring = ndimage.binary_dilation(pool, iterations=max(1, int(round(4 / spacing_mm)))) & ~pool
@@ -190,13 +242,60 @@ def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(),
         darker = np.mean(frames[0][ring] < threshold_otsu(frames[0][window])) if ring.any() else 0.0
         edge = ndimage.binary_dilation(pool, iterations=2) & ~ndimage.binary_erosion(pool, iterations=2)
         moving = motion[edge].mean() / max(motion.max(), 1e-12) if len(frames) > 1 else 1.0
-        score = roundness * props.solidity * darker * min(contraction / 0.3, 1.0) * np.sqrt(moving)
+        # The median over the cycle: the pool may leak into a bright neighbour in a frame or two.
+        score = np.median(shapes) * darker * min(contraction / 0.3, 1.0) * np.sqrt(moving)
         if score > best_score:
             best, best_score = peak, score
     if best is None:
         raise ValueError("no left-ventricular blood pool found (a bright, round, contracting region); "
                          "is this a short-axis cine? give its centre with --lv-center ROW,COL")
     return int(best[0]), int(best[1])
+
+
+def endocardial_radii(profiles: np.ndarray, radii: np.ndarray, r_pool: np.ndarray, blood: np.ndarray,
+                      wall: np.ndarray, settings: SegmentSettings, spacing_mm: float) -> np.ndarray:
+    """Endocardial radii (N_ANGLES,) px: the pool's half-way edge ``r_pool`` (N_ANGLES,) moved out
+    along ``profiles`` (N_ANGLES, R) to where the fall from ``blood`` to ``wall`` (N_ANGLES,) is
+    complete but for ``endo_outer_fraction`` of it (an observer's contour lies on the wall side of
+    the blurred edge, trabeculae inside), less what our own edge smoothing adds, at most
+    ``endo_shift_mm``."""
+    if settings.endo_shift_mm <= 0:
+        return r_pool
+    reach = (radii[None] >= r_pool[:, None]) & (radii[None] <= r_pool[:, None] + settings.endo_shift_mm / spacing_mm)
+    low = reach & (profiles <= (wall + settings.endo_outer_fraction * (blood - wall))[:, None])
+    # Our own smoothing (Gaussian, edge_smoothing_mm) puts that point of a sharp step
+    # z sigma beyond the step: take it back, so that the contour is where the fall ends
+    # in the acquired image (on a phantom's sharp edge, the edge itself).
+    blur = ndtri(1 - settings.endo_outer_fraction) * settings.edge_smoothing_mm / spacing_mm
+    crossing = np.where(low.any(axis=1), radii[np.argmax(low, axis=1)] - blur, r_pool)
+    return smooth_circular(np.maximum(crossing, r_pool))
+
+
+def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, blood: np.ndarray,
+                   wall: np.ndarray, settings: SegmentSettings, spacing_mm: float, frame: int) -> np.ndarray:
+    """Wall thickness (N_ANGLES,) px from the endocardium ``r_endo`` (N_ANGLES,) to where the
+    profile (N_ANGLES, R) leaves the wall's level ``wall`` (N_ANGLES,): up towards the ``blood``
+    level (right ventricle, fat) or down into a dark run (lung, air); see the module docstring."""
+    band = (radii[None] > r_endo[:, None] + settings.min_thickness_mm / spacing_mm) & (
+        radii[None] < r_endo[:, None] + settings.max_thickness_mm / spacing_mm)
+    brighter = profiles > (wall + settings.bright_fraction * (blood - wall))[:, None]
+    # Lung or air stays dark; a thin dark line at the wall's edge (chemical shift at a fat
+    # border) still belongs to the wall, and the fat beyond it is found as brighter.
+    run = max(1, int(np.ceil(settings.dark_run_mm / spacing_mm / settings.ray_step_px)))
+    darker = run_starts(profiles < settings.dark_fraction * wall[:, None], run)
+    leaves = band & (brighter | darker)
+    found = leaves.any(axis=1)
+    if found.mean() < 0.25:
+        raise ValueError(
+            f"frame {frame}: no myocardial ring around the blood pool (an epicardial edge along only "
+            f"{100 * found.mean():.0f} % of the rays within {settings.max_thickness_mm:g} mm)")
+    thickness = radii[np.argmax(leaves, axis=1)] - r_endo
+    typical = np.median(thickness[found])
+    if typical * spacing_mm < settings.min_thickness_mm:
+        raise ValueError(f"frame {frame}: no myocardial ring around the blood pool (median wall thickness "
+                         f"{typical * spacing_mm:.1f} mm, at least {settings.min_thickness_mm:g} mm expected)")
+    plausible = found & (thickness > 0.5 * typical) & (thickness < 1.6 * typical)
+    return smooth_circular(np.where(plausible, thickness, typical), window=21)
 
 
 def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame: int, spacing_mm: float = 1.0,
@@ -221,38 +320,24 @@ def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame
     inside = ndimage.map_coordinates(pool.astype(float), [ys, xs], order=1, mode="constant") > 0.5
     if np.any(inside[:, -1]):
         raise ValueError(f"frame {frame}: the blood pool reaches the image edge; no ring found")
-    r_endo = smooth_circular(radii[np.argmax(~inside, axis=1)])
+    r_pool = smooth_circular(radii[np.argmax(~inside, axis=1)])
     source = image if profile_image is None else profile_image
     profiles = ndimage.map_coordinates(source, [ys.ravel(), xs.ravel()], order=1, mode="nearest").reshape(xs.shape)
-    blood = np.median(source[pool])
-    near = (radii[None] > r_endo[:, None] + 1.0) & (radii[None] < r_endo[:, None] + 1.0 + 3.0 / spacing_mm)
-    wall_level = np.median(profiles[near])
-    if settings.endo_shift_mm > 0:
-        # Move the endocardium out to where the fall from blood to wall is nearly complete (an
-        # observer's contour lies on the wall side of the blurred edge), at most endo_shift_mm.
-        reach = (radii[None] >= r_endo[:, None]) & (radii[None] <= r_endo[:, None] + settings.endo_shift_mm / spacing_mm)
-        low = reach & (profiles <= wall_level + settings.endo_outer_fraction * (blood - wall_level))
-        shifted = np.where(low.any(axis=1), radii[np.argmax(low, axis=1)], r_endo)
-        r_endo = smooth_circular(shifted)
-    if not wall_level < blood:
+    blood = ring_level(ray_level(profiles, radii, 0.3 * r_pool, r_pool - 1.0))
+    wall = ring_level(ray_level(profiles, radii, r_pool + 1.0, r_pool + 1.0 + 3.0 / spacing_mm))
+    if not np.median(wall) < np.median(blood):
         raise ValueError(f"frame {frame}: no darker wall around the blood pool")
-    band = (radii[None] > r_endo[:, None] + settings.min_thickness_mm / spacing_mm) & (
-        radii[None] < r_endo[:, None] + settings.max_thickness_mm / spacing_mm)
-    brighter = wall_level + settings.bright_fraction * (blood - wall_level)
-    leaves = band & ((profiles > brighter) | (profiles < settings.dark_fraction * wall_level))
-    found = leaves.any(axis=1)
-    if found.mean() < 0.25:
-        raise ValueError(
-            f"frame {frame}: no myocardial ring around the blood pool (an epicardial edge along only "
-            f"{100 * found.mean():.0f} % of the rays within {settings.max_thickness_mm:g} mm)")
-    thickness = radii[np.argmax(leaves, axis=1)] - r_endo
-    typical = np.median(thickness[found])
-    if typical * spacing_mm < settings.min_thickness_mm:
-        raise ValueError(f"frame {frame}: no myocardial ring around the blood pool (median wall thickness "
-                         f"{typical * spacing_mm:.1f} mm, at least {settings.min_thickness_mm:g} mm expected)")
-    plausible = found & (thickness > 0.5 * typical) & (thickness < 1.6 * typical)
-    thickness = smooth_circular(np.where(plausible, thickness, typical), window=21)
-    r_epi = r_endo + thickness
+
+    def contours(wall, wall_top):
+        r_endo = endocardial_radii(profiles, radii, r_pool, blood, wall_top, settings, spacing_mm)
+        return r_endo, r_endo + wall_thickness(profiles, radii, r_endo, blood, wall, settings, spacing_mm, frame)
+
+    # The wall's level just outside the pool is a first guess (trabeculae brighten it, and the
+    # contours stop short); re-measured over the wall so found, both contours are sought again.
+    r_endo, r_epi = contours(wall, wall)
+    inner, outer = r_endo + 1.0, np.maximum(r_epi - 1.0, r_endo + 1.0)
+    r_endo, r_epi = contours(ring_level(ray_level(profiles, radii, inner, outer)),
+                             ring_level(ray_level(profiles, radii, inner, outer, settings.endo_wall_percentile)))
     yy, xx = np.mgrid[:H, :W]
     r = np.hypot(xx - cx, yy - cy)
     a = np.mod(np.arctan2(yy - cy, xx - cx), 2 * np.pi)
