@@ -7,7 +7,9 @@ other infarct positions and widths, a mildly irregular ring, one with real-looki
 (a right ventricle, epicardial fat, coil shading: ``--realistic``), their own seeds (``PHANTOMS``).
 For each: all four identifiers on the tracked motion (the normal run), then NPFSI and EKF
 with the reference mask and the phantom's true motion (``--use-mask --truth-motion``), which
-separates tracking error from identification error.
+separates tracking error from identification error. And NPFSI and EKF once more on the tracked
+motion without the spatial prior (``prior_length_mm`` 0: the paper's independent elements), so
+that the prior's effect on the AUC is printed beside it (issue 8).
 
 Targets (issue 5): NPFSI and EKF auc >= 0.90 and ratio within 25 % of ratio_true on the
 tracked motion; auc >= 0.97 on the true motion. LS and FSDI are reported as they are.
@@ -45,15 +47,37 @@ def verdict(method: str, motion: str, infarct: dict) -> str:
     return "ok" if infarct["auc"] >= 0.90 and close else "MISSED"
 
 
+def runs() -> list[tuple[str, str, str, dict]]:
+    """(method, motion, prior, run options) of every run on one study."""
+    tracked = [(m, "tracked", "6 mm", {}) for m in METHODS]
+    truth = [(m, "truth", "6 mm", {"use_mask": True, "truth_motion": True}) for m in TARGET_METHODS]
+    no_prior = [(m, "tracked", "none", {"prior_length_mm": 0.0}) for m in TARGET_METHODS]
+    return tracked + truth + no_prior
+
+
+def prior_effect(rows: list[dict]) -> list[str]:
+    """Per study and target method: the AUC with the spatial prior against without it."""
+    lines = []
+    for study in dict.fromkeys(r["study"] for r in rows):
+        for method in TARGET_METHODS:
+            pick = {r["prior"]: r["auc"] for r in rows if r["study"] == study and r["method"] == method and r["motion"] == "tracked"}
+            lines.append(f"{study:<48}{method:<7} auc {pick['none']:.3f} without the prior -> {pick['6 mm']:.3f} with it"
+                         + ("" if pick["6 mm"] > pick["none"] else "  (NOT raised)"))
+    return lines
+
+
 def markdown_table(rows: list[dict]) -> str:
-    """One line per study: auc / ratio (true ratio) for each method and motion."""
-    columns = [(m, "tracked") for m in METHODS] + [(m, "truth") for m in TARGET_METHODS]
-    head = "| study | " + " | ".join(f"{m.upper()} {motion}" for m, motion in columns) + " |"
+    """One line per study: auc / ratio (true ratio) for each method, motion and prior."""
+    columns = ([(m, "tracked", "6 mm") for m in METHODS] + [(m, "truth", "6 mm") for m in TARGET_METHODS]
+               + [(m, "tracked", "none") for m in TARGET_METHODS])
+    head = "| study | " + " | ".join(f"{m.upper()} {motion}" + (", no prior" if prior == "none" else "")
+                                     for m, motion, prior in columns) + " |"
     lines = [head, "|---" * (len(columns) + 1) + "|"]
     for study in dict.fromkeys(r["study"] for r in rows):
         cells = []
-        for method, motion in columns:
-            r = next(r for r in rows if r["study"] == study and r["method"] == method and r["motion"] == motion)
+        for method, motion, prior in columns:
+            r = next(r for r in rows if r["study"] == study and r["method"] == method and r["motion"] == motion
+                     and r["prior"] == prior)
             cells.append(f"{r['auc']:.3f} / {r['ratio']:.2f}")
         true = next(r["ratio_true"] for r in rows if r["study"] == study)
         lines.append(f"| {study}, true ratio {true:.2f} | " + " | ".join(cells) + " |")
@@ -75,25 +99,26 @@ def main() -> int:
         studies[f"{name} ({params['infarct_center_deg']:g} deg, {params['infarct_width_deg']:g} deg, "
                 f"seed {params['seed']})"] = path
     rows = []
-    header = f"{'study':<48}{'method':<7}{'motion':<8}{'auc':>7}{'dice':>7}{'ratio':>7}{'true':>6}{'s':>6}  verdict"
+    header = f"{'study':<48}{'method':<7}{'motion':<8}{'prior':<6}{'auc':>7}{'dice':>7}{'ratio':>7}{'true':>6}{'s':>6}  verdict"
     print(header)
     print("-" * len(header))
     for label, path in studies.items():
-        runs = [(m, "tracked", {}) for m in METHODS] + [(m, "truth", {"use_mask": True, "truth_motion": True})
-                                                         for m in TARGET_METHODS]
-        for method, motion, extra in runs:
-            out = work / "runs" / path.name / f"{method}_{motion}"
+        for method, motion, prior, extra in runs():
+            out = work / "runs" / path.name / (f"{method}_{motion}" + ("_no_prior" if prior == "none" else ""))
             start = time.perf_counter()
             run_pipeline(path, out, log=None, method=method, **extra)
             seconds = time.perf_counter() - start
             report = json.loads((out / "report" / "report.json").read_text())
             infarct = report["infarct"]
-            row = {"study": label, "method": method, "motion": motion, "seconds": seconds, **infarct,
-                   "diverged": report["diverged"], "verdict": verdict(method, motion, infarct)}
+            row = {"study": label, "method": method, "motion": motion, "prior": prior, "seconds": seconds, **infarct,
+                   "diverged": report["diverged"],
+                   "verdict": verdict(method, motion, infarct) if prior != "none" else "reported"}
             rows.append(row)
-            print(f"{label:<48}{method:<7}{motion:<8}{infarct['auc']:7.3f}{infarct['dice']:7.3f}{infarct['ratio']:7.2f}"
+            print(f"{label:<48}{method:<7}{motion:<8}{prior:<6}{infarct['auc']:7.3f}{infarct['dice']:7.3f}{infarct['ratio']:7.2f}"
                   f"{infarct['ratio_true']:6.2f}{seconds:6.1f}  {row['verdict']}"
                   + ("  (diverged: " + report["reason"] + ")" if report["diverged"] else ""), flush=True)
+    print("\nThe spatial prior (prior_length_mm 6) against none, NPFSI and EKF on the tracked motion:")
+    print("\n".join(prior_effect(rows)))
     missed = [r for r in rows if r["verdict"] == "MISSED"]
     print(f"\n{len(rows) - len(missed)} of {len(rows)} rows ok or reported; {len(missed)} missed the targets")
     if args.json:

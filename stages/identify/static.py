@@ -47,7 +47,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as la
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from stages.fem.assembly import ElasticModel, pressure_load
@@ -131,6 +130,16 @@ def rigid_modes(nodes: np.ndarray) -> np.ndarray:
     return modes
 
 
+def rigid_pins(nodes: np.ndarray) -> np.ndarray:
+    """Three dofs (interleaved numbering) whose fixing removes the rigid motions: both at the
+    first node, and at the node farthest from it the one a rotation about the first moves most."""
+    d = nodes - nodes[0]
+    far = int(np.argmax(np.hypot(d[:, 0], d[:, 1])))
+    # A rotation about node 0 moves node ``far`` along (-dy, dx).
+    component = 0 if abs(d[far, 1]) >= abs(d[far, 0]) else 1
+    return np.array([0, 1, 2 * far + component])
+
+
 class StaticModel:
     """Equilibrium solutions and their sensitivities for one modulus estimate theta (Ne,)."""
 
@@ -142,23 +151,41 @@ class StaticModel:
         if problem.mode == "pressure":
             self.rows = np.arange(n)
             weights = model.mass(lumped=True).diagonal()
-            self.constraint = rigid_modes(model.mesh.nodes) * weights[:, None]  # W r, (n, 3)
-            A = sp.bmat([[K, sp.csr_matrix(self.constraint)], [sp.csr_matrix(self.constraint.T), None]], format="csc")
-            self._lu = spla.splu(A)
+            self._modes = rigid_modes(model.mesh.nodes)
+            self.constraint = self._modes * weights[:, None]  # W r, (n, 3)
+            self._gram = self._modes.T @ self.constraint  # r^T W r, (3, 3)
+            self._pins = rigid_pins(model.mesh.nodes)
+            self._kept = np.setdiff1d(self.rows, self._pins)
+            K = K.tocsr()
+            self._lu = spla.splu(K[self._kept][:, self._kept].tocsc(), permc_spec="MMD_AT_PLUS_A",
+                                 options={"SymmetricMode": True})
             self.prescribed = np.array([], dtype=np.int64)
         else:
             boundary = np.union1d(model.mesh.boundary["endo"], model.mesh.boundary["epi"])
             self.prescribed = np.sort(np.concatenate([2 * boundary, 2 * boundary + 1]))
             self.rows = np.setdiff1d(np.arange(n), self.prescribed)
             self._K_ib = K[self.rows][:, self.prescribed]
-            self._lu = spla.splu(K[self.rows][:, self.rows].tocsc())
+            self._lu = spla.splu(K[self.rows][:, self.rows].tocsc(), permc_spec="MMD_AT_PLUS_A",
+                                 options={"SymmetricMode": True})
 
     def _solve(self, rhs: np.ndarray) -> np.ndarray:
-        """K^-1 on the rows where the equations hold (rigid-free for the free body), rhs (m,) or (m, c)."""
+        """K^-1 on the rows where the equations hold (rigid-free for the free body), rhs (m,) or (m, c).
+
+        The free body's K is singular; its solution is the one W-orthogonal to the rigid modes r,
+        i.e. of the bordered system [[K, W r], [(W r)^T, 0]] [u, l] = [rhs, 0]. That system is
+        solved by its pieces, which keeps the factor sparse and symmetric: l = (r^T W r)^-1 r^T rhs
+        takes out the part of rhs that no deformation balances (none for a pressure on a closed
+        contour or an element force, which are self-equilibrated), K u = rhs - W r l with three
+        dofs pinned against rigid motion (their reactions then vanish), and u's rigid part is
+        projected out.
+        """
         if self.problem.mode == "boundary":
             return self._lu.solve(rhs)
-        padded = np.concatenate([rhs, np.zeros((3,) + rhs.shape[1:])])
-        return self._lu.solve(padded)[: len(rhs)]
+        modes, W, gram = self._modes, self.constraint, self._gram
+        balanced = rhs - W @ np.linalg.solve(gram, modes.T @ rhs)
+        u = np.zeros_like(balanced)
+        u[self._kept] = self._lu.solve(balanced[self._kept])
+        return u - modes @ np.linalg.solve(gram, W.T @ u)
 
     def displacement(self, k: int) -> np.ndarray:
         """Full-dof model displacement at frame k (prescribed dofs hold the measurement)."""
@@ -287,6 +314,14 @@ def spatial_prior_precision(centroids: np.ndarray, length: float, *, nugget: flo
     return la.cho_solve(factor, np.eye(ne))
 
 
+def gram(H: np.ndarray) -> np.ndarray:
+    """H^T H, (Ne, Ne), by BLAS syrk on one triangle (half the flops of the product), mirrored."""
+    out = la.blas.dsyrk(1.0, H.T)  # H.T is Fortran-ordered: no copy, and syrk forms (H.T)(H.T)^T
+    lower = np.tril_indices(len(out), -1)
+    out[lower] = out.T[lower]
+    return out
+
+
 def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, progress) -> IdentificationResult:
     """EKF and NPFSI in information form (see the module docstring)."""
     from stages.identify.npfsi import ExistenceError
@@ -314,7 +349,7 @@ def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, p
             try:
                 for _ in range(settings.update_iterations):
                     h, H = StaticModel(problem, estimate).predict(k)
-                    info = Lambda + gain * r_inv * (H.T @ H)
+                    info = Lambda + gain * r_inv * gram(H)
                     if method == "npfsi" and settings.q_form == "fixed":
                         info[np.diag_indices(ne)] -= settings.error_weight * q0 / settings.gamma**2
                     try:
