@@ -49,6 +49,18 @@ def test_the_cavity_pressure_is_self_equilibrated_so_rigid_motion_carries_no_rea
     assert np.all(np.abs(resultant[:2]) < 1e-12 * scale) and abs(resultant[2]) < 1e-10 * scale * 35
 
 
+def test_the_free_body_solve_is_the_bordered_systems_solution_for_any_load(ring):
+    """The solve by pieces (pins, projection) against a dense solve of the bordered system."""
+    model, E, _, U = ring
+    solver = StaticModel(pressure_problem(model, U, PRESSURE), E)
+    rhs = np.random.default_rng(3).normal(size=(model.n_dofs, 2))  # not self-equilibrated
+    K = model.stiffness(E).toarray()
+    C = solver.constraint
+    bordered = np.block([[K, C], [C.T, np.zeros((3, 3))]])
+    expected = np.linalg.solve(bordered, np.vstack([rhs, np.zeros((3, 2))]))[: model.n_dofs]
+    np.testing.assert_allclose(solver.solve(rhs), expected, rtol=0, atol=1e-9 * np.abs(expected).max())
+
+
 def test_the_model_reproduces_the_independent_solution_and_its_tangent_matches_finite_differences(ring):
     model, E, _, U = ring
     problem = pressure_problem(model, U, PRESSURE)

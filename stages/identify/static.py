@@ -168,7 +168,7 @@ class StaticModel:
             self._lu = spla.splu(K[self.rows][:, self.rows].tocsc(), permc_spec="MMD_AT_PLUS_A",
                                  options={"SymmetricMode": True})
 
-    def _solve(self, rhs: np.ndarray) -> np.ndarray:
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
         """K^-1 on the rows where the equations hold (rigid-free for the free body), rhs (m,) or (m, c).
 
         The free body's K is singular; its solution is the one W-orthogonal to the rigid modes r,
@@ -192,16 +192,16 @@ class StaticModel:
         P = self.problem
         u = np.array(P.U[k])
         if P.mode == "pressure":
-            u = self._solve(P.loads[k])
+            u = self.solve(P.loads[k])
         else:
-            u[self.rows] = self._solve(-(self._K_ib @ P.U[k, self.prescribed]))
+            u[self.rows] = self.solve(-(self._K_ib @ P.U[k, self.prescribed]))
         return u
 
     def predict(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(h_k (m,), H_k (m, Ne) dense): the model's displacement on the rows and its tangent."""
         u = self.displacement(k)
         G = self.problem.model.g_matrix(u)[self.rows]
-        return u[self.rows], -self._solve(G.toarray())
+        return u[self.rows], -self.solve(G.toarray())
 
 
 def measured_rows(problem: StaticProblem) -> np.ndarray:
