@@ -16,8 +16,9 @@ trabeculae in the pool, bright fat, coil shading), not only for phantoms:
    smoothed around the ring (coil shading). The endocardium is moved out from the pool's
    half-way edge to where the fall to the wall is complete (expert contours lie on the wall side
    of the blurred edge, trabeculae inside). The epicardium is where the profile first leaves the
-   wall's band: up towards the blood's level (right ventricle, fat), or down into a run of dark
-   (lung, air; a thin dark line at a fat border is not yet outside), searched between
+   wall's band: up towards the blood's level (right ventricle, fat), or down past half-way to the
+   image's dark floor for a run (lung, air; a thin dark line at a fat border is not yet outside),
+   searched between
    ``min_thickness_mm`` and ``max_thickness_mm``; rays with no exit or an implausible one take
    the median thickness. The wall's level is first taken just outside the pool, then re-measured
    over the wall so found (trabeculae brighten the first guess, which lets the contours stop
@@ -51,8 +52,10 @@ class SegmentSettings:
     smoothed edge between the pool and the background is about 2 px wide and must not pass for
     a wall); window_mm: half-size of the window whose intensities set the pool threshold;
     opening_mm: radius of the opening that cuts the pool from touching bright neighbours;
-    dark_fraction: the epicardium lies where the profile falls below this fraction of the wall's
-    intensity (towards lung or air); bright_fraction: or where it rises this fraction of the way
+    dark_fraction: the epicardium lies where the profile falls this fraction of the way from the
+    wall's intensity down to the dark floor (towards lung or air; the floor is the 5th percentile of
+    the samples along all rays: zero in air, the noise floor in a noisy image; 0.5 is the edge's
+    half-way point); bright_fraction: or where it rises this fraction of the way
     from the wall's intensity to the blood's (right ventricle, fat: a thin fat layer blurred by
     the point spread and the smoothing peaks well below the blood's brightness);
     edge_smoothing_mm: the lighter smoothing of the image in which the epicardium is sought;
@@ -71,7 +74,7 @@ class SegmentSettings:
     max_thickness_mm: float = 15.0
     window_mm: float = 60.0
     opening_mm: float = 1.5
-    dark_fraction: float = 0.6
+    dark_fraction: float = 0.5
     bright_fraction: float = 0.3
     edge_smoothing_mm: float = 0.7
     endo_outer_fraction: float = 0.05
@@ -272,17 +275,19 @@ def endocardial_radii(profiles: np.ndarray, radii: np.ndarray, r_pool: np.ndarra
 
 
 def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, blood: np.ndarray,
-                   wall: np.ndarray, settings: SegmentSettings, spacing_mm: float, frame: int) -> np.ndarray:
+                   wall: np.ndarray, floor: float, settings: SegmentSettings, spacing_mm: float,
+                   frame: int) -> np.ndarray:
     """Wall thickness (N_ANGLES,) px from the endocardium ``r_endo`` (N_ANGLES,) to where the
     profile (N_ANGLES, R) leaves the wall's level ``wall`` (N_ANGLES,): up towards the ``blood``
-    level (right ventricle, fat) or down into a dark run (lung, air); see the module docstring."""
+    level (right ventricle, fat) or down towards the dark ``floor`` for a run (lung, air); see the
+    module docstring."""
     band = (radii[None] > r_endo[:, None] + settings.min_thickness_mm / spacing_mm) & (
         radii[None] < r_endo[:, None] + settings.max_thickness_mm / spacing_mm)
     brighter = profiles > (wall + settings.bright_fraction * (blood - wall))[:, None]
     # Lung or air stays dark; a thin dark line at the wall's edge (chemical shift at a fat
     # border) still belongs to the wall, and the fat beyond it is found as brighter.
     run = max(1, int(np.ceil(settings.dark_run_mm / spacing_mm / settings.ray_step_px)))
-    darker = run_starts(profiles < settings.dark_fraction * wall[:, None], run)
+    darker = run_starts(profiles < (floor + settings.dark_fraction * (wall - floor))[:, None], run)
     leaves = band & (brighter | darker)
     found = leaves.any(axis=1)
     if found.mean() < 0.25:
@@ -325,12 +330,16 @@ def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame
     profiles = ndimage.map_coordinates(source, [ys.ravel(), xs.ravel()], order=1, mode="nearest").reshape(xs.shape)
     blood = ring_level(ray_level(profiles, radii, 0.3 * r_pool, r_pool - 1.0))
     wall = ring_level(ray_level(profiles, radii, r_pool + 1.0, r_pool + 1.0 + 3.0 / spacing_mm))
+    # The dark floor (lung, air, or a noise floor well above zero) is the image's, not a ray's.
+    floor = float(np.percentile(profiles, 5))
     if not np.median(wall) < np.median(blood):
         raise ValueError(f"frame {frame}: no darker wall around the blood pool")
+    if not np.median(wall) - floor > 0.1 * (np.median(blood) - floor):
+        raise ValueError(f"frame {frame}: nothing but background around the blood pool (no wall above the dark floor)")
 
     def contours(wall, wall_top):
         r_endo = endocardial_radii(profiles, radii, r_pool, blood, wall_top, settings, spacing_mm)
-        return r_endo, r_endo + wall_thickness(profiles, radii, r_endo, blood, wall, settings, spacing_mm, frame)
+        return r_endo, r_endo + wall_thickness(profiles, radii, r_endo, blood, wall, floor, settings, spacing_mm, frame)
 
     # The wall's level just outside the pool is a first guess (trabeculae brighten it, and the
     # contours stop short); re-measured over the wall so found, both contours are sought again.
