@@ -13,6 +13,7 @@ prediction, update) is timed both ways: the structured one against the plain ref
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -93,6 +94,8 @@ def main(argv=None):
     parser.add_argument("--h", type=float, nargs="+", default=[2.0, 1.0])
     parser.add_argument("--frames", type=int, default=6)
     args = parser.parse_args(argv)
+    threads = os.environ.get("OPENBLAS_NUM_THREADS") or os.environ.get("OMP_NUM_THREADS") or "default"
+    print(f"{os.cpu_count()} cores, BLAS threads {threads}, load average {os.getloadavg()[0]:.1f}")
     for h in args.h:
         results, (nf, ne, n) = bench(h, args.frames)
         med = dict(results)
