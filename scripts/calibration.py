@@ -81,7 +81,7 @@ def main(argv=None):
             print(f"  seed {seed:2d}: " + "  ".join(
                 f"{m} {r['coverage']:.1%} (z rms {r['z_rms']:.2f}, W {r['prior_weight']:g})" for m, r in per_method.items()),
                 flush=True)
-    lines = [f"Coverage of +-2 posterior std, {args.noise} {args.snr:g} dB, prior {args.prior}, h = {args.h:g}, "
+    lines = [f"Coverage of +-2 std (the rms error estimate of priors.error_std), {args.noise} {args.snr:g} dB, prior {args.prior}, h = {args.h:g}, "
              f"{args.seeds} seeds (target 90-98 %):", ""]
     summary = {}
     for m in methods:

@@ -35,7 +35,7 @@ from stages.identify.bridge import NewmarkBridge
 from stages.identify.ls_regularised import filter_prior_weight
 from stages.identify.modal import modal_transition
 from stages.identify.parametrisation import ModulusParametrisation
-from stages.identify.priors import initial_state_prior, parameter_information
+from stages.identify.priors import error_std, initial_state_prior, parameter_information
 from stages.identify.problem import IdentificationProblem
 from stages.identify.robust import huber_weights
 from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
@@ -143,7 +143,7 @@ def identify_ekf(
     E = history[-1] if history else theta
     std = None
     if P is not None:
-        std = param.modulus_std(param.parameter(E), np.sqrt(np.clip(np.diag(P)[nx:], 0, None)))
+        std = param.modulus_std(param.parameter(E), error_std(P[nx:, nx:], Q0.toarray(), z[nx:] - param.parameter(start)))
     if downweighted:
         diagnostics["huber_downweighted"] = float(np.mean(downweighted))
     diagnostics["at_bounds"] = int(np.count_nonzero((param.parameter(E) <= lo) | (param.parameter(E) >= hi)))

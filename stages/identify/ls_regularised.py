@@ -29,9 +29,9 @@ non-convex in theta (h = 2: the first full step left RMSE 40 kPa). Before each s
 re-chosen by ``priors.select_weight`` when ``prior_weight`` is None and the TV weights are
 refreshed at the current theta (iteratively reweighted least squares). Stop when the step is
 below 1e-4 of |theta| or after ``max_iterations`` (``TV_ITERATIONS`` at least for TV, whose
-reweighting converges linearly). The returned std is the Laplace
-approximation sqrt(diag (F + Q0)^-1) at the final estimate (the pseudo-inverse of F for
-prior ``none``; inf in directions the data cannot see).
+reweighting converges linearly). The returned std is the rms error of the estimate,
+``priors.error_std`` of the Laplace posterior (F + Q0)^-1 at the final estimate (with
+prior ``none`` the pseudo-inverse of F; inf in directions the data cannot see).
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ import scipy.linalg as la
 
 from stages.identify.bridge import NewmarkBridge
 from stages.identify.ls import pseudo_inverse
-from stages.identify.priors import initial_state_prior, parameter_information, select_weight
+from stages.identify.priors import error_std, initial_state_prior, parameter_information, select_weight
 from stages.identify.problem import DiscreteForm, IdentificationProblem
 from stages.identify.settings import IdentificationResult, IdentifierSettings, measurement_noise
 
@@ -166,7 +166,8 @@ def identify_ls_regularised(
         tv_at = theta if settings.prior == "tv" else None
         Q = parameter_information(mesh, settings, weight, tv_at)
         diagnostics["prior_weight"] = float(weight)
-        cov_diag = np.diag(la.cho_solve(la.cho_factor(F + Q.toarray()), np.eye(ne)))
+        Qd = Q.toarray()
+        cov_diag = error_std(la.cho_solve(la.cho_factor(F + Qd), np.eye(ne)), Qd, theta - theta0) ** 2
     else:
         w, V = la.eigh(F)
         keep = w > 1e-10 * max(w[-1], np.finfo(float).tiny)

@@ -75,7 +75,7 @@ from stages.identify.ekf import TV_PASSES
 from stages.identify.ekf import transition as model_transition
 from stages.identify.ls_regularised import filter_prior_weight
 from stages.identify.parametrisation import ModulusParametrisation
-from stages.identify.priors import initial_state_prior, parameter_information
+from stages.identify.priors import error_std, initial_state_prior, parameter_information
 from stages.identify.problem import DiscreteForm, IdentificationProblem
 from stages.identify.robust import huber_weights
 from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
@@ -250,7 +250,8 @@ def identify_npfsi(
     if factor is not None and not diagnostics["diverged"]:
         cols = np.zeros((nx + ne, ne))
         cols[nx:, :] = np.eye(ne)
-        std = param.modulus_std(param.parameter(E), np.sqrt(np.clip(np.diag(la.cho_solve(factor, cols)[nx:, :]), 0, None)))
+        P_tt = la.cho_solve(factor, cols)[nx:, :]
+        std = param.modulus_std(param.parameter(E), error_std(P_tt, Q0.toarray(), param.parameter(E) - param.parameter(start)))
     if downweighted:
         diagnostics["huber_downweighted"] = float(np.mean(downweighted))
     diagnostics["at_bounds"] = int(np.count_nonzero((param.parameter(E) <= lo) | (param.parameter(E) >= hi)))

@@ -52,6 +52,7 @@ import scipy.sparse.linalg as spla
 from stages.fem.assembly import ElasticModel, pressure_load
 from stages.fem.mesh import boundary_edges, edges_within
 from stages.identify.ls import pseudo_inverse
+from stages.identify.priors import error_std
 from stages.identify.problem import estimate_noise_std
 from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate
 
@@ -380,7 +381,7 @@ def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, p
             break
     std = None
     if factor is not None and not diagnostics["diverged"]:
-        std = np.sqrt(np.clip(np.diag(la.cho_solve(factor, np.eye(ne))), 0, None))
+        std = error_std(la.cho_solve(factor, np.eye(ne)), prior_information, theta - settings.theta0)
     diagnostics["at_bounds"] = int(np.count_nonzero((theta <= lo) | (theta >= hi)))
     return IdentificationResult(method, theta, np.array(history), diagnostics, settings.to_dict(), std)
 
