@@ -13,7 +13,7 @@ from stages.identify import IdentifierSettings, identify
 from stages.identify.crb import cramer_rao_bound, fisher_information
 from stages.noise import noise_std
 
-RELATIVE_STD_LIMIT = 0.5  # posterior std / modulus above which an element counts as poorly identified
+RELATIVE_STD_LIMIT = 0.5  # std (rms error estimate) / modulus above which an element counts as poorly identified
 
 
 def run_rect(
@@ -40,7 +40,7 @@ def run_rect(
     """Run one cell; returns (the JSON record of SPEC section 6, the history (iterations, Ne)).
 
     ``prior`` .. ``ls_residual`` are the options beyond the paper (``IdentifierSettings``;
-    ``process_std`` None keeps its default). Where the method gives a posterior std the record
+    ``process_std`` None keeps its default). Where the method gives a std (its rms error estimate) the record
     also holds it per element (``"std"``), its median relative to the truth per region
     (``"relative_std"``) and the count of elements above RELATIVE_STD_LIMIT (``"poorly_identified"``).
 
@@ -131,7 +131,7 @@ def format_table(record: dict) -> str:
     if beyond:
         lines.append("options: " + ", ".join(beyond))
     if "poorly_identified" in record:
-        lines.append(f"posterior std / E above {RELATIVE_STD_LIMIT:.0%}: {record['poorly_identified']} of {record['n_elements']} elements")
+        lines.append(f"std / E above {RELATIVE_STD_LIMIT:.0%}: {record['poorly_identified']} of {record['n_elements']} elements")
     lines.append("FAILED" + (f": {record['diagnostics'].get('reason')}" if record["diagnostics"].get("reason") else "") if record["failed"] else "ok")
     return "\n".join(lines)
 

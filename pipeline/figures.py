@@ -365,7 +365,7 @@ def write_uncertainty(path, magnitude, spacing_mm, stiffness_map, std_map, *, po
     ----------
     magnitude : ndarray, shape (H, W)
     stiffness_map, std_map : ndarray, shape (H, W)
-        Modulus and its posterior std (kPa, NaN outside the wall).
+        Modulus and its std (the rms error estimate, kPa, NaN outside the wall).
     poorly_identified : float
         Relative std above which a region is outlined as poorly identified (white).
 
@@ -388,7 +388,7 @@ def write_uncertainty(path, magnitude, spacing_mm, stiffness_map, std_map, *, po
     ax.imshow(np.ma.masked_invalid(relative), cmap="viridis", norm=norm, alpha=STIFFNESS_ALPHA,
               extent=_extent(relative.shape, spacing), origin="upper", interpolation="nearest")
     bar = fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), ax=ax, shrink=0.9)
-    bar.set_label("posterior std / E")
+    bar.set_label("std / E (rms error estimate)")
     weak = np.isfinite(relative) & (relative > poorly_identified)
     if weak.any():
         _draw_contours(ax, weak, spacing, color="white", linewidth=1.2,

@@ -1,4 +1,4 @@
-"""Calibration of the posterior std on the ``rect`` benchmark over noise seeds.
+"""Calibration of the reported std on the ``rect`` benchmark over noise seeds.
 
     python scripts/calibration.py [--seeds 20] [--noise gaussian] [--snr 30] [--prior tv]
                                   [--methods ls,npfsi] [--h 2] [--workers 2] [--out results/calibration]
@@ -6,7 +6,8 @@
 For each seed, the regularised output-error LS (prior, W from its evidence, start at rest)
 and then each filter with that LS's W (start at rest, process_std 0.01: the options of
 ``reproduce_table1.py --prior``). Coverage: the fraction of elements whose error lies within
-+-2 posterior std (0.954 for a calibrated Gaussian posterior), per seed and pooled over the
++-2 reported std (``priors.error_std``: the rms error, spread plus estimated bias; 0.954
+for a calibrated Gaussian error), per seed and pooled over the
 seeds; also the rms of error / std (1 when calibrated). Writes calibration.json and prints
 the table.
 """

@@ -304,7 +304,7 @@ def figures(records, histories, out, crb_relative):
 
 def identifiability_figure(records, mesh, crb_relative, path, plt):
     """Per-element std / truth at 30 dB Gaussian: the Cramer-Rao bound without a prior, then the
-    posterior std of each method that gives one; elements above RELATIVE_STD_LIMIT outlined
+    std (rms error estimate) of each method that gives one; elements above RELATIVE_STD_LIMIT outlined
     (the region disks drawn)."""
     import numpy as np
 

@@ -85,7 +85,8 @@ products of element adjacency, and one sparse factorization of S (O(Ne^1.5) flop
 nested-dissection ordering on a 2-D mesh; measured, it takes over above ~10^4 elements).
 The posterior std, diag(S^-1) of the last update, is computed once at the end from that
 factor by selected inversion (``inverse_diagonal``), at about the cost of the factorization
-rather than of Ne solves.
+rather than of Ne solves. (It is the Bayesian posterior std, not the rms error estimate of
+``priors.error_std`` that the dense identifiers return: that needs the full (Ne, Ne) block.)
 """
 from __future__ import annotations
 
