@@ -65,7 +65,10 @@ class SegmentSettings:
     textured by tags or noise, so that it does not pass for pool), less the distance our own
     edge smoothing adds to that point, at most endo_shift_mm: expert contours lie on the wall side
     of the blurred edge with the trabeculae inside (endo_shift_mm 0 disables it); dark_run_mm: the
-    length of dark beyond the wall that means lung or air rather than a thin dark line."""
+    length of dark beyond the wall that means lung or air rather than a thin dark line;
+    leak_roundness, leak_margin_mm: a pool less round than this fraction of the cycle's roundest
+    is taken to leak and is bounded by that roundest pool dilated by leak_margin_mm (see
+    ``pool_bounds``)."""
 
     smoothing_mm: float = 1.5
     ray_step_px: float = 0.25
@@ -81,6 +84,8 @@ class SegmentSettings:
     endo_shift_mm: float = 7.0
     endo_wall_percentile: float = 75.0
     dark_run_mm: float = 3.0
+    leak_roundness: float = 0.8
+    leak_margin_mm: float = 3.0
 
     def __post_init__(self):
         if self.smoothing_mm < 0 or self.ray_step_px <= 0 or self.line_removal_mm < 0 or self.opening_mm < 0:
@@ -164,10 +169,11 @@ def _component_near(bright: np.ndarray, point_rc, max_distance_px: float) -> np.
 
 
 def grow_pool(image: np.ndarray, center_rc, settings: SegmentSettings, spacing_mm: float, *, refine: bool = True,
-              hull: bool = True):
+              hull: bool = True, within: np.ndarray | None = None):
     """Blood-pool mask (H, W) bool grown from ``center_rc`` (row, col) px, or None (see module docstring).
 
-    ``hull`` False keeps the pool's own shape (for judging whether it is round)."""
+    ``hull`` False keeps the pool's own shape (for judging whether it is round); ``within`` (H, W)
+    bool, where given, bounds the pool before its holes are filled and its hull taken (a leak cut off)."""
     half = max(8, int(round(settings.window_mm / spacing_mm)))
     window = _window(image.shape, center_rc, half)
     patch = image[window]
@@ -194,6 +200,8 @@ def grow_pool(image: np.ndarray, center_rc, settings: SegmentSettings, spacing_m
         if wall_ring.any():
             halfway = 0.5 * (np.median(patch[pool]) + np.median(patch[wall_ring]))
             pool = grow(halfway) if grow(halfway) is not None else pool
+    if within is not None:
+        pool = pool & within[window]
     pool = ndimage.binary_fill_holes(pool)
     if hull:
         pool = convex_hull_image(pool)
@@ -304,15 +312,16 @@ def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, 
 
 
 def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame: int, spacing_mm: float = 1.0,
-                  profile_image: np.ndarray | None = None):
+                  profile_image: np.ndarray | None = None, within: np.ndarray | None = None):
     """(mask (H, W) bool, endo radii (N_ANGLES,), epi radii (N_ANGLES,), center (x, y)) in pixels,
     for a prepared (smoothed) frame and the LV centre (row, col).
 
     ``profile_image``, a less smoothed version of the frame, is where the epicardial edge is
-    sought, so that thin bright layers (fat) keep their contrast."""
+    sought, so that thin bright layers (fat) keep their contrast; ``within`` (H, W) bool bounds the
+    pool (see ``pool_bounds``)."""
     if not np.isfinite(image).all() or np.ptp(image) <= 1e-12 * max(abs(image.max()), 1.0):
         raise ValueError(f"frame {frame} is empty or constant: nothing to segment")
-    pool = grow_pool(image, center_rc, settings, spacing_mm)
+    pool = grow_pool(image, center_rc, settings, spacing_mm, within=within)
     if pool is None or pool.sum() < 20:
         raise ValueError(f"frame {frame}: no blood pool near the LV centre (row, col) = {tuple(center_rc)}; "
                          "give it with --lv-center ROW,COL")
@@ -355,6 +364,23 @@ def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame
     return mask, r_endo, r_epi, np.array([cx, cy])
 
 
+def pool_bounds(frames: np.ndarray, center_rc, settings: SegmentSettings, spacing_mm: float) -> list:
+    """Per frame of a prepared sequence (T, H, W), None or a mask (H, W) bool that the pool must lie in.
+
+    A pool that leaks into a neighbour (the outflow tract or the atrium at the base, the right
+    ventricle through a thin septum) in some frames is far less round there than the same
+    ventricle's roundest pool over the cycle, which did not leak (as in ``locate_lv``). Those
+    frames' pools are bounded by the roundest one's hull, dilated by ``leak_margin_mm`` (the
+    heart's in-plane shift between phases)."""
+    pools = [grow_pool(frame, center_rc, settings, spacing_mm, hull=False) for frame in frames]
+    shapes = np.array([0.0 if pool is None or not pool.any() else roundness(pool) for pool in pools])
+    if shapes.max() <= 0:
+        return [None] * len(frames)
+    reference = convex_hull_image(pools[int(np.argmax(shapes))])
+    bound = ndimage.binary_dilation(reference, disk(max(1, int(round(settings.leak_margin_mm / spacing_mm)))))
+    return [bound if shape < settings.leak_roundness * shapes.max() else None for shape in shapes]
+
+
 def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings(), *, spacing_mm: float = 1.0,
             lv_center=None) -> Segmentation:
     """Segment every frame of a magnitude sequence (T, H, W).
@@ -378,8 +404,9 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
     angles = np.linspace(0, 2 * np.pi, N_ANGLES, endpoint=False)
     direction = np.column_stack([np.cos(angles), np.sin(angles)])
     masks, endo, epi, centers = [], [], [], []
+    bounds = pool_bounds(frames, center, settings, spacing_mm)
     for t, image in enumerate(frames):
-        mask, r_endo, r_epi, c = segment_frame(image, center, settings, t, spacing_mm, sharp[t])
+        mask, r_endo, r_epi, c = segment_frame(image, center, settings, t, spacing_mm, sharp[t], bounds[t])
         masks.append(mask)
         endo.append(c + r_endo[:, None] * direction)
         epi.append(c + r_epi[:, None] * direction)
