@@ -68,7 +68,7 @@ class SegmentSettings:
     length of dark beyond the wall that means lung or air rather than a thin dark line;
     leak_roundness, leak_margin_mm: a pool less round than this fraction of the cycle's roundest
     is taken to leak and is bounded by that roundest pool dilated by leak_margin_mm (see
-    ``pool_bounds``)."""
+    ``pool_bounds``; leak_roundness 0 disables the test)."""
 
     smoothing_mm: float = 1.5
     ray_step_px: float = 0.25
@@ -100,6 +100,8 @@ class SegmentSettings:
             raise ValueError(f"endo_wall_percentile must lie in [0, 100], got {self.endo_wall_percentile}")
         if self.endo_shift_mm < 0 or self.dark_run_mm < 0:
             raise ValueError("endo_shift_mm and dark_run_mm must be >= 0")
+        if not 0 <= self.leak_roundness <= 1 or self.leak_margin_mm < 0:
+            raise ValueError("leak_roundness must lie in [0, 1] and leak_margin_mm be >= 0")
 
 
 @dataclass(frozen=True)

@@ -52,3 +52,34 @@ def test_an_image_without_a_wall_ring_is_rejected():
     image[0][disk((10, 10), 4)] = 0.5
     with pytest.raises(ValueError, match="frame 0"):
         segment(image)
+
+
+def leaking_sequence():
+    """Six frames of a contracting pool (radius 14 px down to 11) in a wall ring; in frame 3 the
+    pool opens through the wall into a bright neighbour (a chamber), by a bridge wider than the
+    opening cuts. Returns the frames (6, 96, 96) and the true pool radii (6,)."""
+    yy, xx = np.mgrid[:96, :96]
+    r = np.hypot(yy - 48, xx - 40)
+    radii = np.array([14.0, 13.0, 12.0, 11.0, 12.0, 13.0])
+    frames = np.full((6, 96, 96), 0.1)
+    for t, radius in enumerate(radii):
+        frames[t][r < radius + 8] = 0.4
+        frames[t][r < radius] = 1.0
+    frames[3][np.hypot(yy - 48, xx - 76) < 12] = 1.0
+    frames[3][(np.abs(yy - 48) < 5) & (xx > 40) & (xx < 76)] = 1.0
+    return frames, radii
+
+
+def test_a_pool_leaking_into_a_neighbour_in_one_frame_is_bounded_by_the_cycle():
+    from stages.segment import SegmentSettings
+
+    frames, radii = leaking_sequence()
+    result = segment(frames, lv_center=(48, 40))
+    # Bounded by the roundest pool (frame 0, radius 14 px) dilated by leak_margin_mm (3 px):
+    # the neighbour at 36 px (its edge at 24 px) stays outside.
+    reach = np.hypot(*(result.endo[3] - [40, 48]).T)
+    assert reach.max() <= radii.max() + 3 + 1, reach.max()
+    # leak_roundness 0 disables the test: the pool takes in the bridge and the neighbour, and
+    # no wall is found around it (so the test above can fail).
+    with pytest.raises(ValueError, match="frame 3"):
+        segment(frames, SegmentSettings(leak_roundness=0.0), lv_center=(48, 40))
