@@ -53,7 +53,7 @@ def test_sparse_npfsi_gives_the_dense_estimates_history_and_std_to_1e_8(rect_30d
     assert result.history.shape == reference.history.shape == (rect_30db.n_frames, rect_30db.n_elements)
     assert relative(result.E, reference.E) < 1e-8
     assert relative(result.history, reference.history) < 1e-8
-    assert relative(result.std, reference.std) < 1e-7
+    assert relative(result.posterior_std, reference.posterior_std) < 1e-7
 
 
 def test_sparse_npfsi_restarts_each_pass_as_the_dense_one(small_problem):
@@ -73,7 +73,7 @@ def test_sparse_npfsi_reports_the_failed_existence_condition_at_the_dense_frame(
     assert result.diagnostics["diverged"] and result.diagnostics["reason"] == reference.diagnostics["reason"]
     assert result.history.shape == reference.history.shape and len(result.history) > 1
     assert relative(result.history, reference.history) < 1e-8
-    assert result.std is None and reference.std is None
+    assert result.std is None and reference.std is None and reference.posterior_std is None
 
 
 def test_auto_path_warns_naming_the_setting_that_keeps_it_dense(rect_30db):

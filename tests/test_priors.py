@@ -187,3 +187,24 @@ def test_bench_rect_takes_the_prior_options_and_records_them(tmp_path, capsys):
     assert record["options"]["prior"] == "smooth" and record["options"]["prior_weight"] == 100
     assert record["failed"] is False  # the paper's equation-error LS fails here (test_cli_bench)
     assert len(record["std"]) == 56 and record["poorly_identified"] == 0
+
+
+def test_error_std_is_the_rms_error_of_a_regularised_linear_estimate_over_noise():
+    """Monte Carlo on a linear Gaussian problem: theta^ = (F + Q0)^-1 (J^T y + Q0 theta0)."""
+    from stages.identify.priors import error_std
+
+    rng = np.random.default_rng(7)
+    n_obs, ne = 40, 12
+    J = rng.normal(size=(n_obs, ne))
+    Q0 = 5.0 * (np.eye(ne) + np.diag(np.full(ne - 1, -0.45), 1) + np.diag(np.full(ne - 1, -0.45), -1))
+    theta0 = np.full(ne, 1.0)
+    truth = theta0 + np.where(np.arange(ne) < 6, 0.8, -0.5)
+    P = np.linalg.inv(J.T @ J + Q0)
+    draws = 20000
+    y = truth @ J.T + rng.normal(size=(draws, n_obs))
+    estimates = (y @ J + theta0 @ Q0) @ P
+    rms = np.sqrt(np.mean((estimates - truth) ** 2, axis=0))
+    np.testing.assert_allclose(error_std(P, Q0, truth - theta0), rms, rtol=0.03)
+    # The posterior std is larger than the spread of the estimate when the prior is informative.
+    spread = np.std(estimates, axis=0)
+    assert np.all(np.sqrt(np.diag(P)) > 1.05 * spread)

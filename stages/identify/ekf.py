@@ -141,10 +141,11 @@ def identify_ekf(
             break
         theta = param.modulus(z[nx:])
     E = history[-1] if history else theta
-    std = None
+    std = posterior_std = None
     if P is not None:
         std = param.modulus_std(param.parameter(E), error_std(P[nx:, nx:], Q0.toarray(), z[nx:] - param.parameter(start)))
+        posterior_std = param.modulus_std(param.parameter(E), np.sqrt(np.clip(np.diag(P)[nx:], 0, None)))
     if downweighted:
         diagnostics["huber_downweighted"] = float(np.mean(downweighted))
     diagnostics["at_bounds"] = int(np.count_nonzero((param.parameter(E) <= lo) | (param.parameter(E) >= hi)))
-    return IdentificationResult("ekf", E, np.array(history), diagnostics, settings.to_dict(), std)
+    return IdentificationResult("ekf", E, np.array(history), diagnostics, settings.to_dict(), std, posterior_std)

@@ -246,13 +246,14 @@ def identify_npfsi(
             break
         theta = param.modulus(z[nx:])
     E = history[-1] if history else theta
-    std = None
+    std = posterior_std = None
     if factor is not None and not diagnostics["diverged"]:
         cols = np.zeros((nx + ne, ne))
         cols[nx:, :] = np.eye(ne)
         P_tt = la.cho_solve(factor, cols)[nx:, :]
         std = param.modulus_std(param.parameter(E), error_std(P_tt, Q0.toarray(), param.parameter(E) - param.parameter(start)))
+        posterior_std = param.modulus_std(param.parameter(E), np.sqrt(np.clip(np.diag(P_tt), 0, None)))
     if downweighted:
         diagnostics["huber_downweighted"] = float(np.mean(downweighted))
     diagnostics["at_bounds"] = int(np.count_nonzero((param.parameter(E) <= lo) | (param.parameter(E) >= hi)))
-    return IdentificationResult("npfsi", E, np.array(history), diagnostics, settings.to_dict(), std)
+    return IdentificationResult("npfsi", E, np.array(history), diagnostics, settings.to_dict(), std, posterior_std)

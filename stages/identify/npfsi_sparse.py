@@ -522,4 +522,4 @@ def identify_npfsi_sparse(
     if factor is not None and not diagnostics["diverged"]:
         std = np.sqrt(np.clip(inverse_diagonal(factor), 0, None))
     diagnostics["at_bounds"] = int(np.count_nonzero((E <= lo) | (E >= hi)))
-    return IdentificationResult("npfsi", E, np.array(history), diagnostics, settings.to_dict(), std)
+    return IdentificationResult("npfsi", E, np.array(history), diagnostics, settings.to_dict(), std, std)

@@ -181,7 +181,11 @@ class IdentificationResult:
         ``diverged`` (bool), ``reason`` (str), and method-specific figures.
     settings : dict
     std : ndarray, shape (Ne,), optional
-        Posterior std of each element's modulus where the method provides one.
+        Each element's uncertainty where the method provides one, kPa: the rms error of the
+        estimate (``priors.error_std``), except on the sparse NPFSI path, which gives the
+        posterior std (it never forms the (Ne, Ne) block the rms error needs).
+    posterior_std : ndarray, shape (Ne,), optional
+        The Bayesian posterior std sqrt(diag P) of the filters, kPa.
     """
 
     method: str
@@ -190,6 +194,7 @@ class IdentificationResult:
     diagnostics: dict = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
     std: np.ndarray | None = None
+    posterior_std: np.ndarray | None = None
 
 
 def measurement_noise(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float, float]:
