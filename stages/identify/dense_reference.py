@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.identify.bridge import NewmarkBridge
+
 
 def ekf_transition(problem, k, z, substeps):
     """Mean and Jacobian blocks (x^-, Jx, Jt) of the Newmark prediction from frame k, the tangent
     pushed through every substep from the identity (what ``modal`` replaces)."""
-    from stages.identify.bridge import NewmarkBridge
-
     nf = problem.n_free
     moved = NewmarkBridge(problem, z[2 * nf :], substeps).advance(k, z[:nf], z[nf : 2 * nf], sensitivities=True, state_tangent=True)
     J = np.vstack([moved.du_end, moved.dv_end])  # (2nf, 2nf + Ne)
