@@ -47,6 +47,9 @@ def add_run_settings(parser: argparse.ArgumentParser, *, with_range: bool = True
                         "0: independent elements as in the paper)")
     parser.add_argument("--model-error", type=float,
                         help=f"displacement error floor relative to the rms motion (default {d['model_error']})")
+    parser.add_argument("--ls-residual", choices=("equation", "output"),
+                        help="what LS fits: the paper's equation error (default) or the measured displacement "
+                        "against the model's, with the filters' prior")
     parser.add_argument("--gamma", type=float, help=f"H-infinity level of FSDI and NPFSI (default {d['gamma']})")
     parser.add_argument("--process-std", type=float, help="state process noise relative to the measurement (default 0)")
     parser.add_argument("--passes", type=int, help="passes over the frames (default: the method's)")

@@ -24,7 +24,7 @@ from stages.track import TrackSettings, track_flow, track_velocity, unwrap_veloc
 
 STAGES = ("load", "segment", "track", "mesh", "sample", "identify", "report")
 IDENTIFY_KEYS = ("method", "reference_kpa", "poisson", "prior_std", "gamma", "process_std", "passes", "bounds",
-                 "prior_length_mm", "model_error")
+                 "prior_length_mm", "model_error", "ls_residual")
 
 
 def study_stamp(path: Path) -> list:

@@ -97,6 +97,15 @@ def test_filters_recover_the_regions_from_noise_free_data(ring, method):
     assert len(result.history) == 3 * (len(PRESSURE) - 1)
 
 
+def test_output_error_ls_recovers_every_element_from_noise_free_data(ring):
+    """Levenberg-Marquardt on the output error converges to the true moduli when the data are exact."""
+    model, E, _, U = ring
+    settings = IdentifierSettings(measurement_std=(1e-4, 1.0), prior_std=100.0, ls_residual="output", max_iterations=30)
+    result = identify_static("ls", pressure_problem(model, U, PRESSURE), settings)
+    assert not result.diagnostics["diverged"] and result.diagnostics["ls_residual"] == "output"
+    assert np.max(np.abs(result.E / E - 1)) < 1e-3
+
+
 def test_rigid_motion_of_the_heart_does_not_change_the_estimate(ring):
     model, E, _, U = ring
     modes = rigid_modes(model.mesh.nodes)

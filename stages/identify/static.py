@@ -25,6 +25,10 @@ factorisation, dh/dtheta_e = -K^-1 G_e(u)):
 * LS, paper eq. (10) without inertia: the equation error G(U_k) theta = R_k stacked over the
   frames, theta = argmin sum_k |G(U_k) theta - R_k|^2; with no load the rows are homogeneous
   and the mean modulus is fixed at theta0.
+  With ``ls_residual="output"`` LS fits the output error instead, the filters' criterion over all
+  frames at once: theta = argmin sum_k |y_k - h_k(theta)|^2 / sigma_U^2 + |theta - theta0|^2_Lambda0
+  (Lambda0 the filters' prior), by Levenberg-Marquardt on the Gauss-Newton normal equations
+  (``identify_static_output_ls``). The noisy displacement then never enters a regressor.
 * FSDI, eqs. (16)-(17) on the same rows, one step per frame:
   Sigma_k = Sigma_{k-1} + (1 - gamma^-2) G_k^T G_k, theta_k = theta_{k-1} - Sigma_k^-1 G_k^T r_k.
 * EKF, eqs. (11)-(14) on the augmented state (U, theta): with no dynamics between
@@ -266,6 +270,74 @@ def identify_static_ls(problem: StaticProblem, settings: IdentifierSettings, *, 
     return IdentificationResult("ls", theta, theta[None, :], diagnostics, settings.to_dict())
 
 
+OUTPUT_LS_DAMPING = 1e-3  # Levenberg-Marquardt's first damping, relative to diag(A)
+OUTPUT_LS_REJECTIONS = 12  # damping increases per iteration before LS stops
+
+
+def _output_misfit(problem: StaticProblem, theta: np.ndarray, y: np.ndarray, r_inv: float, *, tangent: bool):
+    """(F, g, chi^2) of the output error at theta: F = sum r_inv H^T H, g = sum r_inv H^T (y - h);
+    without ``tangent`` only chi^2 (F and g None)."""
+    model = StaticModel(problem, theta)
+    ne = problem.n_elements
+    F = np.zeros((ne, ne)) if tangent else None
+    g = np.zeros(ne) if tangent else None
+    chi2 = 0.0
+    for k in problem.frames:
+        if tangent:
+            h, H = model.predict(k)
+            F += r_inv * gram(H)
+            g += r_inv * (H.T @ (y[k] - h))
+        else:
+            h = model.displacement(k)[model.rows]
+        chi2 += r_inv * float((y[k] - h) @ (y[k] - h))
+    return F, g, chi2
+
+
+def identify_static_output_ls(problem: StaticProblem, settings: IdentifierSettings, *, progress=None) -> IdentificationResult:
+    """LS on the output error with the filters' prior (module docstring), Levenberg-Marquardt."""
+    ne = problem.n_elements
+    sigma_u = displacement_noise_std(problem, settings)
+    r_inv = 1.0 / sigma_u**2
+    Lambda0 = (settings.prior_std * settings.theta0) ** -2 * spatial_prior_precision(problem.model.mesh.centroids(),
+                                                                                      settings.prior_length)
+    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
+    y = measured_rows(problem)
+    theta0 = np.full(ne, float(settings.theta0))
+    theta = theta0.copy()
+    F, g, chi2 = _output_misfit(problem, theta, y, r_inv, tangent=True)
+    damping = OUTPUT_LS_DAMPING
+    history = []
+    diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u, "ls_residual": "output"}
+    for it in range(settings.max_iterations):
+        A = F + Lambda0
+        rhs = g - Lambda0 @ (theta - theta0)
+        objective = chi2 + (theta - theta0) @ Lambda0 @ (theta - theta0)
+        for _ in range(OUTPUT_LS_REJECTIONS):
+            candidate = np.clip(theta + la.solve(A + damping * np.diag(np.diag(A)), rhs, assume_a="pos"), lo, hi)
+            _, _, chi2_c = _output_misfit(problem, candidate, y, r_inv, tangent=False)
+            if chi2_c + (candidate - theta0) @ Lambda0 @ (candidate - theta0) < objective:
+                damping = max(damping / 3.0, 1e-9)
+                break
+            damping *= 4.0
+        else:
+            break  # no descent along ever shorter steps: converged
+        moved = np.linalg.norm(candidate - theta)
+        theta = candidate
+        F, g, chi2 = _output_misfit(problem, theta, y, r_inv, tangent=True)
+        history.append(theta.copy())
+        diagnostics["iterations"] = it + 1
+        if progress is not None:
+            progress(it + 1, settings.max_iterations)
+        if moved <= 1e-4 * np.linalg.norm(theta):
+            break
+    reason = check_estimate(theta, int(problem.frames[-1]), 0)
+    diagnostics.update(diverged=bool(reason), reason=reason, chi2_per_measurement=chi2 / (len(problem.frames) * len(y[0])))
+    std = error_std(la.cho_solve(la.cho_factor(F + Lambda0), np.eye(ne)), Lambda0, theta - theta0)
+    diagnostics["at_bounds"] = int(np.count_nonzero((theta <= lo) | (theta >= hi)))
+    history = np.array(history) if history else theta[None, :]
+    return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict(), std)
+
+
 def identify_static_fsdi(problem: StaticProblem, settings: IdentifierSettings, *, progress=None) -> IdentificationResult:
     ne = problem.n_elements
     theta = np.full(ne, float(settings.theta0))
@@ -389,6 +461,8 @@ def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, p
 def identify_static(method: str, problem: StaticProblem, settings: IdentifierSettings, *, progress=None) -> IdentificationResult:
     """Run one identifier (``"ls"``, ``"fsdi"``, ``"ekf"``, ``"npfsi"``) on a quasi-static problem."""
     if method == "ls":
+        if settings.ls_residual == "output":
+            return identify_static_output_ls(problem, settings, progress=progress)
         return identify_static_ls(problem, settings, progress=progress)
     if method == "fsdi":
         return identify_static_fsdi(problem, settings, progress=progress)

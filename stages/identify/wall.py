@@ -44,6 +44,7 @@ def identifier_settings(settings: dict) -> IdentifierSettings:
         bounds=tuple(settings["bounds"]),
         prior_length=settings["prior_length_mm"],
         model_error=settings["model_error"],
+        ls_residual=settings.get("ls_residual", "equation"),
     )
 
 
