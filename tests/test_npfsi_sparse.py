@@ -56,6 +56,20 @@ def test_sparse_npfsi_gives_the_dense_estimates_history_and_std_to_1e_8(rect_30d
     assert relative(result.posterior_std, reference.posterior_std) < 1e-7
 
 
+@pytest.mark.parametrize("prior", ["smooth", "tv"])
+def test_sparse_npfsi_keeps_the_spatial_prior_and_equals_the_dense_one(rect_30db, prior):
+    """The graph-Laplacian and TV priors enter Sigma(0) sparse; TV's IRLS passes as on the dense path."""
+    settings = dataclasses.replace(MEASURED, prior=prior, prior_weight=100.0)
+    assert choose_path(settings) == "sparse"
+    reference = identify_npfsi(rect_30db, dense(settings))
+    result = identify_npfsi(rect_30db, settings)
+    assert result.diagnostics["path"] == "sparse" and result.diagnostics["prior_weight"] == 100.0
+    assert result.history.shape == reference.history.shape
+    assert relative(result.E, reference.E) < 1e-8
+    assert relative(result.history, reference.history) < 1e-8
+    assert relative(result.posterior_std, reference.posterior_std) < 1e-7
+
+
 def test_sparse_npfsi_restarts_each_pass_as_the_dense_one(small_problem):
     settings = dataclasses.replace(MEASURED, passes=2)
     reference = identify_npfsi(small_problem, dense(settings))
@@ -163,7 +177,7 @@ def test_sparse_hermite_least_squares_equals_the_dense_pseudo_inverse_solution(h
 
 def test_options_the_sparse_path_lacks_keep_auto_on_the_dense_path():
     fields = {f.name for f in dataclasses.fields(IdentifierSettings)}
-    for name, value in (("prior", "smooth"), ("robust", True), ("log_modulus", True), ("initial_state", "rest")):
+    for name, value in (("robust", True), ("log_modulus", True), ("initial_state", "rest")):
         if name not in fields:
             continue
         with pytest.warns(DensePathWarning, match=name):

@@ -98,7 +98,10 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from stages.identify.ekf import TV_PASSES
+from stages.identify.ls_regularised import filter_prior_weight
 from stages.identify.npfsi import DEFAULT_PASSES, ExistenceError
+from stages.identify.priors import parameter_information
 from stages.identify.problem import DiscreteForm, IdentificationProblem
 from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
 
@@ -110,9 +113,10 @@ class DensePathWarning(UserWarning):
 
 
 # Options of the filters that this path does not implement, with the value it implements.
-# (They would keep the structure: a sparse graph-Laplacian Q0, Huber weights on a diagonal
-# R^-1, theta0 exp(phi) scaling the columns of Gamma, a known initial state in Sxx(0).)
-NOT_IMPLEMENTED = {"prior": "none", "robust": False, "log_modulus": False, "initial_state": "measured"}
+# (They would keep the structure: Huber weights on a diagonal R^-1, theta0 exp(phi) scaling
+# the columns of Gamma, a known initial state in Sxx(0).) The spatial priors are implemented:
+# their Q0 has the pattern of edge-sharing neighbours, inside Stt's element adjacency.
+NOT_IMPLEMENTED = {"robust": False, "log_modulus": False, "initial_state": "measured"}
 
 
 def structure_breaker(settings: IdentifierSettings) -> str:
@@ -481,10 +485,17 @@ def identify_npfsi_sparse(
     history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": [sigma_u, sigma_v], "path": "sparse", "negative_updates": 0}
     factor = None
-    passes = settings.passes or DEFAULT_PASSES
+    weight, weight_source = filter_prior_weight(problem, settings)
+    if weight is not None:
+        diagnostics.update(prior_weight=weight, prior_weight_source=weight_source)
+    tv = settings.prior == "tv"
+    passes = settings.passes or (TV_PASSES if tv else DEFAULT_PASSES)
     for p in range(passes):
-        z = np.concatenate([problem.measurement(0), theta])
-        info = initial_information(problem, settings, r_inv, pattern)
+        # As the dense path: TV passes are IRLS, restarting at theta0 with the latest estimate's weights.
+        start = np.full(ne, float(settings.theta0)) if tv else theta
+        z = np.concatenate([problem.measurement(0), start])
+        Q0 = parameter_information(problem.model.mesh, settings, weight, theta if tv and p else None)
+        info = initial_information(problem, settings, r_inv, pattern, Q0)
         for k in range(problem.n_frames):
             try:
                 z, info, factor = sparse_npfsi_update(
