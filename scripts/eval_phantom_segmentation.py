@@ -20,6 +20,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.phantom import make_phantom  # noqa: E402
+from stages.report import dice  # noqa: E402
 from stages.segment import segment  # noqa: E402
 
 CASES = [
@@ -31,9 +32,6 @@ CASES = [
     dict(seed=26, realistic=True, infarct_center_deg=250.0, shape_irregularity=0.08),
 ]
 
-
-def dice(a: np.ndarray, b: np.ndarray) -> float:
-    return float(2 * (a & b).sum() / max(a.sum() + b.sum(), 1))
 
 
 def main(argv=None) -> int:

@@ -25,6 +25,7 @@ from skimage.draw import polygon2mask
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from stages.report import dice  # noqa: E402
 from stages.segment import segment  # noqa: E402
 from stages.track import track_flow  # noqa: E402
 
@@ -50,9 +51,6 @@ def contour(data: Path, number: int, kind: str) -> np.ndarray | None:
     path = data / "contours" / f"{kind}-contours" / f"IM-0001-{number:04d}-{kind}contour-manual.txt"
     return np.loadtxt(path) if path.exists() else None
 
-
-def dice(a, b) -> float:
-    return float(2 * (a & b).sum() / max(a.sum() + b.sum(), 1))
 
 
 def mean_contour_distance(a: np.ndarray, b: np.ndarray) -> float:

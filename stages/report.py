@@ -143,6 +143,11 @@ def _median_ratio(stiffness_map, in_infarct, remote) -> float:
     return float(np.median(stiffness_map[in_infarct]) / np.median(stiffness_map[remote]))
 
 
+def dice(a: np.ndarray, b: np.ndarray) -> float:
+    """Dice overlap 2 |a & b| / (|a| + |b|) of two boolean masks of one shape (0 when both are empty)."""
+    return float(2 * (a & b).sum() / max(a.sum() + b.sum(), 1))
+
+
 def roc_auc(scores, positive) -> float:
     """Area under the ROC curve of ``scores`` for the labels ``positive``, ties counted as 1/2.
 

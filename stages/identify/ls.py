@@ -45,21 +45,33 @@ def pseudo_inverse(N: np.ndarray, rtol: float = 1e-10):
     return (lambda x: V @ (inv_w * (V.T @ x))), int(np.count_nonzero(~keep))
 
 
-def hermite_least_squares(form: DiscreteForm, theta0: np.ndarray):
-    """Linear LS with Hermite quadrature: (theta, n_null)."""
+def hermite_normal_equations(form: DiscreteForm):
+    """(N, c, rows) of the stacked Hermite regression rows: N = sum_k A_k^T A_k (sparse, (Ne, Ne)),
+    c = sum_k A_k^T b_k (Ne,) and the rows [(A_k, b_k)]."""
     ne = form.problem.n_elements
-    N = np.zeros((ne, ne))
+    N = sp.csr_matrix((ne, ne))
     c = np.zeros(ne)
     rows = []
     for k in range(form.problem.n_frames - 1):
         A, b = form.regression(k)
-        N += (A.T @ A).toarray()
+        N = N + (A.T @ A)
         c += A.T @ b
         rows.append((A, b))
-    solve, n_null = pseudo_inverse(N)
+    return N, c, rows
+
+
+def refined_solution(solve, N, c: np.ndarray, rows: list, theta0: np.ndarray) -> np.ndarray:
+    """theta0 + N^+ (c - N theta0) with ``solve`` = N^+, then one refinement step on the stacked residual."""
     theta = theta0 + solve(c - N @ theta0)
-    theta = theta + solve(sum(A.T @ (b - A @ theta) for A, b in rows))
-    return theta, n_null
+    return theta + solve(sum(A.T @ (b - A @ theta) for A, b in rows))
+
+
+def hermite_least_squares(form: DiscreteForm, theta0: np.ndarray):
+    """Linear LS with Hermite quadrature: (theta, n_null)."""
+    N, c, rows = hermite_normal_equations(form)
+    N = N.toarray()
+    solve, n_null = pseudo_inverse(N)
+    return refined_solution(solve, N, c, rows, theta0), n_null
 
 
 def gauss_newton_step(form: DiscreteForm, theta: np.ndarray, substeps: int):

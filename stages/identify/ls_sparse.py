@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from stages.identify.ls import hermite_normal_equations, refined_solution
 from stages.identify.npfsi_sparse import factor_positive_definite
 from stages.identify.problem import DiscreteForm
 
@@ -73,17 +74,7 @@ def sparse_pseudo_inverse(N: sp.spmatrix, rtol: float = RTOL):
 
 def sparse_hermite_least_squares(form: DiscreteForm, theta0: np.ndarray):
     """``ls.hermite_least_squares`` with sparse normal equations: (theta, n_null)."""
-    ne = form.problem.n_elements
-    N = sp.csr_matrix((ne, ne))
-    c = np.zeros(ne)
-    rows = []
-    for k in range(form.problem.n_frames - 1):
-        A, b = form.regression(k)
-        N = N + (A.T @ A)
-        c += A.T @ b
-        rows.append((A, b))
+    N, c, rows = hermite_normal_equations(form)
     N = (0.5 * (N + N.T)).tocsr()
     solve, n_null = sparse_pseudo_inverse(N)
-    theta = theta0 + solve(c - N @ theta0)
-    theta = theta + solve(sum(A.T @ (b - A @ theta) for A, b in rows))
-    return theta, n_null
+    return refined_solution(solve, N, c, rows, theta0), n_null

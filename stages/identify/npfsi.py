@@ -85,6 +85,12 @@ class ExistenceError(RuntimeError):
     """The H-infinity existence condition Sigma > 0 failed."""
 
 
+def existence_failure(frame: int, pass_index: int) -> str:
+    """The diagnostics' reason when the existence condition fails at ``frame`` of pass ``pass_index`` (from 0)."""
+    return (f"H-infinity existence condition Sigma > 0 failed at frame {frame} of pass {pass_index + 1}: "
+            "raise gamma or lower error_weight")
+
+
 DEFAULT_PASSES = 1
 
 
@@ -214,11 +220,7 @@ def identify_npfsi(
             try:
                 z, Sigma_post, factor = npfsi_update(z, Sigma, y, R_inv_k, error_weight, q_form=settings.q_form)
             except ExistenceError:
-                diagnostics.update(
-                    diverged=True,
-                    reason=f"H-infinity existence condition Sigma > 0 failed at frame {k} of pass {p + 1}: "
-                    "raise gamma or lower error_weight",
-                )
+                diagnostics.update(diverged=True, reason=existence_failure(k, p))
                 break
             diagnostics["negative_updates"] += int(not settings.log_modulus and z[nx:].min() <= 0)
             z[nx:] = np.clip(z[nx:], lo, hi)

@@ -100,7 +100,7 @@ import scipy.sparse.linalg as spla
 
 from stages.identify.ekf import TV_PASSES
 from stages.identify.ls_regularised import filter_prior_weight
-from stages.identify.npfsi import DEFAULT_PASSES, ExistenceError
+from stages.identify.npfsi import DEFAULT_PASSES, ExistenceError, existence_failure
 from stages.identify.priors import parameter_information
 from stages.identify.problem import DiscreteForm, IdentificationProblem
 from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
@@ -502,11 +502,7 @@ def identify_npfsi_sparse(
                     z, info, problem.measurement(k), r_inv, error_weight, pattern, q_form=settings.q_form
                 )
             except ExistenceError:
-                diagnostics.update(
-                    diverged=True,
-                    reason=f"H-infinity existence condition Sigma > 0 failed at frame {k} of pass {p + 1}: "
-                    "raise gamma or lower error_weight",
-                )
+                diagnostics.update(diverged=True, reason=existence_failure(k, p))
                 break
             diagnostics["negative_updates"] += int(z[nx:].min() <= 0)
             z[nx:] = np.clip(z[nx:], lo, hi)

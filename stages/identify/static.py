@@ -397,7 +397,7 @@ def gram(H: np.ndarray) -> np.ndarray:
 
 def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, progress) -> IdentificationResult:
     """EKF and NPFSI in information form (see the module docstring)."""
-    from stages.identify.npfsi import ExistenceError
+    from stages.identify.npfsi import ExistenceError, existence_failure
 
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
@@ -434,8 +434,7 @@ def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, p
                     innovation = y[k] - h - H @ (prior - estimate)
                     estimate = np.clip(prior + la.cho_solve(factor, r_inv * (H.T @ innovation)), lo, hi)
             except ExistenceError:
-                diagnostics.update(diverged=True, reason=f"H-infinity existence condition Sigma > 0 failed at frame {k} "
-                                   f"of pass {p + 1}: raise gamma or lower error_weight")
+                diagnostics.update(diverged=True, reason=existence_failure(int(k), p))
                 break
             except la.LinAlgError:
                 diagnostics.update(diverged=True, reason=f"information matrix lost positive definiteness at frame {k}")
