@@ -142,16 +142,10 @@ def identify_ls_regularised(
             Qd = np.zeros((ne, ne))
         A, rhs = F + Qd, g - Qd @ offset
         objective = chi2 + offset @ Qd @ offset
-        for _ in range(MAX_REJECTIONS + 1):
-            damped = A + damping * np.diag(np.diag(A))
-            step = la.solve(damped, rhs, assume_a="pos") if regularised else pseudo_inverse(damped)[0](rhs)
-            candidate = np.clip(theta + step, lo, hi)
-            _, _, chi2_c = normal_equations(candidate, sensitivities=False)
-            if chi2_c + (candidate - theta0) @ Qd @ (candidate - theta0) < objective:
-                damping = max(damping / 3.0, DAMPING_FLOOR)
-                break
-            damping *= 4.0
-        else:
+        criterion = lambda c: normal_equations(c, sensitivities=False)[2] + (c - theta0) @ Qd @ (c - theta0)
+        candidate, damping = damped_step(A, rhs, theta, objective, criterion, damping, (lo, hi), tries=MAX_REJECTIONS + 1,
+                                         solve=None if regularised else (lambda M, r: pseudo_inverse(M)[0](r)))
+        if candidate is None:
             break  # no descent even along short damped steps: converged to the data's floor
         moved = np.linalg.norm(candidate - theta)
         theta = candidate
@@ -178,6 +172,25 @@ def identify_ls_regularised(
     diagnostics["at_bounds"] = int(np.count_nonzero((theta <= lo) | (theta >= hi)))
     history = np.array(history) if history else theta[None, :]
     return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict(), np.sqrt(cov_diag))
+
+
+def damped_step(A: np.ndarray, rhs: np.ndarray, theta: np.ndarray, objective: float, criterion, damping: float,
+                bounds: tuple, *, tries: int, solve=None):
+    """One Levenberg-Marquardt step: (candidate, damping), candidate None when no descent.
+
+    Solves (A + mu diag(A)) d = rhs (``solve(M, r)``, by default a positive-definite solve),
+    projects theta + d onto ``bounds`` (lo, hi) and accepts it when ``criterion(candidate)`` is
+    below ``objective`` (mu / 3 then, floored at DAMPING_FLOOR); otherwise mu * 4 and again, at most
+    ``tries`` solves.
+    """
+    for _ in range(tries):
+        damped = A + damping * np.diag(np.diag(A))
+        step = la.solve(damped, rhs, assume_a="pos") if solve is None else solve(damped, rhs)
+        candidate = np.clip(theta + step, *bounds)
+        if criterion(candidate) < objective:
+            return candidate, max(damping / 3.0, DAMPING_FLOOR)
+        damping *= 4.0
+    return None, damping
 
 
 def filter_prior_weight(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float | None, str]:

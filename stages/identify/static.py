@@ -56,6 +56,7 @@ import scipy.sparse.linalg as spla
 from stages.fem.assembly import ElasticModel, pressure_load
 from stages.fem.mesh import boundary_edges, edges_within
 from stages.identify.ls import pseudo_inverse
+from stages.identify.ls_regularised import DAMPING_START, STEP_TOLERANCE, damped_step
 from stages.identify.priors import error_std
 from stages.identify.problem import estimate_noise_std
 from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate
@@ -270,8 +271,7 @@ def identify_static_ls(problem: StaticProblem, settings: IdentifierSettings, *, 
     return IdentificationResult("ls", theta, theta[None, :], diagnostics, settings.to_dict())
 
 
-OUTPUT_LS_DAMPING = 1e-3  # Levenberg-Marquardt's first damping, relative to diag(A)
-OUTPUT_LS_REJECTIONS = 12  # damping increases per iteration before LS stops
+OUTPUT_LS_TRIES = 12  # Levenberg-Marquardt solves per iteration before LS stops
 
 
 def _output_misfit(problem: StaticProblem, theta: np.ndarray, y: np.ndarray, r_inv: float, *, tangent: bool):
@@ -305,21 +305,15 @@ def identify_static_output_ls(problem: StaticProblem, settings: IdentifierSettin
     theta0 = np.full(ne, float(settings.theta0))
     theta = theta0.copy()
     F, g, chi2 = _output_misfit(problem, theta, y, r_inv, tangent=True)
-    damping = OUTPUT_LS_DAMPING
+    damping = DAMPING_START
     history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u, "ls_residual": "output"}
+    criterion = lambda c: _output_misfit(problem, c, y, r_inv, tangent=False)[2] + (c - theta0) @ Lambda0 @ (c - theta0)
     for it in range(settings.max_iterations):
-        A = F + Lambda0
-        rhs = g - Lambda0 @ (theta - theta0)
         objective = chi2 + (theta - theta0) @ Lambda0 @ (theta - theta0)
-        for _ in range(OUTPUT_LS_REJECTIONS):
-            candidate = np.clip(theta + la.solve(A + damping * np.diag(np.diag(A)), rhs, assume_a="pos"), lo, hi)
-            _, _, chi2_c = _output_misfit(problem, candidate, y, r_inv, tangent=False)
-            if chi2_c + (candidate - theta0) @ Lambda0 @ (candidate - theta0) < objective:
-                damping = max(damping / 3.0, 1e-9)
-                break
-            damping *= 4.0
-        else:
+        candidate, damping = damped_step(F + Lambda0, g - Lambda0 @ (theta - theta0), theta, objective, criterion,
+                                         damping, (lo, hi), tries=OUTPUT_LS_TRIES)
+        if candidate is None:
             break  # no descent along ever shorter steps: converged
         moved = np.linalg.norm(candidate - theta)
         theta = candidate
@@ -328,7 +322,7 @@ def identify_static_output_ls(problem: StaticProblem, settings: IdentifierSettin
         diagnostics["iterations"] = it + 1
         if progress is not None:
             progress(it + 1, settings.max_iterations)
-        if moved <= 1e-4 * np.linalg.norm(theta):
+        if moved <= STEP_TOLERANCE * np.linalg.norm(theta):
             break
     reason = check_estimate(theta, int(problem.frames[-1]), 0)
     diagnostics.update(diverged=bool(reason), reason=reason, chi2_per_measurement=chi2 / (len(problem.frames) * len(y[0])))
