@@ -15,16 +15,21 @@ trabeculae in the pool, bright fat, coil shading), not only for phantoms:
 3. Along rays from the pool's centre the blood's level and the wall's are measured per ray and
    smoothed around the ring (coil shading). The endocardium is moved out from the pool's
    half-way edge to where the fall to the wall is complete (expert contours lie on the wall side
-   of the blurred edge, trabeculae inside). The epicardium is where the profile first leaves the
-   wall's band: up towards the blood's level (right ventricle, fat), or down past half-way to the
-   image's dark floor for a run (lung, air; a thin dark line at a fat border is not yet outside),
+   of the blurred edge, trabeculae inside), less the share of the fall's width that a sharp edge
+   would show after our own processing (measured on a sharp disc, ``sharp_edge_width``): on a
+   sharp edge that is the edge itself, on a broad trabeculated one the end of the fall. Inward
+   dents narrower than a papillary muscle are bridged. The epicardium is where the profile first
+   leaves the wall's band: up towards the blood's level (right ventricle, fat), or down past
+   half-way to the image's dark floor for a run (lung, air); a thin dark line is not yet outside,
+   unless brighter tissue follows it (the chemical-shift line at a fat border is the border),
    searched between
    ``min_thickness_mm`` and ``max_thickness_mm``; rays with no exit or an implausible one take
    the median thickness. The wall's level is first taken just outside the pool, then re-measured
    over the wall so found (trabeculae brighten the first guess, which lets the contours stop
    short), and both contours sought again. Both radii are smoothed around the ring (circular
    median, then a truncated Fourier series). Dark lines thinner than a few pixels (tags) are
-   first filled by a grey closing.
+   first filled by a grey closing; in the image where the edges are sought only when the
+   sequence is tagged (``tag_peak``), since the closing would fill the chemical-shift line too.
 """
 from __future__ import annotations
 
@@ -62,13 +67,18 @@ class SegmentSettings:
     endo_outer_fraction, endo_shift_mm, endo_wall_percentile: the endocardium is moved out from
     the pool's half-way edge to where the profile has come down to within endo_outer_fraction of
     the blood-wall contrast above the wall's endo_wall_percentile (the brighter part of a wall
-    textured by tags or noise, so that it does not pass for pool), less the distance our own
-    edge smoothing adds to that point, at most endo_shift_mm: expert contours lie on the wall side
-    of the blurred edge with the trabeculae inside (endo_shift_mm 0 disables it); dark_run_mm: the
-    length of dark beyond the wall that means lung or air rather than a thin dark line;
-    leak_roundness, leak_margin_mm: a pool less round than this fraction of the cycle's roundest
-    is taken to leak and is bounded by that roundest pool dilated by leak_margin_mm (see
-    ``pool_bounds``; leak_roundness 0 disables the test)."""
+    textured by tags or noise, so that it does not pass for pool), less the distance that blur of
+    known origin (our smoothing and sampling, a pixel's partial volume) adds to that point, at most
+    endo_shift_mm: expert contours lie on the wall side of the blurred edge with the trabeculae
+    inside (endo_shift_mm 0 disables it); papillary_width_mm: inward dents of the endocardium
+    narrower than this arc (a papillary muscle, about 1-1.5 cm across, with its margins) are
+    bridged, as expert contours include the papillary muscles in the pool (0 disables it);
+    dark_run_mm: the length of dark beyond the wall that means lung or air rather than a thin dark
+    line; leak_roundness, leak_margin_mm: a pool less round than this fraction of the cycle's
+    roundest is taken to leak and is bounded by that roundest pool dilated by leak_margin_mm (see
+    ``pool_bounds``; leak_roundness 0 disables the test); tag_peak_ratio: a sequence whose first
+    frame's spectrum peaks this many times above its median at a tag-like period (``tag_peak``)
+    is taken as tagged, and only then is the image in which the edges are sought line-removed."""
 
     smoothing_mm: float = 1.5
     ray_step_px: float = 0.25
@@ -86,6 +96,8 @@ class SegmentSettings:
     dark_run_mm: float = 3.0
     leak_roundness: float = 0.8
     leak_margin_mm: float = 3.0
+    papillary_width_mm: float = 20.0
+    tag_peak_ratio: float = 100.0
 
     def __post_init__(self):
         if self.smoothing_mm < 0 or self.ray_step_px <= 0 or self.line_removal_mm < 0 or self.opening_mm < 0:
@@ -102,6 +114,8 @@ class SegmentSettings:
             raise ValueError("endo_shift_mm and dark_run_mm must be >= 0")
         if not 0 <= self.leak_roundness <= 1 or self.leak_margin_mm < 0:
             raise ValueError("leak_roundness must lie in [0, 1] and leak_margin_mm be >= 0")
+        if self.papillary_width_mm < 0 or self.tag_peak_ratio < 0:
+            raise ValueError("papillary_width_mm and tag_peak_ratio must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -212,15 +226,36 @@ def grow_pool(image: np.ndarray, center_rc, settings: SegmentSettings, spacing_m
     return out
 
 
-def _prepare(image: np.ndarray, settings: SegmentSettings, spacing_mm: float, smoothing_mm: float | None = None):
+def _prepare(image: np.ndarray, settings: SegmentSettings, spacing_mm: float, smoothing_mm: float | None = None,
+             line_removal_mm: float | None = None):
     image = np.asarray(image, dtype=np.float64)
-    radius = int(round(settings.line_removal_mm / spacing_mm))
+    radius = int(round((settings.line_removal_mm if line_removal_mm is None else line_removal_mm) / spacing_mm))
     if radius > 0:
         # Grey closing fills dark lines thinner than the disk (tag lines) and keeps the
         # edges of regions wider than it (pool, wall).
         image = ndimage.grey_closing(image, footprint=disk(radius).astype(bool))
     sigma = settings.smoothing_mm if smoothing_mm is None else smoothing_mm
     return ndimage.gaussian_filter(image, sigma / spacing_mm)
+
+
+def tag_peak(image: np.ndarray, spacing_mm: float, periods_mm=(3.0, 12.0)) -> float:
+    """How strongly an image (H, W) is periodic at a tag-like spacing: the largest power in its
+    spectrum at periods between ``periods_mm``, over the median power at the same spatial
+    frequency (all directions). A SPAMM grid gives a sharp peak of hundreds or thousands;
+    anatomy, noise and coil shading a smooth spectrum, a few tens at most."""
+    image = np.asarray(image, dtype=np.float64)
+    image = (image - image.mean()) * np.outer(np.hanning(image.shape[0]), np.hanning(image.shape[1]))
+    power = np.abs(np.fft.fft2(image)) ** 2
+    fy, fx = np.fft.fftfreq(image.shape[0], spacing_mm), np.fft.fftfreq(image.shape[1], spacing_mm)
+    frequency = np.hypot(fy[:, None], fx[None, :])
+    edges = np.linspace(1 / periods_mm[1], 1 / periods_mm[0], 21)
+    shells = np.digitize(frequency, edges)
+    ratio = 0.0
+    for shell in range(1, len(edges)):
+        values = power[shells == shell]
+        if values.size:
+            ratio = max(ratio, float(values.max() / max(np.median(values), 1e-300)))
+    return ratio
 
 
 def roundness(mask: np.ndarray) -> float:
@@ -265,23 +300,98 @@ def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(),
     return int(best[0]), int(best[1])
 
 
+def fall_width(profiles: np.ndarray, radii: np.ndarray, r_pool: np.ndarray, blood: np.ndarray, wall: np.ndarray,
+               spacing_mm: float) -> float:
+    """Median over the rays of the distance (px) over which the profile (N_ANGLES, R) falls from
+    a quarter to three quarters of the way from ``blood`` to ``wall`` (N_ANGLES,) about the pool's
+    edge ``r_pool`` (N_ANGLES,): 1.349 sigma for a Gaussian-blurred step; NaN if no ray has both."""
+    contrast = (blood - wall)[:, None]
+    start = radii[None] >= (r_pool - 3.0 / spacing_mm)[:, None]
+    deep = start & (profiles <= blood[:, None] - 0.75 * contrast)
+    i75 = np.argmax(deep, axis=1)
+    index = np.arange(profiles.shape[1])[None]
+    shallow = start & (index < i75[:, None]) & (profiles >= blood[:, None] - 0.25 * contrast)
+    has = deep.any(axis=1) & shallow.any(axis=1)
+    if not has.any():
+        return float("nan")
+    i25 = profiles.shape[1] - 1 - np.argmax(shallow[:, ::-1], axis=1)
+    rows = np.flatnonzero(has)
+    return float(np.median(crossing_radius(profiles[rows], radii, i75[rows], blood[rows] - 0.75 * (blood - wall)[rows])
+                           - crossing_radius(profiles[rows], radii, i25[rows] + 1, blood[rows] - 0.25 * (blood - wall)[rows])))
+
+
+def crossing_radius(profiles: np.ndarray, radii: np.ndarray, index: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """Radius (n,) px at which each profile (n, R) crosses ``level`` (n,) between samples
+    ``index - 1`` and ``index`` (n,), interpolated linearly (finer than the ray step)."""
+    index = np.clip(index, 1, profiles.shape[1] - 1)
+    rows = np.arange(len(index))
+    before, after = profiles[rows, index - 1], profiles[rows, index]
+    step = np.where(before != after, (before - level) / np.where(before != after, before - after, 1.0), 0.5)
+    return radii[index - 1] + np.clip(step, 0.0, 1.0) * (radii[index] - radii[index - 1])
+
+
+def sharp_edge_width(shape, center_xy, r_pool: np.ndarray, radii: np.ndarray, settings: SegmentSettings,
+                     spacing_mm: float) -> float:
+    """The ``fall_width`` (px) that a sharp-edged disc of the pool's median radius, at the same
+    centre and partial-volumed on the same pixel grid, shows after our edge smoothing and ray
+    sampling: the width of blur we add ourselves, measured the same way as the image's."""
+    radius = float(np.median(r_pool))
+    sub = 4
+    yy, xx = np.mgrid[:shape[0] * sub, :shape[1] * sub]
+    disc = (np.hypot((xx + 0.5) / sub - 0.5 - center_xy[0], (yy + 0.5) / sub - 0.5 - center_xy[1]) <= radius)
+    disc = disc.reshape(shape[0], sub, shape[1], sub).mean(axis=(1, 3))
+    disc = ndimage.gaussian_filter(disc, settings.edge_smoothing_mm / spacing_mm)
+    angles = np.linspace(0, 2 * np.pi, len(r_pool), endpoint=False)
+    xs = center_xy[0] + radii[None, :] * np.cos(angles)[:, None]
+    ys = center_xy[1] + radii[None, :] * np.sin(angles)[:, None]
+    profiles = ndimage.map_coordinates(disc, [ys.ravel(), xs.ravel()], order=1, mode="nearest").reshape(xs.shape)
+    ones = np.ones(len(r_pool))
+    return fall_width(profiles, radii, np.full(len(r_pool), radius), ones, 0 * ones, spacing_mm)
+
+
+def known_blur_share(profiles, radii, r_pool, blood, wall, known_width: float, spacing_mm: float) -> float:
+    """sigma_total - sigma_structure (px): how much of the edge's measured Gaussian width comes from
+    blur we know of (``known_width``: our smoothing, a pixel's partial volume, the ray sampling;
+    see ``sharp_edge_width``), the rest being the wall's own structure (trabeculae, the scanner's
+    point spread), which expert contours leave in the pool."""
+    scale = 2 * ndtri(0.75)
+    total = fall_width(profiles, radii, r_pool, blood, wall, spacing_mm) / scale
+    known = known_width / scale
+    if not np.isfinite(total):
+        return known
+    structure = np.sqrt(max(total**2 - known**2, 0.0))
+    return max(total - structure, 0.0)
+
+
 def endocardial_radii(profiles: np.ndarray, radii: np.ndarray, r_pool: np.ndarray, blood: np.ndarray,
-                      wall: np.ndarray, settings: SegmentSettings, spacing_mm: float) -> np.ndarray:
+                      wall: np.ndarray, settings: SegmentSettings, spacing_mm: float, known_width: float) -> np.ndarray:
     """Endocardial radii (N_ANGLES,) px: the pool's half-way edge ``r_pool`` (N_ANGLES,) moved out
     along ``profiles`` (N_ANGLES, R) to where the fall from ``blood`` to ``wall`` (N_ANGLES,) is
     complete but for ``endo_outer_fraction`` of it (an observer's contour lies on the wall side of
-    the blurred edge, trabeculae inside), less what our own edge smoothing adds, at most
-    ``endo_shift_mm``."""
+    the blurred edge, trabeculae inside), less the share of the edge's width that is blur of known
+    origin (``known_width``, px: see ``sharp_edge_width``), at most ``endo_shift_mm``; then dents
+    narrower than ``papillary_width_mm`` are bridged."""
     if settings.endo_shift_mm <= 0:
         return r_pool
     reach = (radii[None] >= r_pool[:, None]) & (radii[None] <= r_pool[:, None] + settings.endo_shift_mm / spacing_mm)
     low = reach & (profiles <= (wall + settings.endo_outer_fraction * (blood - wall))[:, None])
-    # Our own smoothing (Gaussian, edge_smoothing_mm) puts that point of a sharp step
-    # z sigma beyond the step: take it back, so that the contour is where the fall ends
-    # in the acquired image (on a phantom's sharp edge, the edge itself).
-    blur = ndtri(1 - settings.endo_outer_fraction) * settings.edge_smoothing_mm / spacing_mm
+    # The blur we add ourselves (smoothing, sampling) and a pixel's partial volume put that
+    # point of a sharp step z sigma_known beyond the step; a wider fall (trabeculae, the
+    # scanner's point spread) is the wall's structure and expert contours put it in the pool.
+    # So take back sigma_total - sigma_structure: on a sharp edge all of it (the geometric edge),
+    # on a broad one little (where the fall ends).
+    z = ndtri(1 - settings.endo_outer_fraction)
+    blur = z * known_blur_share(profiles, radii, r_pool, blood, wall, known_width, spacing_mm)
     crossing = np.where(low.any(axis=1), radii[np.argmax(low, axis=1)] - blur, r_pool)
-    return smooth_circular(np.maximum(crossing, r_pool))
+    radius = np.maximum(crossing, r_pool)
+    if settings.papillary_width_mm > 0:
+        # Papillary muscles and trabeculae attached to the wall only dent the contour inward;
+        # a closing in angle bridges dents narrower than a papillary muscle (its width as an
+        # angle at this radius), after a median that keeps single-ray spikes from being spread.
+        rays = settings.papillary_width_mm / spacing_mm / max(np.median(radius), 1.0) / (2 * np.pi / len(radius))
+        radius = ndimage.grey_closing(ndimage.median_filter(radius, size=15, mode="wrap"), size=max(1, int(round(rays))),
+                                      mode="wrap")
+    return smooth_circular(radius)
 
 
 def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, blood: np.ndarray,
@@ -294,12 +404,17 @@ def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, 
     band = (radii[None] > r_endo[:, None] + settings.min_thickness_mm / spacing_mm) & (
         radii[None] < r_endo[:, None] + settings.max_thickness_mm / spacing_mm)
     brighter = profiles > (wall + settings.bright_fraction * (blood - wall))[:, None]
-    # Lung or air stays dark; a thin dark line at the wall's edge (chemical shift at a fat
-    # border) still belongs to the wall, and the fat beyond it is found as brighter.
+    dark = profiles < (floor + settings.dark_fraction * (wall - floor))[:, None]
+    # Lung or air stays dark for a run; a dark line thinner than that inside the wall (noise,
+    # texture) is not yet outside. But one before a brighter layer is the border itself: the
+    # dark line of chemical shift between the wall and fat, where observers draw the epicardium.
     run = max(1, int(np.ceil(settings.dark_run_mm / spacing_mm / settings.ray_step_px)))
-    darker = run_starts(profiles < (floor + settings.dark_fraction * (wall - floor))[:, None], run)
-    leaves = band & (brighter | darker)
+    leaves = band & (brighter | run_starts(dark, run))
     found = leaves.any(axis=1)
+    first = np.argmax(leaves, axis=1)
+    line = band & dark & (np.arange(profiles.shape[1])[None] <= first[:, None])
+    at_fat = found & brighter[np.arange(len(first)), first] & line.any(axis=1)
+    leaves = np.where(at_fat[:, None], line, leaves)
     if found.mean() < 0.25:
         raise ValueError(
             f"frame {frame}: no myocardial ring around the blood pool (an epicardial edge along only "
@@ -348,8 +463,10 @@ def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame
     if not np.median(wall) - floor > 0.1 * (np.median(blood) - floor):
         raise ValueError(f"frame {frame}: nothing but background around the blood pool (no wall above the dark floor)")
 
+    known_width = sharp_edge_width(image.shape, (cx, cy), r_pool, radii, settings, spacing_mm)
+
     def contours(wall, wall_top):
-        r_endo = endocardial_radii(profiles, radii, r_pool, blood, wall_top, settings, spacing_mm)
+        r_endo = endocardial_radii(profiles, radii, r_pool, blood, wall_top, settings, spacing_mm, known_width)
         return r_endo, r_endo + wall_thickness(profiles, radii, r_endo, blood, wall, floor, settings, spacing_mm, frame)
 
     # The wall's level just outside the pool is a first guess (trabeculae brighten it, and the
@@ -396,7 +513,11 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
         if not np.isfinite(image).all() or np.ptp(image) <= 1e-12 * max(abs(float(image.max())), 1.0):
             raise ValueError(f"frame {t} is empty or constant: nothing to segment")
     frames = np.stack([_prepare(image, settings, spacing_mm) for image in magnitude])
-    sharp = np.stack([_prepare(image, settings, spacing_mm, settings.edge_smoothing_mm) for image in magnitude])
+    # The grey closing that fills tag lines would also fill the thin dark line (chemical shift)
+    # that marks the wall's border with fat: the edge image is closed only when tagged.
+    tagged = tag_peak(magnitude[0], spacing_mm) > settings.tag_peak_ratio
+    sharp = np.stack([_prepare(image, settings, spacing_mm, settings.edge_smoothing_mm, None if tagged else 0.0)
+                      for image in magnitude])
     if lv_center is None:
         center = locate_lv(frames, settings, spacing_mm=spacing_mm)
     else:

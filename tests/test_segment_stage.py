@@ -24,8 +24,8 @@ def dice(a, b):
     ],
 )
 def test_segmentation_dice_against_the_phantom_truth_in_every_frame(tmp_path, options, minimum):
-    # measured on these cases (8 frames, seed 5; min Dice): 0.975 (25 dB), 0.933 (tags), 0.926 (irregular,
-    # tags), 0.957 (15 dB), 0.925 (15 dB, tags, irregular); realistic surroundings (RV, fat, shading) 0.965
+    # measured on these cases (8 frames, seed 5; min Dice): 0.973 (25 dB), 0.931 (tags), 0.922 (irregular,
+    # tags), 0.974 (15 dB), 0.913 (15 dB, tags, irregular); realistic surroundings (RV, fat, shading) 0.969
     make_phantom(tmp_path / "s", frames=8, seed=5, **options)
     mag = np.stack([iio.imread(p) for p in sorted((tmp_path / "s" / "magnitude").glob("*.png"))]).astype(float)
     truth = np.load(tmp_path / "s" / "truth" / "myocardium_mask.npy")
