@@ -1,6 +1,6 @@
 """The pipeline end to end on the sample study and fresh phantoms: infarct scores per method.
 
-    python scripts/eval_pipeline.py [--out DIR] [--json FILE]
+    python scripts/eval_pipeline.py [--out DIR] [--json FILE] [--markdown FILE]
 
 Phantoms (besides the committed sample_data/phantom_default, infarct at 45 deg, 80 deg wide):
 other infarct positions and widths, a mildly irregular ring, one with real-looking surroundings
@@ -9,7 +9,8 @@ For each: all four identifiers on the tracked motion (the normal run), then NPFS
 with the reference mask and the phantom's true motion (``--use-mask --truth-motion``), which
 separates tracking error from identification error. And NPFSI and EKF once more on the tracked
 motion without the spatial prior (``prior_length_mm`` 0: the paper's independent elements), so
-that the prior's effect on the AUC is printed beside it (issue 8).
+that the prior's effect on the AUC is printed beside it (issue 8). And LS on the output error
+(``--ls-residual output``, method ``ls-output`` here) on the tracked and the true motion.
 
 Targets (issue 5): NPFSI and EKF auc >= 0.90 and ratio within 25 % of ratio_true on the
 tracked motion; auc >= 0.97 on the true motion. LS and FSDI are reported as they are.
@@ -36,6 +37,7 @@ PHANTOMS = {
 }
 METHODS = ("npfsi", "ekf", "ls", "fsdi")
 TARGET_METHODS = ("npfsi", "ekf")
+OUTPUT_LS = "ls-output"  # LS on the output error (--ls-residual output), reported beside the paper's LS
 
 
 def verdict(method: str, motion: str, infarct: dict) -> str:
@@ -48,11 +50,14 @@ def verdict(method: str, motion: str, infarct: dict) -> str:
 
 
 def runs() -> list[tuple[str, str, str, dict]]:
-    """(method, motion, prior, run options) of every run on one study."""
-    tracked = [(m, "tracked", "6 mm", {}) for m in METHODS]
-    truth = [(m, "truth", "6 mm", {"use_mask": True, "truth_motion": True}) for m in TARGET_METHODS]
-    no_prior = [(m, "tracked", "none", {"prior_length_mm": 0.0}) for m in TARGET_METHODS]
-    return tracked + truth + no_prior
+    """(method label, motion, prior, run options) of every run on one study."""
+    truth_motion = {"use_mask": True, "truth_motion": True}
+    output_ls = {"method": "ls", "ls_residual": "output"}
+    tracked = [(m, "tracked", "6 mm", {"method": m}) for m in METHODS]
+    truth = [(m, "truth", "6 mm", {"method": m, **truth_motion}) for m in TARGET_METHODS]
+    no_prior = [(m, "tracked", "none", {"method": m, "prior_length_mm": 0.0}) for m in TARGET_METHODS]
+    output = [(OUTPUT_LS, "tracked", "6 mm", output_ls), (OUTPUT_LS, "truth", "6 mm", {**output_ls, **truth_motion})]
+    return tracked + truth + no_prior + output
 
 
 def prior_effect(rows: list[dict]) -> list[str]:
@@ -61,7 +66,7 @@ def prior_effect(rows: list[dict]) -> list[str]:
     for study in dict.fromkeys(r["study"] for r in rows):
         for method in TARGET_METHODS:
             pick = {r["prior"]: r["auc"] for r in rows if r["study"] == study and r["method"] == method and r["motion"] == "tracked"}
-            lines.append(f"{study:<48}{method:<7} auc {pick['none']:.3f} without the prior -> {pick['6 mm']:.3f} with it"
+            lines.append(f"{study:<48}{method:<10} auc {pick['none']:.3f} without the prior -> {pick['6 mm']:.3f} with it"
                          + ("" if pick["6 mm"] > pick["none"] else "  (NOT raised)"))
     return lines
 
@@ -69,7 +74,7 @@ def prior_effect(rows: list[dict]) -> list[str]:
 def markdown_table(rows: list[dict]) -> str:
     """One line per study: auc / ratio (true ratio) for each method, motion and prior."""
     columns = ([(m, "tracked", "6 mm") for m in METHODS] + [(m, "truth", "6 mm") for m in TARGET_METHODS]
-               + [(m, "tracked", "none") for m in TARGET_METHODS])
+               + [(m, "tracked", "none") for m in TARGET_METHODS] + [(OUTPUT_LS, motion, "6 mm") for motion in ("tracked", "truth")])
     head = "| study | " + " | ".join(f"{m.upper()} {motion}" + (", no prior" if prior == "none" else "")
                                      for m, motion, prior in columns) + " |"
     lines = [head, "|---" * (len(columns) + 1) + "|"]
@@ -99,14 +104,14 @@ def main() -> int:
         studies[f"{name} ({params['infarct_center_deg']:g} deg, {params['infarct_width_deg']:g} deg, "
                 f"seed {params['seed']})"] = path
     rows = []
-    header = f"{'study':<48}{'method':<7}{'motion':<8}{'prior':<6}{'auc':>7}{'dice':>7}{'ratio':>7}{'true':>6}{'s':>6}  verdict"
+    header = f"{'study':<48}{'method':<10}{'motion':<8}{'prior':<6}{'auc':>7}{'dice':>7}{'ratio':>7}{'true':>6}{'s':>6}  verdict"
     print(header)
     print("-" * len(header))
     for label, path in studies.items():
-        for method, motion, prior, extra in runs():
+        for method, motion, prior, options in runs():
             out = work / "runs" / path.name / (f"{method}_{motion}" + ("_no_prior" if prior == "none" else ""))
             start = time.perf_counter()
-            run_pipeline(path, out, log=None, method=method, **extra)
+            run_pipeline(path, out, log=None, **options)
             seconds = time.perf_counter() - start
             report = json.loads((out / "report" / "report.json").read_text())
             infarct = report["infarct"]
@@ -114,7 +119,7 @@ def main() -> int:
                    "diverged": report["diverged"],
                    "verdict": verdict(method, motion, infarct) if prior != "none" else "reported"}
             rows.append(row)
-            print(f"{label:<48}{method:<7}{motion:<8}{prior:<6}{infarct['auc']:7.3f}{infarct['dice']:7.3f}{infarct['ratio']:7.2f}"
+            print(f"{label:<48}{method:<10}{motion:<8}{prior:<6}{infarct['auc']:7.3f}{infarct['dice']:7.3f}{infarct['ratio']:7.2f}"
                   f"{infarct['ratio_true']:6.2f}{seconds:6.1f}  {row['verdict']}"
                   + ("  (diverged: " + report["reason"] + ")" if report["diverged"] else ""), flush=True)
     print("\nThe spatial prior (prior_length_mm 6) against none, NPFSI and EKF on the tracked motion:")

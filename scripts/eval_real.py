@@ -1,6 +1,6 @@
 """Segmentation and tracking on the real patient (Sunnybrook SC-HF-I-1) against the expert contours.
 
-    python scripts/eval_real.py [--data DIR] [--figure FILE]
+    python scripts/eval_real.py [--data DIR] [--perturb]
 
 For every contoured slice: myocardium Dice at end-diastole (ED: the phase with an epicardial
 contour), endocardium Dice at ED and at end-systole (ES), fully automatic (the LV centre is
@@ -8,6 +8,11 @@ located by ``stages.segment.locate_lv``). Tracking: the ED endocardial contour c
 the image-motion tracker (``flow``: this study has no phase-contrast maps), Dice and mean contour
 distance against the expert ES contour, beside the Dice of the ED contour left in place. Targets (issue 6): median myocardium Dice >= 0.80,
 endocardium Dice >= 0.90, tracked-contour Dice >= 0.85.
+
+``--perturb`` also scores the segmentation on altered copies of the study, which stand in for
+other scanners and patients one cannot see here: resampled to 1.0 and 1.8 mm pixels (cubic,
+the expert contours scaled with them), with Rician noise of 5 % of the 99.5th percentile added,
+and with the intensities scaled by 0.3 and offset by 0.2 (medians over the slices).
 
 The study is read directly with pydicom here (slices grouped by SliceLocation, phases ordered
 by TriggerTime), so the script does not depend on the pipeline's DICOM loader.
@@ -61,17 +66,61 @@ def mean_contour_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.concatenate([da, db]).mean())
 
 
+PERTURBATIONS = {  # label: (zoom factor, Rician noise std, (gain, offset))
+    "as acquired": (1.0, 0.0, (1.0, 0.0)),
+    "resampled to 1.0 mm": (None, 0.0, (1.0, 0.0)),
+    "resampled to 1.8 mm": (None, 0.0, (1.0, 0.0)),
+    "Rician noise 5 %": (1.0, 0.05, (1.0, 0.0)),
+    "gain 0.3, offset 0.2": (1.0, 0.0, (0.3, 0.2)),
+}
+
+
+def perturbed_scores(data: Path, slices: dict) -> None:
+    """Median segmentation Dice over the contoured slices for each of ``PERTURBATIONS``."""
+    rng = np.random.default_rng(0)
+    print(f"\n{'segmentation of altered copies':<28} {'myo ED':>7} {'endo ED':>8} {'endo ES':>8} {'failed':>7}")
+    for label, (zoom, noise, (gain, offset)) in PERTURBATIONS.items():
+        rows, failed = [], 0
+        for numbers, frames, spacing in (slices[k] for k in sorted(slices)):
+            ed = next((n for n in numbers if contour(data, n, "o") is not None), None)
+            es = next((n for n in numbers if n != ed and contour(data, n, "i") is not None), None)
+            if ed is None or es is None:
+                continue
+            factor = zoom if zoom is not None else spacing / float(label.split()[-2])
+            images = np.stack([ndimage.zoom(f, factor, order=3) for f in frames]) if factor != 1 else frames
+            if noise > 0:
+                images = np.hypot(images + noise * rng.standard_normal(images.shape), noise * rng.standard_normal(images.shape))
+            images = gain * images + offset
+            shape = images.shape[1:]
+            # Pixel centres scale about -0.5 (the corner of the first pixel stays put).
+            masks = lambda n, kind: polygon2mask(shape, ((contour(data, n, kind) + 0.5) * factor - 0.5)[:, ::-1])  # noqa: E731
+            try:
+                seg = segment(images, spacing_mm=spacing / factor)
+            except ValueError:
+                rows.append((0.0, 0.0, 0.0))
+                failed += 1
+                continue
+            pool = lambda k: polygon2mask(shape, seg.endo[k][:, ::-1])  # noqa: E731
+            k_ed, k_es = numbers.index(ed), numbers.index(es)
+            rows.append((dice(seg.myocardium[k_ed], masks(ed, "o") & ~masks(ed, "i")), dice(pool(k_ed), masks(ed, "i")),
+                         dice(pool(k_es), masks(es, "i"))))
+        median = np.median(np.array(rows), axis=0)
+        print(f"{label:<28} {median[0]:7.3f} {median[1]:8.3f} {median[2]:8.3f} {failed:7d}", flush=True)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DATA)
+    parser.add_argument("--perturb", action="store_true", help="also score altered copies of the study (see the docstring)")
     args = parser.parse_args()
     if not (args.data / "dicom").is_dir():
         print(f"no real data at {args.data}; nothing to evaluate")
         return 0
+    slices = read_slices(args.data / "dicom")
     rows = []
     print(f"{'slice':>8} {'ED':>4} {'ES':>4} {'myo ED':>7} {'endo ED':>8} {'endo ES':>8} {'tracked':>8} {'dist mm':>8} "
           f"{'untracked':>9}")
-    for location, (numbers, frames, spacing) in sorted(read_slices(args.data / "dicom").items()):
+    for location, (numbers, frames, spacing) in sorted(slices.items()):
         ed = next((n for n in numbers if contour(args.data, n, "o") is not None), None)
         es = next((n for n in numbers if n != ed and contour(args.data, n, "i") is not None), None)
         if ed is None or es is None:
@@ -107,6 +156,8 @@ def main() -> int:
           f"{median[5]:9.3f}")
     print("targets: myocardium >= 0.80, endocardium >= 0.90, tracked >= 0.85 "
           "(untracked: the ED contour left in place, the baseline tracking must beat)")
+    if args.perturb:
+        perturbed_scores(args.data, slices)
     return 0
 
 
