@@ -1,7 +1,8 @@
 """The real patient (Sunnybrook SC-HF-I-1, ../shared/data): the LV is found and tracked.
 
 Skipped when the data folder is absent. Scores on every contoured slice are printed by
-``scripts/eval_real.py``; this test pins the mid-ventricular slice the pipeline reads by default.
+``scripts/eval_real.py``; these tests pin the mid-ventricular slice the pipeline reads by default,
+and the issue's segmentation targets over every contoured slice.
 """
 from pathlib import Path
 
@@ -63,3 +64,40 @@ def test_the_tracked_end_diastolic_endocardium_matches_the_expert_end_systolic_o
     # The ED contour left where it is already scores 0.87 here, so the target alone proves
     # little: the tracked contour must also be clearly closer than the untracked one.
     assert tracked >= static + 0.04
+
+
+def contoured_slices():
+    """[(image numbers in phase order, frames (T, H, W), spacing mm)] of the slices with expert contours."""
+    import pydicom
+
+    groups = {}
+    for path in (DATA / "dicom").glob("*.dcm"):
+        ds = pydicom.dcmread(path)
+        groups.setdefault(round(float(ds.SliceLocation), 3), []).append((float(ds.TriggerTime), int(path.stem), ds))
+    out = []
+    for items in groups.values():
+        items.sort(key=lambda item: item[0])
+        numbers = [item[1] for item in items]
+        if any((DATA / "contours" / "o-contours" / f"IM-0001-{n:04d}-ocontour-manual.txt").exists() for n in numbers):
+            frames = np.stack([item[2].pixel_array.astype(float) for item in items])
+            out.append((numbers, frames, float(items[0][2].PixelSpacing[0])))
+    return out
+
+
+def test_segmentation_meets_the_issue_targets_over_every_contoured_slice():
+    myocardium, endo_ed, endo_es = [], [], []
+    for numbers, frames, spacing in contoured_slices():
+        shape = frames.shape[1:]
+        ed = next(n for n in numbers if (DATA / "contours" / "o-contours" / f"IM-0001-{n:04d}-ocontour-manual.txt").exists())
+        es = next(n for n in numbers if n != ed
+                  and (DATA / "contours" / "i-contours" / f"IM-0001-{n:04d}-icontour-manual.txt").exists())
+        seg = segment(frames, spacing_mm=spacing)
+        pool = lambda n: polygon2mask(shape, seg.endo[numbers.index(n)][:, ::-1])  # noqa: E731
+        (_, inner), (_, outer), (_, inner_es) = expert(ed, "i", shape), expert(ed, "o", shape), expert(es, "i", shape)
+        myocardium.append(dice(seg.myocardium[numbers.index(ed)], outer & ~inner))
+        endo_ed.append(dice(pool(ed), inner))
+        endo_es.append(dice(pool(es), inner_es))
+    assert len(myocardium) == 9
+    # The issue's targets; measured medians 0.805, 0.947 and 0.914 (scripts/eval_real.py).
+    assert np.median(myocardium) >= 0.80, myocardium
+    assert np.median(endo_ed) >= 0.90 and np.median(endo_es) >= 0.90, (endo_ed, endo_es)
