@@ -290,8 +290,9 @@ def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(),
         darker = np.mean(frames[0][ring] < threshold_otsu(frames[0][window])) if ring.any() else 0.0
         edge = ndimage.binary_dilation(pool, iterations=2) & ~ndimage.binary_erosion(pool, iterations=2)
         moving = motion[edge].mean() / max(motion.max(), 1e-12) if len(frames) > 1 else 1.0
-        # The median over the cycle: the pool may leak into a bright neighbour in a frame or two.
-        score = np.median(shapes) * darker * min(contraction / 0.3, 1.0) * np.sqrt(moving)
+        # The upper quartile over the cycle: the pool may leak into a bright neighbour in several
+        # frames (a thin wall bridged at a coarse resolution), but it is round where it does not.
+        score = np.percentile(shapes, 75) * darker * min(contraction / 0.3, 1.0) * np.sqrt(moving)
         if score > best_score:
             best, best_score = peak, score
     if best is None:

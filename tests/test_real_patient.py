@@ -101,3 +101,23 @@ def test_segmentation_meets_the_issue_targets_over_every_contoured_slice():
     # The issue's targets; measured medians 0.805, 0.947 and 0.914 (scripts/eval_real.py).
     assert np.median(myocardium) >= 0.80, myocardium
     assert np.median(endo_ed) >= 0.90 and np.median(endo_es) >= 0.90, (endo_ed, endo_es)
+
+
+def test_the_left_ventricle_is_located_at_a_coarser_resolution_too():
+    # Resampled to 1.8 mm pixels the thin inferior wall is bridged in several frames of a
+    # mid slice, and its pool leaks; judged by its median roundness over the cycle (the rule
+    # before) a fatty structure below it won there. At the base the pool is open to the
+    # outflow tract and the location fails at this resolution: 8 of the 9 slices.
+    from skimage.transform import rescale
+
+    from stages.segment import SegmentSettings, _prepare, locate_lv
+
+    found = []
+    for numbers, frames, spacing in contoured_slices():
+        factor = spacing / 1.8
+        coarse = np.stack([rescale(frame, factor, order=3, preserve_range=True, anti_aliasing=False) for frame in frames])
+        center = locate_lv(np.stack([_prepare(frame, SegmentSettings(), 1.8) for frame in coarse]), spacing_mm=1.8)
+        ed = next(n for n in numbers if (DATA / "contours" / "o-contours" / f"IM-0001-{n:04d}-ocontour-manual.txt").exists())
+        points = np.loadtxt(DATA / "contours" / "i-contours" / f"IM-0001-{ed:04d}-icontour-manual.txt")
+        found.append(bool(polygon2mask(coarse.shape[1:], ((points + 0.5) * factor - 0.5)[:, ::-1])[center]))
+    assert sum(found) >= 8, found
