@@ -33,7 +33,6 @@ trabeculae in the pool, bright fat, coil shading), not only for phantoms:
 """
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,9 +141,16 @@ def ray_level(profiles: np.ndarray, radii: np.ndarray, inner: np.ndarray, outer:
     """Intensity level (N_ANGLES,) of each ray: a percentile of ``profiles`` (N_ANGLES, R), sampled at
     ``radii`` (R,) px, between ``inner`` and ``outer`` (N_ANGLES,) px; NaN where none lies between."""
     between = (radii[None] >= inner[:, None]) & (radii[None] <= outer[:, None])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # "All-NaN slice": a ray with nothing between
-        return np.nanpercentile(np.where(between, profiles, np.nan), percentile, axis=1)
+    # np.nanpercentile's linear rule, vectorised over the rays (it loops over them in Python).
+    ordered = np.sort(np.where(between, profiles, np.inf), axis=1)
+    count = between.sum(axis=1)
+    ordered[count == 0] = 0.0
+    position = np.maximum(count - 1, 0) * percentile / 100.0
+    low = np.floor(position).astype(int)
+    high = np.minimum(low + 1, np.maximum(count - 1, 0))
+    rows = np.arange(len(ordered))
+    level = ordered[rows, low] + (position - low) * (ordered[rows, high] - ordered[rows, low])
+    return np.where(count > 0, level, np.nan)
 
 
 def ring_level(level: np.ndarray) -> np.ndarray:
@@ -337,15 +343,20 @@ def sharp_edge_width(shape, center_xy, r_pool: np.ndarray, radii: np.ndarray, se
     centre and partial-volumed on the same pixel grid, shows after our edge smoothing and ray
     sampling: the width of blur we add ourselves, measured the same way as the image's."""
     radius = float(np.median(r_pool))
-    sub = 4
-    yy, xx = np.mgrid[:shape[0] * sub, :shape[1] * sub]
-    disc = (np.hypot((xx + 0.5) / sub - 0.5 - center_xy[0], (yy + 0.5) / sub - 0.5 - center_xy[1]) <= radius)
-    disc = disc.reshape(shape[0], sub, shape[1], sub).mean(axis=(1, 3))
-    disc = ndimage.gaussian_filter(disc, settings.edge_smoothing_mm / spacing_mm)
+    sigma = settings.edge_smoothing_mm / spacing_mm
+    # Only a window about the disc is drawn (zero beyond it, as far as the smoothing reaches).
+    half = int(np.ceil(radius + 4 * sigma + 3))
+    origin = np.floor(np.asarray(center_xy)).astype(int) - half
+    size, sub = 2 * half + 1, 4
+    yy, xx = np.mgrid[:size * sub, :size * sub]
+    x = origin[0] + (xx + 0.5) / sub - 0.5 - center_xy[0]
+    y = origin[1] + (yy + 0.5) / sub - 0.5 - center_xy[1]
+    disc = (np.hypot(x, y) <= radius).reshape(size, sub, size, sub).mean(axis=(1, 3))
+    disc = ndimage.gaussian_filter(disc, sigma, mode="constant")
     angles = np.linspace(0, 2 * np.pi, len(r_pool), endpoint=False)
-    xs = center_xy[0] + radii[None, :] * np.cos(angles)[:, None]
-    ys = center_xy[1] + radii[None, :] * np.sin(angles)[:, None]
-    profiles = ndimage.map_coordinates(disc, [ys.ravel(), xs.ravel()], order=1, mode="nearest").reshape(xs.shape)
+    xs = center_xy[0] - origin[0] + radii[None, :] * np.cos(angles)[:, None]
+    ys = center_xy[1] - origin[1] + radii[None, :] * np.sin(angles)[:, None]
+    profiles = ndimage.map_coordinates(disc, [ys.ravel(), xs.ravel()], order=1, mode="constant").reshape(xs.shape)
     ones = np.ones(len(r_pool))
     return fall_width(profiles, radii, np.full(len(r_pool), radius), ones, 0 * ones, spacing_mm)
 

@@ -86,3 +86,20 @@ def test_tagged_sequences_are_told_from_untagged_ones(tmp_path, tags):
     ratio = SegmentSettings().tag_peak_ratio
     peak = tag_peak(first, 1.0)  # measured 7 untagged, 3200 tagged; 14-43 on the real patient's slices
     assert peak > 10 * ratio if tags else peak < ratio / 5, peak
+
+
+def test_ray_levels_equal_numpys_nanpercentile():
+    import warnings
+
+    from stages.segment import ray_level
+
+    rng = np.random.default_rng(0)
+    profiles, radii = rng.random((180, 300)), np.arange(300) * 0.25
+    inner = rng.uniform(0, 40, 180)
+    outer = inner + rng.uniform(-2, 30, 180)  # some rays with nothing between: NaN
+    between = (radii[None] >= inner[:, None]) & (radii[None] <= outer[:, None])
+    for percentile in (0, 5, 50, 75, 100):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            expected = np.nanpercentile(np.where(between, profiles, np.nan), percentile, axis=1)
+        np.testing.assert_allclose(ray_level(profiles, radii, inner, outer, percentile), expected, atol=1e-15)
