@@ -312,19 +312,19 @@ def fall_width(profiles: np.ndarray, radii: np.ndarray, r_pool: np.ndarray, bloo
     """Median over the rays of the distance (px) over which the profile (N_ANGLES, R) falls from
     a quarter to three quarters of the way from ``blood`` to ``wall`` (N_ANGLES,) about the pool's
     edge ``r_pool`` (N_ANGLES,): 1.349 sigma for a Gaussian-blurred step; NaN if no ray has both."""
-    contrast = (blood - wall)[:, None]
+    quarter, three_quarters = blood - 0.25 * (blood - wall), blood - 0.75 * (blood - wall)
     start = radii[None] >= (r_pool - 3.0 / spacing_mm)[:, None]
-    deep = start & (profiles <= blood[:, None] - 0.75 * contrast)
+    deep = start & (profiles <= three_quarters[:, None])
     i75 = np.argmax(deep, axis=1)
     index = np.arange(profiles.shape[1])[None]
-    shallow = start & (index < i75[:, None]) & (profiles >= blood[:, None] - 0.25 * contrast)
+    shallow = start & (index < i75[:, None]) & (profiles >= quarter[:, None])
     has = deep.any(axis=1) & shallow.any(axis=1)
     if not has.any():
         return float("nan")
     i25 = profiles.shape[1] - 1 - np.argmax(shallow[:, ::-1], axis=1)
     rows = np.flatnonzero(has)
-    return float(np.median(crossing_radius(profiles[rows], radii, i75[rows], blood[rows] - 0.75 * (blood - wall)[rows])
-                           - crossing_radius(profiles[rows], radii, i25[rows] + 1, blood[rows] - 0.25 * (blood - wall)[rows])))
+    return float(np.median(crossing_radius(profiles[rows], radii, i75[rows], three_quarters[rows])
+                           - crossing_radius(profiles[rows], radii, i25[rows] + 1, quarter[rows])))
 
 
 def crossing_radius(profiles: np.ndarray, radii: np.ndarray, index: np.ndarray, level: np.ndarray) -> np.ndarray:
