@@ -111,6 +111,10 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
     if runner.needs("segment", key_seg):
         with store.stage("segment", key_seg, {**asdict(seg_settings), "use_mask": use_mask, "lv_center": lv_center}) as folder:
             result = segment(sequence.magnitude, seg_settings, spacing_mm=sequence.spacing_mm[1], lv_center=lv_center)
+            if result.filled and log is not None:
+                frames = ", ".join(map(str, result.filled))
+                log(f"warning: segment: no ring of their own in frame(s) {frames} "
+                    f"({next(iter(result.filled.values()))}); their contours are interpolated from the neighbouring frames")
             masks = result.myocardium
             if use_mask:
                 if sequence.myocardium_mask is None:
@@ -124,7 +128,7 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
                 "endo_mm": contours.endo.tolist(), "epi_mm": contours.epi.tolist(),
                 "endo_px": px(contours.endo), "epi_px": px(contours.epi)}))
             debug_segment(folder / "segment.png", sequence, masks, contours)
-            folder.summary = {"wall_px": int(masks[0].sum())}
+            folder.summary = {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled)}
     masks = np.load(store.root / "segment" / "myocardium.npy").astype(bool)
     runner.done("segment", f"wall {masks[0].sum()} px at the reference frame")
     if stop < 2:

@@ -33,7 +33,7 @@ trabeculae in the pool, bright fat, coil shading), not only for phantoms:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
@@ -77,7 +77,9 @@ class SegmentSettings:
     roundest is taken to leak and is bounded by that roundest pool dilated by leak_margin_mm (see
     ``pool_bounds``; leak_roundness 0 disables the test); tag_peak_ratio: a sequence whose first
     frame's spectrum peaks this many times above its median at a tag-like period (``tag_peak``)
-    is taken as tagged, and only then is the image in which the edges are sought line-removed."""
+    is taken as tagged, and only then is the image in which the edges are sought line-removed;
+    max_failed_fraction: up to this fraction of the frames may fail to show a ring of their own
+    and take their neighbours' contours, interpolated in time (``Segmentation.filled``)."""
 
     smoothing_mm: float = 1.5
     ray_step_px: float = 0.25
@@ -97,6 +99,7 @@ class SegmentSettings:
     leak_margin_mm: float = 3.0
     papillary_width_mm: float = 20.0
     tag_peak_ratio: float = 100.0
+    max_failed_fraction: float = 0.25
 
     def __post_init__(self):
         if self.smoothing_mm < 0 or self.ray_step_px <= 0 or self.line_removal_mm < 0 or self.opening_mm < 0:
@@ -115,17 +118,21 @@ class SegmentSettings:
             raise ValueError("leak_roundness must lie in [0, 1] and leak_margin_mm be >= 0")
         if self.papillary_width_mm < 0 or self.tag_peak_ratio < 0:
             raise ValueError("papillary_width_mm and tag_peak_ratio must be >= 0")
+        if not 0 <= self.max_failed_fraction < 1:
+            raise ValueError(f"max_failed_fraction must lie in [0, 1), got {self.max_failed_fraction}")
 
 
 @dataclass(frozen=True)
 class Segmentation:
     """myocardium (T, H, W) bool; endo, epi: (T, K, 2) contour polygons in pixels (x = col, y = row);
-    centers (T, 2) blood-pool centres (x, y) in pixels."""
+    centers (T, 2) blood-pool centres (x, y) in pixels; filled: {frame: why it was not found}
+    for the frames whose contours were interpolated from their neighbours in time."""
 
     myocardium: np.ndarray
     endo: np.ndarray
     epi: np.ndarray
     centers: np.ndarray
+    filled: dict = field(default_factory=dict)
 
 
 def smooth_circular(radii: np.ndarray, window: int = 15, harmonics: int = HARMONICS) -> np.ndarray:
@@ -487,12 +494,33 @@ def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame
     inner, outer = r_endo + 1.0, np.maximum(r_epi - 1.0, r_endo + 1.0)
     r_endo, r_epi = contours(ring_level(ray_level(profiles, radii, inner, outer)),
                              ring_level(ray_level(profiles, radii, inner, outer, settings.endo_wall_percentile)))
-    yy, xx = np.mgrid[:H, :W]
-    r = np.hypot(xx - cx, yy - cy)
-    a = np.mod(np.arctan2(yy - cy, xx - cx), 2 * np.pi)
+    return ring_mask(image.shape, (cx, cy), r_endo, r_epi), r_endo, r_epi, np.array([cx, cy])
+
+
+def ring_mask(shape, center_xy, r_endo: np.ndarray, r_epi: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels between the endo- and epicardial radii (N_ANGLES,) px about ``center_xy``."""
+    angles = np.linspace(0, 2 * np.pi, len(r_endo), endpoint=False)
+    yy, xx = np.mgrid[:shape[0], :shape[1]]
+    r = np.hypot(xx - center_xy[0], yy - center_xy[1])
+    a = np.mod(np.arctan2(yy - center_xy[1], xx - center_xy[0]), 2 * np.pi)
     at = lambda radii_: np.interp(a, np.append(angles, 2 * np.pi), np.append(radii_, radii_[0]))  # noqa: E731
-    mask = (r >= at(r_endo)) & (r <= at(r_epi))
-    return mask, r_endo, r_epi, np.array([cx, cy])
+    return (r >= at(r_endo)) & (r <= at(r_epi))
+
+
+def fill_failed_frames(found: list, failures: dict) -> list:
+    """``found`` (T,) with (r_endo, r_epi, center) per frame or None where ``failures`` (frame: message)
+    says it failed: each failed frame's radii and centre interpolated linearly in time between the
+    nearest frames found before and after it, around the cycle (a cine is periodic)."""
+    known = [t for t, item in enumerate(found) if item is not None]
+    T = len(found)
+    out = list(found)
+    for t in failures:
+        before = max((k for k in known if k < t), default=known[-1])
+        after = min((k for k in known if k > t), default=known[0])
+        span = (after - before) % T or T
+        w = ((t - before) % T) / span
+        out[t] = tuple((1 - w) * a + w * b for a, b in zip(found[before], found[after]))
+    return out
 
 
 def pool_bounds(frames: np.ndarray, center_rc, settings: SegmentSettings, spacing_mm: float) -> list:
@@ -536,14 +564,29 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
         center = (int(round(lv_center[0])), int(round(lv_center[1])))
         if not (0 <= center[0] < magnitude.shape[1] and 0 <= center[1] < magnitude.shape[2]):
             raise ValueError(f"--lv-center {center} lies outside the {magnitude.shape[1]} x {magnitude.shape[2]} image")
+    bounds = pool_bounds(frames, center, settings, spacing_mm)
+    found, masks, failures = [], [], {}
+    for t, image in enumerate(frames):
+        try:
+            mask, r_endo, r_epi, c = segment_frame(image, center, settings, t, spacing_mm, sharp[t], bounds[t])
+            found.append((r_endo, r_epi, c))
+            masks.append(mask)
+        except ValueError as error:
+            found.append(None)
+            masks.append(None)
+            failures[t] = str(error)
+    # A frame or two without a ring of their own (a leak, a flow void) take their neighbours'
+    # contours; more than that means the location or the images are wrong, and is an error.
+    if len(failures) > settings.max_failed_fraction * len(frames):
+        first = min(failures)
+        more = f" (and {len(failures) - 1} more of the {len(frames)} frames)" if len(failures) > 1 else ""
+        raise ValueError(failures[first] + more)
+    found = fill_failed_frames(found, failures)
     angles = np.linspace(0, 2 * np.pi, N_ANGLES, endpoint=False)
     direction = np.column_stack([np.cos(angles), np.sin(angles)])
-    masks, endo, epi, centers = [], [], [], []
-    bounds = pool_bounds(frames, center, settings, spacing_mm)
-    for t, image in enumerate(frames):
-        mask, r_endo, r_epi, c = segment_frame(image, center, settings, t, spacing_mm, sharp[t], bounds[t])
-        masks.append(mask)
-        endo.append(c + r_endo[:, None] * direction)
-        epi.append(c + r_epi[:, None] * direction)
-        centers.append(c)
-    return Segmentation(np.array(masks), np.array(endo), np.array(epi), np.array(centers))
+    masks = [ring_mask(magnitude.shape[1:], c, r_endo, r_epi) if mask is None else mask
+             for mask, (r_endo, r_epi, c) in zip(masks, found)]
+    endo = [c + r_endo[:, None] * direction for r_endo, _, c in found]
+    epi = [c + r_epi[:, None] * direction for _, r_epi, c in found]
+    centers = [c for _, _, c in found]
+    return Segmentation(np.array(masks), np.array(endo), np.array(epi), np.array(centers), failures)

@@ -137,3 +137,22 @@ def test_bad_input_exits_2_with_the_file_named_and_writes_nothing(study, tmp_pat
     message = capsys.readouterr().err
     assert words in message and "error" in message
     assert not out.exists()
+
+
+def test_a_frame_without_a_ring_takes_its_neighbours_contours_and_the_run_says_so(study, tmp_path):
+    import shutil
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(study, damaged)
+    frame = sorted((damaged / "magnitude").glob("*.png"))[4]
+    image = iio.imread(frame)
+    # The wall of frame 4 as bright as its pool: no ring to find there.
+    yy, xx = np.mgrid[: image.shape[0], : image.shape[1]]
+    around = np.hypot(yy - image.shape[0] / 2, xx - image.shape[1] / 2) < 0.35 * image.shape[0]
+    image[around] = np.percentile(image[around], 95)
+    iio.imwrite(frame, image)
+    lines = []
+    run_pipeline(damaged, tmp_path / "out", log=lines.append, until="segment")
+    assert any("frame(s) 4" in line and "interpolated" in line for line in lines), lines
+    summary = json.loads((tmp_path / "out" / "segment" / "stage.json").read_text())["summary"]
+    assert summary["interpolated_frames"] == [4]

@@ -79,7 +79,13 @@ def test_a_pool_leaking_into_a_neighbour_in_one_frame_is_bounded_by_the_cycle():
     # the neighbour at 36 px (its edge at 24 px) stays outside.
     reach = np.hypot(*(result.endo[3] - [40, 48]).T)
     assert reach.max() <= radii.max() + 3 + 1, reach.max()
+    assert result.filled == {}
     # leak_roundness 0 disables the test: the pool takes in the bridge and the neighbour, and
-    # no wall is found around it (so the test above can fail).
+    # no wall is found around it (so the test above can fail). One frame of six without a ring
+    # takes its neighbours' contours, interpolated in time, and says so.
+    unbounded = segment(frames, SegmentSettings(leak_roundness=0.0), lv_center=(48, 40))
+    assert list(unbounded.filled) == [3] and "frame 3" in unbounded.filled[3]
+    np.testing.assert_allclose(unbounded.endo[3], 0.5 * (unbounded.endo[2] + unbounded.endo[4]), atol=1e-9)
+    # With none allowed to fail, it is the error that names the frame.
     with pytest.raises(ValueError, match="frame 3"):
-        segment(frames, SegmentSettings(leak_roundness=0.0), lv_center=(48, 40))
+        segment(frames, SegmentSettings(leak_roundness=0.0, max_failed_fraction=0.0), lv_center=(48, 40))
