@@ -7,6 +7,7 @@ import sys
 from pipeline.config import RUN_DEFAULTS, STAGE_NAMES, load_config, merge_settings
 from stages.identify.settings import METHODS
 from stages.noise import NOISE_KINDS
+from stages.phantom.physics import ENDO_RADIUS_MM, EPI_RADIUS_MM
 
 
 def _row_col(text: str) -> list[float]:
@@ -159,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     phantom.add_argument("--infarct-width-deg", type=float, default=80.0)
     phantom.add_argument("--infarct-ratio", type=float, default=3.0, help="infarct modulus / normal modulus")
     phantom.add_argument("--shape-irregularity", type=float, default=0.0, help="mild non-circularity, 0 to 0.15")
+    phantom.add_argument("--endo-radius", type=float, default=ENDO_RADIUS_MM,
+                         help="reference endocardial radius in mm (a small one with --epi-radius: a hypertrophic wall)")
+    phantom.add_argument("--epi-radius", type=float, default=EPI_RADIUS_MM, help="reference epicardial radius in mm")
     phantom.add_argument("--snr-db", type=float, default=25.0)
     phantom.add_argument("--tags", action="store_true", help="SPAMM-like tag lines that move with the tissue")
     phantom.add_argument("--realistic", action="store_true",
@@ -258,6 +262,8 @@ def phantom(args) -> int:
         infarct_width_deg=args.infarct_width_deg,
         infarct_ratio=args.infarct_ratio,
         shape_irregularity=args.shape_irregularity,
+        endo_radius_mm=args.endo_radius,
+        epi_radius_mm=args.epi_radius,
         snr_db=args.snr_db,
         tags=args.tags,
         realistic=args.realistic,

@@ -34,6 +34,8 @@ def make_phantom(
     infarct_width_deg: float = 80.0,
     infarct_ratio: float = 3.0,
     shape_irregularity: float = 0.0,
+    endo_radius_mm: float = ENDO_RADIUS_MM,
+    epi_radius_mm: float = EPI_RADIUS_MM,
     snr_db: float = 25.0,
     tags: bool = False,
     realistic: bool = False,
@@ -43,18 +45,20 @@ def make_phantom(
 ) -> dict:
     """Simulate, render and write one study; returns the timings (s) of the three steps.
 
-    ``progress(done, total)`` is called as the frames are written.
+    ``endo_radius_mm``, ``epi_radius_mm``: the ring's reference radii (a small cavity and a thick
+    wall for a hypertrophic ventricle). ``progress(done, total)`` is called as the frames are written.
     """
     out = Path(out)
-    if size * spacing < 2 * EPI_RADIUS_MM * 1.35:
+    if size * spacing < 2 * epi_radius_mm * 1.35:
         raise ValueError(
             f"--size {size} at --spacing {spacing} mm covers {size * spacing:g} mm: too small for a ring of "
-            f"{2 * EPI_RADIUS_MM:g} mm diameter and its motion (need at least {2 * EPI_RADIUS_MM * 1.35:.0f} mm)"
+            f"{2 * epi_radius_mm:g} mm diameter and its motion (need at least {2 * epi_radius_mm * 1.35:.0f} mm)"
         )
     times = {}
     start = time.perf_counter()
     center = ((size - 1) * spacing / 2, (size - 1) * spacing / 2)
-    geometry = PhantomGeometry(center, infarct_center_deg, infarct_width_deg, infarct_ratio, shape_irregularity)
+    geometry = PhantomGeometry(center, infarct_center_deg, infarct_width_deg, infarct_ratio, shape_irregularity,
+                               endo_radius_mm, epi_radius_mm)
     motion = simulate_filling(geometry, frames=frames, frame_interval_s=frame_interval_s)
     times["fem"] = time.perf_counter() - start
     start = time.perf_counter()
@@ -109,7 +113,7 @@ def make_phantom(
         "infarct_ratio": infarct_ratio, "shape_irregularity": shape_irregularity, "snr_db": snr_db,
         "tags": tags, "realistic": realistic, "venc_mm_s": study.venc_mm_s, "seed": seed,
         "normal_modulus_kpa": NORMAL_KPA, "poisson_ratio": POISSON, "density_kg_mm3": DENSITY_KG_MM3,
-        "endo_radius_mm": ENDO_RADIUS_MM, "epi_radius_mm": EPI_RADIUS_MM, "center_mm": list(center),
+        "endo_radius_mm": endo_radius_mm, "epi_radius_mm": epi_radius_mm, "center_mm": list(center),
         "peak_pressure_kpa": float(motion.pressure_kpa[-1]),
         "truth_displacement": "Lagrangian: displacement (mm) of the material point at each frame-0 pixel centre, "
         "relative to frame 0, on the reference grid (zero outside the frame-0 wall)",

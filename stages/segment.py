@@ -11,7 +11,10 @@ trabeculae in the pool, bright fat, coil shading), not only for phantoms:
 2. Per frame the pool is grown from that centre at a local threshold (Otsu of a window about
    it), cut from neighbours by an opening, then re-grown at half-way between the pool's and
    the wall's intensities (the edge an observer draws); holes and the convex hull take in the
-   papillary muscles and trabeculae, as expert endocardial contours do.
+   papillary muscles and trabeculae, as expert endocardial contours do. Where the pools so grown
+   have hardly anything above the dark floor around them over the cycle (``surround_contrast``),
+   the threshold took a thick (hypertrophic) wall in with the pool, and the brighter class of
+   that region is grown instead.
 3. Along rays from the pool's centre the blood's level and the wall's are measured per ray and
    smoothed around the ring (coil shading). The endocardium is moved out from the pool's
    half-way edge to where the fall to the wall is complete (expert contours lie on the wall side
@@ -79,13 +82,17 @@ class SegmentSettings:
     frame's spectrum peaks this many times above its median at a tag-like period (``tag_peak``)
     is taken as tagged, and only then is the image in which the edges are sought line-removed;
     max_failed_fraction: up to this fraction of the frames may fail to show a ring of their own
-    and take their neighbours' contours, interpolated in time (``Segmentation.filled``)."""
+    and take their neighbours' contours, interpolated in time (``Segmentation.filled``);
+    thick_wall_contrast: a pool whose surroundings stand above the dark floor by less than this
+    fraction of the pool (``surround_contrast``) is a pool and a thick wall together, and its
+    brighter part is the pool (measured 0.40-0.82 on the real patient's slices and their altered
+    copies and on normal phantoms, 0.16-0.30 on phantoms with a 15-22 mm wall)."""
 
     smoothing_mm: float = 1.5
     ray_step_px: float = 0.25
     line_removal_mm: float = 2.0
     min_thickness_mm: float = 3.0
-    max_thickness_mm: float = 15.0
+    max_thickness_mm: float = 25.0
     window_mm: float = 60.0
     opening_mm: float = 1.5
     dark_fraction: float = 0.5
@@ -100,6 +107,7 @@ class SegmentSettings:
     papillary_width_mm: float = 20.0
     tag_peak_ratio: float = 100.0
     max_failed_fraction: float = 0.25
+    thick_wall_contrast: float = 0.35
 
     def __post_init__(self):
         if self.smoothing_mm < 0 or self.ray_step_px <= 0 or self.line_removal_mm < 0 or self.opening_mm < 0:
@@ -114,6 +122,8 @@ class SegmentSettings:
             raise ValueError(f"endo_wall_percentile must lie in [0, 100], got {self.endo_wall_percentile}")
         if self.endo_shift_mm < 0 or self.dark_run_mm < 0:
             raise ValueError("endo_shift_mm and dark_run_mm must be >= 0")
+        if not 0 <= self.thick_wall_contrast <= 1:
+            raise ValueError(f"thick_wall_contrast must lie in [0, 1], got {self.thick_wall_contrast}")
         if not 0 <= self.leak_roundness <= 1 or self.leak_margin_mm < 0:
             raise ValueError("leak_roundness must lie in [0, 1] and leak_margin_mm be >= 0")
         if self.papillary_width_mm < 0 or self.tag_peak_ratio < 0:
@@ -198,11 +208,13 @@ def _component_near(bright: np.ndarray, point_rc, max_distance_px: float) -> np.
 
 
 def grow_pool(image: np.ndarray, center_rc, settings: SegmentSettings, spacing_mm: float, *, refine: bool = True,
-              hull: bool = True, within: np.ndarray | None = None):
+              hull: bool = True, within: np.ndarray | None = None, inner: bool = False):
     """Blood-pool mask (H, W) bool grown from ``center_rc`` (row, col) px, or None (see module docstring).
 
     ``hull`` False keeps the pool's own shape (for judging whether it is round); ``within`` (H, W)
-    bool, where given, bounds the pool before its holes are filled and its hull taken (a leak cut off)."""
+    bool, where given, bounds the pool before its holes are filled and its hull taken (a leak cut off);
+    ``inner`` takes the brighter part of what the window's threshold finds (a thick wall in a dark
+    surrounding can be brighter than that threshold: see ``surround_contrast``)."""
     half = max(8, int(round(settings.window_mm / spacing_mm)))
     window = _window(image.shape, center_rc, half)
     patch = image[window]
@@ -222,6 +234,10 @@ def grow_pool(image: np.ndarray, center_rc, settings: SegmentSettings, spacing_m
         return bright & ndimage.binary_dilation(core, structure=footprint)
 
     pool = grow(threshold_otsu(patch))
+    if pool is not None and inner:
+        # The region above the window's threshold is a pool inside a thick wall: its own
+        # brighter class is the pool.
+        pool = grow(threshold_otsu(patch[pool]))
     if pool is None:
         return None
     if refine:
@@ -296,8 +312,10 @@ def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(),
             grown = grow_pool(frame, peak, settings, spacing_mm, refine=False, hull=False)
             areas.append(0 if grown is None else grown.sum())
             shapes.append(0.0 if grown is None else roundness(grown))
-        # A single frame cannot show contraction; then roundness and contrast decide alone.
-        contraction = 1 - min(areas) / max(max(areas), 1) if len(frames) > 1 else 0.3
+        # A single frame cannot show contraction; then roundness and contrast decide alone. A frame
+        # where nothing grew is no contraction, but counts against the candidate.
+        grew = [area for area in areas if area > 0]
+        contraction = (1 - min(grew) / max(grew)) * len(grew) / len(areas) if len(frames) > 1 else 0.3
         ring = ndimage.binary_dilation(pool, iterations=max(1, int(round(4 / spacing_mm)))) & ~pool
         window = _window(frames[0].shape, peak, max(8, int(round(settings.window_mm / spacing_mm))))
         darker = np.mean(frames[0][ring] < threshold_otsu(frames[0][window])) if ring.any() else 0.0
@@ -448,16 +466,16 @@ def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, 
 
 
 def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame: int, spacing_mm: float = 1.0,
-                  profile_image: np.ndarray | None = None, within: np.ndarray | None = None):
+                  profile_image: np.ndarray | None = None, within: np.ndarray | None = None, inner: bool = False):
     """(mask (H, W) bool, endo radii (N_ANGLES,), epi radii (N_ANGLES,), center (x, y)) in pixels,
     for a prepared (smoothed) frame and the LV centre (row, col).
 
     ``profile_image``, a less smoothed version of the frame, is where the epicardial edge is
     sought, so that thin bright layers (fat) keep their contrast; ``within`` (H, W) bool bounds the
-    pool (see ``pool_bounds``)."""
+    pool (see ``pool_bounds``); ``inner``: see ``grow_pool``."""
     if not np.isfinite(image).all() or np.ptp(image) <= 1e-12 * max(abs(image.max()), 1.0):
         raise ValueError(f"frame {frame} is empty or constant: nothing to segment")
-    pool = grow_pool(image, center_rc, settings, spacing_mm, within=within)
+    pool = grow_pool(image, center_rc, settings, spacing_mm, within=within, inner=inner)
     if pool is None or pool.sum() < 20:
         raise ValueError(f"frame {frame}: no blood pool near the LV centre (row, col) = {tuple(center_rc)}; "
                          "give it with --lv-center ROW,COL")
@@ -523,18 +541,34 @@ def fill_failed_frames(found: list, failures: dict) -> list:
     return out
 
 
-def pool_bounds(frames: np.ndarray, center_rc, settings: SegmentSettings, spacing_mm: float) -> list:
-    """Per frame of a prepared sequence (T, H, W), None or a mask (H, W) bool that the pool must lie in.
+def surround_contrast(frames: np.ndarray, pools: list, spacing_mm: float) -> float:
+    """How far the 1 to 4 mm around the pools (T,) of masks (H, W) bool or None stand above the dark
+    floor (the 5th percentile of each frame (T, H, W)), as a fraction of the pool's own height above
+    it; the median over the cycle. A myocardial wall is well above the floor (0.4 to 0.8); where the
+    threshold took a thick wall in with the pool, only background or its edge lies around it."""
+    inner, outer = max(1, int(round(1.0 / spacing_mm))), max(2, int(round(4.0 / spacing_mm)))
+    values = []
+    for frame, pool in zip(frames, pools):
+        if pool is None or not pool.any():
+            continue
+        ring = ndimage.binary_dilation(pool, iterations=outer) & ~ndimage.binary_dilation(pool, iterations=inner)
+        floor = np.percentile(frame, 5)
+        values.append((np.median(frame[ring]) - floor) / max(np.median(frame[pool]) - floor, 1e-12))
+    return float(np.median(values)) if values else 1.0
+
+
+def pool_bounds(pools: list, settings: SegmentSettings, spacing_mm: float) -> list:
+    """Per frame, None or a mask (H, W) bool that the pool must lie in, from the pools (T,) grown
+    without their hull (masks (H, W) bool or None).
 
     A pool that leaks into a neighbour (the outflow tract or the atrium at the base, the right
     ventricle through a thin septum) in some frames is far less round there than the same
     ventricle's roundest pool over the cycle, which did not leak (as in ``locate_lv``). Those
     frames' pools are bounded by the roundest one's hull, dilated by ``leak_margin_mm`` (the
     heart's in-plane shift between phases)."""
-    pools = [grow_pool(frame, center_rc, settings, spacing_mm, hull=False) for frame in frames]
     shapes = np.array([0.0 if pool is None or not pool.any() else roundness(pool) for pool in pools])
     if shapes.max() <= 0:
-        return [None] * len(frames)
+        return [None] * len(pools)
     reference = convex_hull_image(pools[int(np.argmax(shapes))])
     bound = ndimage.binary_dilation(reference, disk(max(1, int(round(settings.leak_margin_mm / spacing_mm)))))
     return [bound if shape < settings.leak_roundness * shapes.max() else None for shape in shapes]
@@ -564,11 +598,17 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
         center = (int(round(lv_center[0])), int(round(lv_center[1])))
         if not (0 <= center[0] < magnitude.shape[1] and 0 <= center[1] < magnitude.shape[2]):
             raise ValueError(f"--lv-center {center} lies outside the {magnitude.shape[1]} x {magnitude.shape[2]} image")
-    bounds = pool_bounds(frames, center, settings, spacing_mm)
+    grow = lambda inner: [grow_pool(frame, center, settings, spacing_mm, hull=False, inner=inner)  # noqa: E731
+                          for frame in frames]
+    pools = grow(False)
+    # Judged over the cycle, not per frame, so that noise cannot flip single frames between readings.
+    thick_wall = surround_contrast(frames, pools, spacing_mm) < settings.thick_wall_contrast
+    bounds = pool_bounds(grow(True) if thick_wall else pools, settings, spacing_mm)
     found, masks, failures = [], [], {}
     for t, image in enumerate(frames):
         try:
-            mask, r_endo, r_epi, c = segment_frame(image, center, settings, t, spacing_mm, sharp[t], bounds[t])
+            mask, r_endo, r_epi, c = segment_frame(image, center, settings, t, spacing_mm, sharp[t], bounds[t],
+                                                   inner=thick_wall)
             found.append((r_endo, r_epi, c))
             masks.append(mask)
         except ValueError as error:

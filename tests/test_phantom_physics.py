@@ -22,9 +22,12 @@ def radial(motion, frame):
     return r, (u * X).sum(axis=1) / r, (u[:, 1] * X[:, 0] - u[:, 0] * X[:, 1]) / r
 
 
-def test_homogeneous_circular_ring_matches_lame_within_2_percent():
-    motion = simulate_filling(PhantomGeometry(infarct_ratio=1.0))
-    p, a, b, E, nu = motion.pressure_kpa[-1], ENDO_RADIUS_MM, EPI_RADIUS_MM, NORMAL_KPA, POISSON
+@pytest.mark.parametrize("a,b", [(ENDO_RADIUS_MM, EPI_RADIUS_MM), (15.0, 33.0)])  # the default, a hypertrophic wall
+def test_homogeneous_circular_ring_matches_lame_within_2_percent(a, b):
+    motion = simulate_filling(PhantomGeometry(infarct_ratio=1.0, endo_radius_mm=a, epi_radius_mm=b))
+    assert np.allclose(np.hypot(*(motion.mesh.nodes[motion.mesh.boundary["endo"]] - CENTER).T), a)
+    assert np.allclose(np.hypot(*(motion.mesh.nodes[motion.mesh.boundary["epi"]] - CENTER).T), b)
+    p, E, nu = motion.pressure_kpa[-1], NORMAL_KPA, POISSON
     A = p * a * a * (1 + nu) * (1 - 2 * nu) / (E * (b * b - a * a))
     B = p * a * a * b * b * (1 + nu) / (E * (b * b - a * a))
     for frame in (len(motion.times) // 2, len(motion.times) - 1):
@@ -89,7 +92,7 @@ def test_irregular_ring_is_non_circular_but_close():
 @pytest.mark.parametrize(
     "kwargs,word",
     [({"infarct_ratio": 0.0}, "ratio"), ({"infarct_width_deg": 360.0}, "width"), ({"infarct_width_deg": 0.0}, "width"),
-     ({"irregularity": 0.5}, "irregularity")],
+     ({"irregularity": 0.5}, "irregularity"), ({"endo_radius_mm": 30.0, "epi_radius_mm": 30.0}, "radii")],
 )
 def test_bad_phantom_geometry_raises_a_clear_error(kwargs, word):
     with pytest.raises(ValueError, match=word):

@@ -67,6 +67,14 @@ def test_a_papillary_muscle_attached_to_the_wall_does_not_dent_the_endocardium()
     assert np.median(endo_open) - endo_open[at_muscle].min() > 2.0
 
 
+def test_a_hypertrophic_wall_in_a_dark_surrounding_is_found():
+    # A 16 mm cavity in a 22 mm wall, nothing but background around: the window's threshold
+    # takes the wall in with the pool (the rule before: "nothing but background around the
+    # blood pool"), and a wall beyond 15 mm was not searched for.
+    endo, epi = contours(render(lambda r, angle: np.select([r < 16, r < 38], [1.0, 0.4], 0.1)))
+    assert abs(np.median(endo) - 16) < 0.35 and abs(np.median(epi) - 38) < 0.5, (np.median(endo), np.median(epi))
+
+
 def test_the_dark_line_before_epicardial_fat_is_the_epicardium():
     def with_fat(r, angle):
         upper = angle < np.pi  # fat over half the ring, beyond a 1.5 mm dark chemical-shift line

@@ -21,11 +21,15 @@ def dice(a, b):
         ({"snr_db": 15.0}, 0.85),
         ({"snr_db": 15.0, "tags": True, "shape_irregularity": 0.08}, 0.85),
         ({"realistic": True}, 0.90),
+        ({"endo_radius_mm": 15.0, "epi_radius_mm": 33.0, "snr_db": 15.0}, 0.90),
+        ({"endo_radius_mm": 15.0, "epi_radius_mm": 33.0, "realistic": True}, 0.90),
     ],
 )
 def test_segmentation_dice_against_the_phantom_truth_in_every_frame(tmp_path, options, minimum):
     # measured on these cases (8 frames, seed 5; min Dice): 0.973 (25 dB), 0.931 (tags), 0.922 (irregular,
-    # tags), 0.974 (15 dB), 0.913 (15 dB, tags, irregular); realistic surroundings (RV, fat, shading) 0.969
+    # tags), 0.974 (15 dB), 0.913 (15 dB, tags, irregular); realistic surroundings (RV, fat, shading) 0.969;
+    # an 18 mm (hypertrophic) wall at 15 dB 0.982 and in realistic surroundings 0.988 (0.006 and a
+    # located RV before the thick-wall reading of surround_contrast and the 25 mm thickness range)
     make_phantom(tmp_path / "s", frames=8, seed=5, **options)
     mag = np.stack([iio.imread(p) for p in sorted((tmp_path / "s" / "magnitude").glob("*.png"))]).astype(float)
     truth = np.load(tmp_path / "s" / "truth" / "myocardium_mask.npy")
@@ -89,3 +93,22 @@ def test_a_pool_leaking_into_a_neighbour_in_one_frame_is_bounded_by_the_cycle():
     # With none allowed to fail, it is the error that names the frame.
     with pytest.raises(ValueError, match="frame 3"):
         segment(frames, SegmentSettings(leak_roundness=0.0, max_failed_fraction=0.0), lv_center=(48, 40))
+
+
+def test_a_bright_blob_that_vanishes_in_some_frames_is_not_taken_for_a_contracting_ventricle():
+    """A round ventricle that contracts by a fifth in area, beside a rounder bright disc that drops
+    below the threshold in half the frames (a flow void, an artefact): frames where nothing grew
+    once counted as full contraction, and the disc won."""
+    from stages.segment import SegmentSettings, _prepare, locate_lv
+
+    yy, xx = np.mgrid[:128, :128]
+    frames = np.full((8, 128, 128), 0.1)
+    for t in range(8):
+        radius = 14.0 - 1.5 * np.sin(np.pi * t / 7)  # area down to 80 %
+        r = np.hypot(yy - 64, xx - 40)
+        frames[t][r < radius + 8] = 0.4
+        frames[t][r < radius] = 1.0
+        frames[t][np.hypot(yy - 64, xx - 96) < 12] = 1.0 if t % 2 == 0 else 0.12
+    prepared = np.stack([_prepare(frame, SegmentSettings(), 1.0) for frame in frames])
+    row, col = locate_lv(prepared)
+    assert abs(row - 64) <= 3 and abs(col - 40) <= 3, (row, col)

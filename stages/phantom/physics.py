@@ -1,7 +1,7 @@
 """The phantom's mechanics: a left-ventricle ring filled passively under a cavity pressure.
 
-A short-axis ring (reference endocardial radius 25 mm, epicardial 35 mm, optionally mildly
-non-circular), normal myocardium E = 75 kPa with a transmural infarct sector of E = ratio x 75,
+A short-axis ring (reference endocardial radius 25 mm, epicardial 35 mm by default, optionally
+mildly non-circular), normal myocardium E = 75 kPa with a transmural infarct sector of E = ratio x 75,
 nu = 0.47, density 1.05e-6 kg/mm^3 (mm, s, kg: forces in mN, stresses in kPa). The cavity
 pressure rises smoothly, p(t) = p_max (1 - cos(pi t / t_end)) / 2, and acts on the
 endocardium. 6-node triangles on a fine mesh (independent of the mesh the pipeline builds
@@ -42,6 +42,8 @@ class PhantomGeometry:
         Infarct modulus over normal modulus (> 0).
     irregularity : float
         Relative amplitude of a smooth radial perturbation of both contours (0 = circular).
+    endo_radius_mm, epi_radius_mm : float
+        Reference radii of the ring (a hypertrophic wall: a small cavity and a thick wall).
     """
 
     center: tuple = (55.5, 55.5)
@@ -49,8 +51,13 @@ class PhantomGeometry:
     infarct_width_deg: float = 80.0
     infarct_ratio: float = 3.0
     irregularity: float = 0.0
+    endo_radius_mm: float = ENDO_RADIUS_MM
+    epi_radius_mm: float = EPI_RADIUS_MM
 
     def __post_init__(self):
+        if not 0 < self.endo_radius_mm < self.epi_radius_mm:
+            raise ValueError(f"ring radii must satisfy 0 < endocardial < epicardial, got {self.endo_radius_mm:g} "
+                             f"and {self.epi_radius_mm:g} mm")
         if not self.infarct_ratio > 0:
             raise ValueError(f"infarct ratio must be > 0, got {self.infarct_ratio}")
         if not 0 < self.infarct_width_deg < 360:
@@ -68,14 +75,18 @@ class PhantomGeometry:
         return np.abs(delta) <= np.deg2rad(self.infarct_width_deg) / 2
 
 
-def ring_mesh(geometry: PhantomGeometry, *, n_radial: int = 6, n_circumferential: int = 96) -> Mesh:
-    """6-node triangle mesh of the ring with regions 0 normal, 1 infarct and ordered sets.
+def ring_mesh(geometry: PhantomGeometry, *, n_radial: int | None = None, n_circumferential: int = 96) -> Mesh:
+    """6-node triangle mesh of the ring with regions 0 normal, 1 infarct and ordered sets;
+    ``n_radial`` layers through the wall (default: 6 per 10 mm of wall, at least 6).
 
     Boundary sets ``endo`` and ``epi`` hold the boundary nodes (vertices and midsides) in
     counter-clockwise order around the ring.
     """
-    base = annulus_mesh(ENDO_RADIUS_MM, EPI_RADIUS_MM, n_radial, n_circumferential)
-    quad = to_quadratic(base, project=circle_projection((ENDO_RADIUS_MM, EPI_RADIUS_MM)))
+    radii = (geometry.endo_radius_mm, geometry.epi_radius_mm)
+    if n_radial is None:
+        n_radial = max(6, int(round(0.6 * (radii[1] - radii[0]))))
+    base = annulus_mesh(*radii, n_radial, n_circumferential)
+    quad = to_quadratic(base, project=circle_projection(radii))
     r = np.hypot(quad.nodes[:, 0], quad.nodes[:, 1])
     angle = np.arctan2(quad.nodes[:, 1], quad.nodes[:, 0])
     nodes = np.column_stack([np.cos(angle), np.sin(angle)]) * (r * geometry.radius_scale(angle))[:, None]
