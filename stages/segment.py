@@ -83,10 +83,14 @@ class SegmentSettings:
     is taken as tagged, and only then is the image in which the edges are sought line-removed;
     max_failed_fraction: up to this fraction of the frames may fail to show a ring of their own
     and take their neighbours' contours, interpolated in time (``Segmentation.filled``);
-    thick_wall_contrast: a pool whose surroundings stand above the dark floor by less than this
-    fraction of the pool (``surround_contrast``) is a pool and a thick wall together, and its
-    brighter part is the pool (measured 0.40-0.82 on the real patient's slices and their altered
-    copies and on normal phantoms, 0.16-0.30 on phantoms with a 15-22 mm wall)."""
+    thick_wall_contrast, thick_wall_area_ratio: a pool whose surroundings stand above the dark
+    floor by less than thick_wall_contrast of the pool (``surround_contrast``), and whose brighter
+    class is smaller than it by at least thick_wall_area_ratio (medians over the cycle), is a pool
+    and a thick wall together, and that brighter class is the pool. Measured: contrast 0.40-0.82
+    on the real patient's slices, on their altered copies and on normal phantoms, 0.16-0.30 on
+    phantoms with a 15-22 mm wall, 0.33 on the real slices with their contrast raised (intensity
+    to the power 1.5); area ratio 1.1-2.2 on the real slices (either contrast), 3.4-10.8 on the
+    thick walls."""
 
     smoothing_mm: float = 1.5
     ray_step_px: float = 0.25
@@ -108,6 +112,7 @@ class SegmentSettings:
     tag_peak_ratio: float = 100.0
     max_failed_fraction: float = 0.25
     thick_wall_contrast: float = 0.35
+    thick_wall_area_ratio: float = 3.0
 
     def __post_init__(self):
         if self.smoothing_mm < 0 or self.ray_step_px <= 0 or self.line_removal_mm < 0 or self.opening_mm < 0:
@@ -122,8 +127,8 @@ class SegmentSettings:
             raise ValueError(f"endo_wall_percentile must lie in [0, 100], got {self.endo_wall_percentile}")
         if self.endo_shift_mm < 0 or self.dark_run_mm < 0:
             raise ValueError("endo_shift_mm and dark_run_mm must be >= 0")
-        if not 0 <= self.thick_wall_contrast <= 1:
-            raise ValueError(f"thick_wall_contrast must lie in [0, 1], got {self.thick_wall_contrast}")
+        if not 0 <= self.thick_wall_contrast <= 1 or self.thick_wall_area_ratio < 1:
+            raise ValueError("thick_wall_contrast must lie in [0, 1] and thick_wall_area_ratio be >= 1")
         if not 0 <= self.leak_roundness <= 1 or self.leak_margin_mm < 0:
             raise ValueError("leak_roundness must lie in [0, 1] and leak_margin_mm be >= 0")
         if self.papillary_width_mm < 0 or self.tag_peak_ratio < 0:
@@ -602,8 +607,15 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
                           for frame in frames]
     pools = grow(False)
     # Judged over the cycle, not per frame, so that noise cannot flip single frames between readings.
-    thick_wall = surround_contrast(frames, pools, spacing_mm) < settings.thick_wall_contrast
-    bounds = pool_bounds(grow(True) if thick_wall else pools, settings, spacing_mm)
+    # A dark wall beside a bright pool (high contrast) also has little above the floor around it,
+    # but its pool's brighter class is most of the pool, not a small cavity inside a wall.
+    thick_wall = False
+    if surround_contrast(frames, pools, spacing_mm) < settings.thick_wall_contrast:
+        inner = grow(True)
+        ratios = [a.sum() / b.sum() for a, b in zip(pools, inner) if a is not None and b is not None and b.any()]
+        thick_wall = bool(ratios) and np.median(ratios) >= settings.thick_wall_area_ratio
+        pools = inner if thick_wall else pools
+    bounds = pool_bounds(pools, settings, spacing_mm)
     found, masks, failures = [], [], {}
     for t, image in enumerate(frames):
         try:

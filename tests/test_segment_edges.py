@@ -75,6 +75,21 @@ def test_a_hypertrophic_wall_in_a_dark_surrounding_is_found():
     assert abs(np.median(endo) - 16) < 0.35 and abs(np.median(epi) - 38) < 0.5, (np.median(endo), np.median(epi))
 
 
+def test_a_dark_wall_beside_a_bright_uneven_pool_is_not_read_as_a_thick_wall():
+    # High contrast: a wall at 0.2 of the pool, which brightens towards its centre (inflow), in a
+    # dark surrounding; as little stands above the floor around the pool as around a thick wall.
+    def uneven_pool(r, angle):
+        return np.select([r < 12, r < 20, r < 28], [1.0, 1.0 - 0.5 * (r - 12) / 8, 0.2], 0.05)
+
+    image = render(uneven_pool)
+    endo, epi = contours(image)
+    assert abs(np.median(endo) - 20) < 0.5 and abs(np.median(epi) - 28) < 0.5, (np.median(endo), np.median(epi))
+    # Without the area test (the pool's brighter class is most of it, not a cavity inside a wall)
+    # the pool shrank to that class and the wall ended at 22 px.
+    _, epi_unguarded = contours(image, SegmentSettings(thick_wall_area_ratio=1.0))
+    assert np.median(epi_unguarded) < 25
+
+
 def test_the_dark_line_before_epicardial_fat_is_the_epicardium():
     def with_fat(r, angle):
         upper = angle < np.pi  # fat over half the ring, beyond a 1.5 mm dark chemical-shift line
