@@ -115,6 +115,9 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
                 frames = ", ".join(map(str, result.filled))
                 log(f"warning: segment: no ring of their own in frame(s) {frames} "
                     f"({next(iter(result.filled.values()))}); their contours are interpolated from the neighbouring frames")
+            if result.thick_wall and log is not None:
+                log("segment: little but background around the bright region at the LV centre: read as a cavity "
+                    "inside a thick (hypertrophic) wall; if the wall is not thick, check segment/segment.png")
             masks = result.myocardium
             if use_mask:
                 if sequence.myocardium_mask is None:
@@ -128,7 +131,8 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
                 "endo_mm": contours.endo.tolist(), "epi_mm": contours.epi.tolist(),
                 "endo_px": px(contours.endo), "epi_px": px(contours.epi)}))
             debug_segment(folder / "segment.png", sequence, masks, contours)
-            folder.summary = {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled)}
+            folder.summary = {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled),
+                              "thick_wall_reading": result.thick_wall}
     masks = np.load(store.root / "segment" / "myocardium.npy").astype(bool)
     runner.done("segment", f"wall {masks[0].sum()} px at the reference frame")
     if stop < 2:

@@ -141,13 +141,15 @@ class SegmentSettings:
 class Segmentation:
     """myocardium (T, H, W) bool; endo, epi: (T, K, 2) contour polygons in pixels (x = col, y = row);
     centers (T, 2) blood-pool centres (x, y) in pixels; filled: {frame: why it was not found}
-    for the frames whose contours were interpolated from their neighbours in time."""
+    for the frames whose contours were interpolated from their neighbours in time; thick_wall:
+    whether the pool was read as the brighter class inside a thick wall (see ``surround_contrast``)."""
 
     myocardium: np.ndarray
     endo: np.ndarray
     epi: np.ndarray
     centers: np.ndarray
     filled: dict = field(default_factory=dict)
+    thick_wall: bool = False
 
 
 def smooth_circular(radii: np.ndarray, window: int = 15, harmonics: int = HARMONICS) -> np.ndarray:
@@ -613,7 +615,7 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
     if surround_contrast(frames, pools, spacing_mm) < settings.thick_wall_contrast:
         inner = grow(True)
         ratios = [a.sum() / b.sum() for a, b in zip(pools, inner) if a is not None and b is not None and b.any()]
-        thick_wall = bool(ratios) and np.median(ratios) >= settings.thick_wall_area_ratio
+        thick_wall = bool(ratios) and bool(np.median(ratios) >= settings.thick_wall_area_ratio)
         pools = inner if thick_wall else pools
     bounds = pool_bounds(pools, settings, spacing_mm)
     found, masks, failures = [], [], {}
@@ -641,4 +643,4 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
     endo = [c + r_endo[:, None] * direction for r_endo, _, c in found]
     epi = [c + r_epi[:, None] * direction for _, r_epi, c in found]
     centers = [c for _, _, c in found]
-    return Segmentation(np.array(masks), np.array(endo), np.array(epi), np.array(centers), failures)
+    return Segmentation(np.array(masks), np.array(endo), np.array(epi), np.array(centers), failures, thick_wall)

@@ -156,3 +156,17 @@ def test_a_frame_without_a_ring_takes_its_neighbours_contours_and_the_run_says_s
     assert any("frame(s) 4" in line and "interpolated" in line for line in lines), lines
     summary = json.loads((tmp_path / "out" / "segment" / "stage.json").read_text())["summary"]
     assert summary["interpolated_frames"] == [4]
+    assert summary["thick_wall_reading"] is False and not any("thick" in line for line in lines)
+
+
+def test_a_thick_walled_phantom_runs_end_to_end_and_the_run_says_how_it_read_the_wall(tmp_path):
+    from pipeline.phantom import make_phantom
+
+    make_phantom(tmp_path / "thick", frames=10, seed=4, endo_radius_mm=15.0, epi_radius_mm=33.0)
+    lines = []
+    run_pipeline(tmp_path / "thick", tmp_path / "out", log=lines.append)
+    assert any("thick (hypertrophic) wall" in line for line in lines), lines
+    segment = json.loads((tmp_path / "out" / "segment" / "stage.json").read_text())["summary"]
+    assert segment["thick_wall_reading"] is True
+    report = json.loads((tmp_path / "out" / "report" / "stage.json").read_text())["summary"]
+    assert report["auc"] > 0.85, report  # measured 0.995, ratio 3.03 (true 3)

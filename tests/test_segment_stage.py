@@ -37,6 +37,8 @@ def test_segmentation_dice_against_the_phantom_truth_in_every_frame(tmp_path, op
     scores = [dice(result.myocardium[t], truth[t]) for t in range(len(truth))]
     assert min(scores) >= minimum, scores
     assert result.endo.shape == result.epi.shape == (8, 180, 2)
+    # Read as a cavity inside a thick wall on the thick walls only.
+    assert result.thick_wall == ("endo_radius_mm" in options)
 
 
 def test_a_constant_frame_is_a_clear_error_naming_the_frame():
