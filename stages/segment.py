@@ -564,6 +564,25 @@ def surround_contrast(frames: np.ndarray, pools: list, spacing_mm: float) -> flo
     return float(np.median(values)) if values else 1.0
 
 
+def cycle_pools(frames: np.ndarray, center_rc, settings: SegmentSettings, spacing_mm: float) -> tuple[list, bool]:
+    """(pools (T,) masks (H, W) bool or None, grown without their hull, in every frame of a prepared
+    sequence (T, H, W); whether they were read as cavities inside a thick wall): see the settings
+    ``thick_wall_contrast`` and ``thick_wall_area_ratio``."""
+    grow = lambda inner: [grow_pool(frame, center_rc, settings, spacing_mm, hull=False, inner=inner)  # noqa: E731
+                          for frame in frames]
+    pools = grow(False)
+    # Judged over the cycle, not per frame, so that noise cannot flip single frames between readings.
+    # A dark wall beside a bright pool (high contrast) also has little above the floor around it,
+    # but its pool's brighter class is most of the pool, not a small cavity inside a wall.
+    if surround_contrast(frames, pools, spacing_mm) >= settings.thick_wall_contrast:
+        return pools, False
+    inner = grow(True)
+    ratios = [a.sum() / b.sum() for a, b in zip(pools, inner) if a is not None and b is not None and b.any()]
+    if ratios and np.median(ratios) >= settings.thick_wall_area_ratio:
+        return inner, True
+    return pools, False
+
+
 def pool_bounds(pools: list, settings: SegmentSettings, spacing_mm: float) -> list:
     """Per frame, None or a mask (H, W) bool that the pool must lie in, from the pools (T,) grown
     without their hull (masks (H, W) bool or None).
@@ -605,18 +624,7 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
         center = (int(round(lv_center[0])), int(round(lv_center[1])))
         if not (0 <= center[0] < magnitude.shape[1] and 0 <= center[1] < magnitude.shape[2]):
             raise ValueError(f"--lv-center {center} lies outside the {magnitude.shape[1]} x {magnitude.shape[2]} image")
-    grow = lambda inner: [grow_pool(frame, center, settings, spacing_mm, hull=False, inner=inner)  # noqa: E731
-                          for frame in frames]
-    pools = grow(False)
-    # Judged over the cycle, not per frame, so that noise cannot flip single frames between readings.
-    # A dark wall beside a bright pool (high contrast) also has little above the floor around it,
-    # but its pool's brighter class is most of the pool, not a small cavity inside a wall.
-    thick_wall = False
-    if surround_contrast(frames, pools, spacing_mm) < settings.thick_wall_contrast:
-        inner = grow(True)
-        ratios = [a.sum() / b.sum() for a, b in zip(pools, inner) if a is not None and b is not None and b.any()]
-        thick_wall = bool(ratios) and bool(np.median(ratios) >= settings.thick_wall_area_ratio)
-        pools = inner if thick_wall else pools
+    pools, thick_wall = cycle_pools(frames, center, settings, spacing_mm)
     bounds = pool_bounds(pools, settings, spacing_mm)
     found, masks, failures = [], [], {}
     for t, image in enumerate(frames):
