@@ -553,12 +553,12 @@ def surround_contrast(frames: np.ndarray, pools: list, spacing_mm: float) -> flo
     floor (the 5th percentile of each frame (T, H, W)), as a fraction of the pool's own height above
     it; the median over the cycle. A myocardial wall is well above the floor (0.4 to 0.8); where the
     threshold took a thick wall in with the pool, only background or its edge lies around it."""
-    inner, outer = max(1, int(round(1.0 / spacing_mm))), max(2, int(round(4.0 / spacing_mm)))
+    near_px, far_px = max(1, int(round(1.0 / spacing_mm))), max(2, int(round(4.0 / spacing_mm)))
     values = []
     for frame, pool in zip(frames, pools):
         if pool is None or not pool.any():
             continue
-        ring = ndimage.binary_dilation(pool, iterations=outer) & ~ndimage.binary_dilation(pool, iterations=inner)
+        ring = ndimage.binary_dilation(pool, iterations=far_px) & ~ndimage.binary_dilation(pool, iterations=near_px)
         floor = np.percentile(frame, 5)
         values.append((np.median(frame[ring]) - floor) / max(np.median(frame[pool]) - floor, 1e-12))
     return float(np.median(values)) if values else 1.0
