@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -57,10 +58,27 @@ class StageFolder:
         return False
 
 
+def make_folder(path: str | Path, what: str) -> Path:
+    """Create ``path`` (and its parents) and check that it can be written, or say in one line why not.
+
+    ``what`` names the folder for the user ("output folder"). Raises ValueError, not OSError, so that
+    the message says which folder and what is wrong with it (a file in the way, a read-only disk).
+    """
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as error:
+        blocker = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
+        reason = f"{blocker} is a file, not a folder" if blocker else (error.strerror or str(error))
+        raise ValueError(f"cannot write the {what} {path}: {reason}") from None
+    return path
+
+
 class ArtifactStore:
     def __init__(self, root: str | Path):
-        self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.root = make_folder(root, "output folder")
 
     def is_current(self, name: str, key: str) -> bool:
         record = self.root / name / "stage.json"

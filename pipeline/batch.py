@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 import os
 import time
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.artifacts import make_folder
 from pipeline.config import RUN_DEFAULTS, merge_settings
 
 # Read once, when a thread pool starts: they must be set before numpy (OpenBLAS, MKL) or cv2 is imported.
@@ -121,8 +123,9 @@ def run_task(task: Task, settings: dict) -> dict:
 
 
 def report_row(report: dict) -> dict:
-    """The cohort columns of a run's ``report/report.json``."""
-    infarct = report.get("infarct", {})
+    """The cohort columns of a run's ``report/report.json``; the scores are None where it has none
+    (no infarct mask, or an empty one: ``scores_skipped`` says which, ``infarct`` is absent or null)."""
+    infarct = report.get("infarct") or {}
     return {"method": report["method"], "scale": report["scale"], "median_kpa": report["E_kpa"]["median"],
             **{key: infarct.get(key) for key in ("auc", "dice", "ratio", "ratio_true")}}
 
@@ -165,7 +168,9 @@ def local_cluster(workers: int | None = None, *, threads_per_worker: int = 1):
     os.environ.update(limits)
     try:
         with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
-            return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, memory_limit="auto")
+            # silence_logs: the nannies' shutdown chatter ("still alive ..., killing") is Dask's, not the user's.
+            return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, memory_limit="auto",
+                                silence_logs=logging.ERROR)
     finally:
         for name, value in saved.items():
             if value is None:
@@ -226,6 +231,7 @@ def run_batch(studies, root, *, workers: int | None = None, scheduler: str | Non
     if all_slices and (settings.get("slice") is not None or settings.get("slice_location_mm") is not None):
         raise ValueError("--all-slices runs every slice: leave out --slice and --slice-location")
     tasks = plan_tasks(studies, root, all_slices=all_slices, series=settings.get("series"))
+    make_folder(root, "cohort folder")  # before any worker starts: an unusable ROOT is a bad argument
 
     cluster = None
     if scheduler is None:
@@ -258,7 +264,6 @@ def run_batch(studies, root, *, workers: int | None = None, scheduler: str | Non
         client.close()
         if cluster is not None:
             cluster.close()
-    root.mkdir(parents=True, exist_ok=True)
     write_cohort(rows, root)
     failed = sum(row["status"] != "ok" for row in rows)
     log(f"{len(rows) - failed} ok, {failed} failed: {root / 'cohort.csv'}, cohort.json, cohort.png")
@@ -277,10 +282,12 @@ def progress_line(done: int, total: int, task: Task, row: dict) -> str:
     seconds = "" if row["seconds"] is None else f"{row['seconds']:6.1f} s"
     if row["status"] != "ok":
         detail = row["error"]
-    elif row["auc"] is not None:
-        detail = f"auc {row['auc']:.3f}, ratio {row['ratio']:.2f}, median E {row['median_kpa']:.1f} kPa"
     else:
-        detail = "no infarct mask: no scores"
+        median = "" if row["median_kpa"] is None else (f"median E {row['median_kpa']:.1f} kPa" if row["scale"] != "relative"
+                                                       else "relative map")
+        scores = "no infarct scores (no mask, or an empty one)" if row["auc"] is None else \
+            f"auc {row['auc']:.3f}, ratio {row['ratio']:.2f}"
+        detail = ", ".join(part for part in (scores, median) if part)
     if row["status"] == "ok" and not row["ran"]:
         detail += " (all stages reused)"
     width = len(str(total))

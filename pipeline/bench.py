@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.artifacts import make_folder
 from pipeline.progress import ProgressBar
 from stages import rect_benchmark as rect
 from stages.identify import IdentifierSettings, identify
@@ -139,7 +140,7 @@ def format_table(record: dict) -> str:
 def write_json(record: dict, history: np.ndarray, path: str | Path) -> None:
     """Write the record, and the history beside it as NumPy (``history_path``)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(path.parent, "folder of --json")
     history_path = path.with_name(path.stem + "_history.npy")
     np.save(history_path, history)
     record = dict(record, history_path=str(history_path))

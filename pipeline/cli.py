@@ -2,12 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 from pipeline.config import RUN_DEFAULTS, STAGE_NAMES, load_config, merge_settings
-from stages.identify.settings import METHODS
-from stages.noise import NOISE_KINDS
-from stages.phantom.physics import ENDO_RADIUS_MM, EPI_RADIUS_MM
+from stages.names import METHODS, NOISE_KINDS
+from stages.phantom.anatomy import ANGLE_CONVENTION, ENDO_RADIUS_MM, EPI_RADIUS_MM
 
 
 def _row_col(text: str) -> list[float]:
@@ -60,7 +60,9 @@ def add_run_settings(parser: argparse.ArgumentParser, *, with_range: bool = True
                         help="DICOM / NIfTI stacks: slice K, 0-based, sorted by position along the slice normal "
                         "(default: the middle one; see inspect-study)")
     parser.add_argument("--slice-location", dest="slice_location_mm", type=float, metavar="MM",
-                        help="DICOM / NIfTI stacks: the slice nearest this position along the normal, mm")
+                        help="DICOM / NIfTI stacks: the slice at this position, mm: a SliceLocation (0020,1041) value "
+                        "from the headers or the position along the slice normal (IOP row x column . IPP; NIfTI: "
+                        "from the affine), within half the slice spacing; inspect-study lists both")
     parser.add_argument("--venc", type=float, metavar="MM_S",
                         help="phase-contrast DICOM: the VENC in mm/s where the headers lack it")
     parser.add_argument("--series", metavar="UID_OR_NUMBER",
@@ -74,7 +76,7 @@ def add_run_settings(parser: argparse.ArgumentParser, *, with_range: bool = True
         parser.add_argument("--force", action="store_true", default=None, help="recompute every stage")
     level = parser.add_mutually_exclusive_group()
     level.add_argument("-q", "--quiet", action="store_true", help="no stage lines, no progress bars")
-    level.add_argument("-v", "--verbose", action="store_true", help="also each stage's settings and fingerprint")
+    level.add_argument("-v", "--verbose", action="store_true", help="also each stage's settings and fingerprint, and the traceback of an error")
 
 
 def run_settings(args) -> dict:
@@ -87,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="elastomap", description="Myocardial stiffness maps from cardiac MR motion (LS, EKF, FSDI, NPFSI)."
     )
-    parser.add_argument("--debug", action="store_true", help="show full tracebacks instead of one-line errors")
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks instead of one-line errors (as -v does)")
     commands = parser.add_subparsers(dest="command", required=True)
 
     bench = commands.add_parser("bench", help="run a synthetic benchmark")
@@ -122,7 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     rect.add_argument("--json", metavar="FILE", help="write the result as JSON (and the history beside it)")
     rect.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     run = commands.add_parser("run", help="run the pipeline on a study folder (load .. report)")
-    run.add_argument("study", help="study folder (SPEC section 4)")
+    run.add_argument("study", help="a study folder (meta.json, magnitude/, optional velocity_x/ velocity_y/: see README), "
+                     "a DICOM folder, or a NIfTI cine (.nii / .nii.gz)")
     run.add_argument("--out", required=True, help="output folder (one subfolder per stage)")
     add_run_settings(run)
 
@@ -150,77 +153,139 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("--all-slices", action="store_true", help="one task per slice, into ROOT/<study>/slice-K/")
     add_run_settings(batch)
 
-    phantom = commands.add_parser("phantom", help="render a synthetic ventricle study with a stiff infarct")
-    phantom.add_argument("out", help="study folder to write (replaced if it exists)")
+    phantom = commands.add_parser(
+        "phantom", help="render a synthetic ventricle study with a stiff infarct",
+        description=f"Render a synthetic short-axis study with a stiff infarct sector. Angles: {ANGLE_CONVENTION}.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    phantom.add_argument("out", help="study folder to write (an existing one only if elastomap wrote it, or with --force)")
+    phantom.add_argument("--force", action="store_true",
+                         help="write into an existing folder that is not an elastomap phantom (only the study's own "
+                         "files and folders are replaced; nothing else there is deleted)")
     phantom.add_argument("--size", type=int, default=112, help="image size in pixels (square)")
     phantom.add_argument("--spacing", type=float, default=1.0, help="pixel spacing in mm")
-    phantom.add_argument("--frames", type=int, default=20)
+    phantom.add_argument("--frames", type=int, default=20, help="number of frames (passive filling from frame 0)")
     phantom.add_argument("--frame-interval", type=float, default=0.04, help="seconds between frames")
-    phantom.add_argument("--infarct-center-deg", type=float, default=45.0)
-    phantom.add_argument("--infarct-width-deg", type=float, default=80.0)
-    phantom.add_argument("--infarct-ratio", type=float, default=3.0, help="infarct modulus / normal modulus")
+    phantom.add_argument("--infarct-center-deg", type=float, default=45.0,
+                         help="direction of the infarct's centre, degrees (0 lateral, 90 inferior, 180 septal, "
+                         "270 anterior; the default 45 is inferolateral)")
+    phantom.add_argument("--infarct-width-deg", type=float, default=80.0, help="angular width of the infarct sector, degrees")
+    phantom.add_argument("--infarct-ratio", type=float, default=3.0,
+                         help="infarct modulus / normal modulus (1: a healthy control, no infarct)")
     phantom.add_argument("--shape-irregularity", type=float, default=0.0, help="mild non-circularity, 0 to 0.15")
     phantom.add_argument("--endo-radius", type=float, default=ENDO_RADIUS_MM,
                          help="reference endocardial radius in mm (a small one with --epi-radius: a hypertrophic wall)")
     phantom.add_argument("--epi-radius", type=float, default=EPI_RADIUS_MM, help="reference epicardial radius in mm")
-    phantom.add_argument("--snr-db", type=float, default=25.0)
+    phantom.add_argument("--snr-db", type=float, default=25.0,
+                         help="SNR of the magnitude images in dB: 20 log10(rms of the clean image / noise std)")
     phantom.add_argument("--tags", action="store_true", help="SPAMM-like tag lines that move with the tissue")
     phantom.add_argument("--realistic", action="store_true",
-                         help="surroundings like a real slice: a right ventricle, epicardial fat, coil shading")
+                         help="surroundings like a real slice: a right ventricle (at 180 deg), epicardial fat, coil shading")
     phantom.add_argument("--venc", type=float, default=None, help="velocity encoding in mm/s (default: from the motion)")
-    phantom.add_argument("--seed", type=int, default=0)
+    phantom.add_argument("--seed", type=int, default=0, help="seed of the image noise")
     phantom.add_argument("-v", "--verbose", action="store_true", help="print the time of each step")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """The console script: exit 0 done, 1 some studies of a batch failed or an internal error, 2 bad input,
+    130 interrupted. No traceback reaches the user unless ``--debug`` or ``-v`` asks for it."""
     try:
-        if args.command == "bench":
-            return bench_rect(args)
-        if args.command == "phantom":
-            return phantom(args)
-        if args.command == "run":
-            from pipeline.run import run_pipeline
-
-            run_pipeline(args.study, args.out, log=None if args.quiet else print, verbose=args.verbose,
-                         show_progress=not args.quiet and sys.stderr.isatty(), **run_settings(args))
-            return 0
-        if args.command == "stage":
-            from pipeline.run import run_stage
-
-            run_stage(args.name, args.source, args.out, log=None if args.quiet else print, verbose=args.verbose,
-                      show_progress=not args.quiet and sys.stderr.isatty(), **run_settings(args))
-            return 0
-        if args.command == "inspect":
-            from pipeline.inspect import inspect_run
-
-            print(inspect_run(args.out))
-            return 0
-        if args.command == "inspect-study":
-            from pipeline.scanner import inspect_study
-
-            print(inspect_study(args.path, venc=args.venc))
-            return 0
-        if args.command == "batch":
-            from pipeline.batch import run_batch
-
-            rows = run_batch(args.studies, args.out, workers=args.workers, scheduler=args.scheduler,
-                             all_slices=args.all_slices, settings=run_settings(args),
-                             log=None if args.quiet else print, verbose=args.verbose)
-            return 0 if all(row["status"] == "ok" for row in rows) else 1
-    except (ValueError, FileNotFoundError, RuntimeError) as error:
-        if args.debug:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print("elastomap: interrupted", file=sys.stderr)
+        return 130
+    show_traceback = args.debug or getattr(args, "verbose", False)
+    try:
+        with user_warnings(show_traceback):
+            return dispatch(args)
+    except KeyboardInterrupt as interrupt:
+        if show_traceback:
             raise
-        print(f"elastomap: error: {error}", file=sys.stderr)
+        print(f"elastomap: {interrupt}" if str(interrupt) else "elastomap: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, RuntimeError) as error:
+        if show_traceback:
+            raise
+        print(f"elastomap: error: {describe_error(error)}", file=sys.stderr)
         return 2
-    return 0
+    except Exception as error:  # a bug: say so in one line, the traceback is one flag away
+        if show_traceback:
+            raise
+        print(f"elastomap: internal error ({type(error).__name__}: {error}); rerun with --debug for the traceback "
+              "and report it", file=sys.stderr)
+        return 1
+
+
+def describe_error(error: Exception) -> str:
+    """One line for the user: OSError's own text names the path it could not use."""
+    if isinstance(error, OSError) and error.filename is not None and error.strerror:
+        return f"{error.strerror}: {error.filename}"
+    return str(error)
+
+
+@contextlib.contextmanager
+def user_warnings(verbose: bool):
+    """Python warnings as one clean line each (``warning: ...``), without the source line.
+
+    With ``verbose`` the default format (file and line) is kept, for developers.
+    """
+    import warnings
+
+    saved = warnings.showwarning
+    if not verbose:
+        warnings.showwarning = lambda message, *rest, **kw: print(f"warning: {message}", file=sys.stderr)
+    try:
+        yield
+    finally:
+        warnings.showwarning = saved
+
+
+def dispatch(args) -> int:
+    if args.command == "bench":
+        return bench_rect(args)
+    if args.command == "phantom":
+        return phantom(args)
+    if args.command == "run":
+        from pipeline.run import run_pipeline
+
+        run_pipeline(args.study, args.out, log=None if args.quiet else print, verbose=args.verbose,
+                     show_progress=not args.quiet and sys.stderr.isatty(), **run_settings(args))
+        return 0
+    if args.command == "stage":
+        from pipeline.run import run_stage
+
+        run_stage(args.name, args.source, args.out, log=None if args.quiet else print, verbose=args.verbose,
+                  show_progress=not args.quiet and sys.stderr.isatty(), **run_settings(args))
+        return 0
+    if args.command == "inspect":
+        from pipeline.inspect import inspect_run
+
+        print(inspect_run(args.out))
+        return 0
+    if args.command == "inspect-study":
+        from pipeline.scanner import inspect_study
+
+        print(inspect_study(args.path, venc=args.venc))
+        return 0
+    if args.command == "batch":
+        from pipeline.batch import run_batch
+
+        rows = run_batch(args.studies, args.out, workers=args.workers, scheduler=args.scheduler,
+                         all_slices=args.all_slices, settings=run_settings(args),
+                         log=None if args.quiet else print, verbose=args.verbose)
+        return 0 if all(row["status"] == "ok" for row in rows) else 1
+    raise ValueError(f"unknown command {args.command!r}")
 
 
 def bench_rect(args) -> int:
+    from pathlib import Path
+
+    from pipeline.artifacts import make_folder
     from pipeline.bench import format_table, run_rect, write_json
 
+    if args.json:
+        make_folder(Path(args.json).parent, "folder of --json")  # before minutes of identification, not after
     record, history = run_rect(
         args.method,
         args.noise,
@@ -269,6 +334,7 @@ def phantom(args) -> int:
         realistic=args.realistic,
         venc_mm_s=args.venc,
         seed=args.seed,
+        force=args.force,
         progress=bar,
     )
     bar.close()

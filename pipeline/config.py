@@ -21,8 +21,9 @@ import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 
+from stages.names import METHODS
+
 STAGE_NAMES = ("load", "segment", "track", "mesh", "sample", "identify", "report")
-METHOD_NAMES = ("npfsi", "ekf", "ls", "fsdi")
 # "auto": velocity when the study has phase-contrast velocity, else flow (magnitude-only input).
 TRACKER_NAMES = ("auto", "velocity", "flow", "fused")
 
@@ -53,6 +54,18 @@ RUN_DEFAULTS: dict = {
     "venc": None,
     "series": None,
     "frame_interval_s": None,
+}
+
+# What a setting left out (None) means, for the comments of ``dump_toml``.
+UNSET_MEANS = {
+    "lv_center": "located automatically",
+    "passes": "the method's own number of passes",
+    "from_stage": "every stage reused when current",
+    "slice": "the middle slice of a DICOM / NIfTI stack",
+    "slice_location_mm": "the slice chosen by --slice",
+    "venc": "read from the DICOM headers",
+    "series": "the folder's magnitude series",
+    "frame_interval_s": "read from the trigger times or the NIfTI header",
 }
 
 # Keys whose name in a settings file differs from the settings key (``from`` is a Python keyword).
@@ -159,7 +172,7 @@ def _series(key, value, source):
 
 
 _CHECKS = {
-    "method": _choice(METHOD_NAMES),
+    "method": _choice(METHODS),
     "tracker": _choice(TRACKER_NAMES),
     "element_size_mm": _number(lambda v: v > 0, "a positive size in mm"),
     "element_order": _element_order,
@@ -306,14 +319,14 @@ def dump_toml(settings: Mapping) -> str:
     """Write flat run settings as a TOML ``[run]`` table that ``load_config`` reads back.
 
     ``from_stage`` is written as ``from``. A None value (TOML has no null) becomes a comment line
-    ``# key = (method default)`` and reads back as absent, so
-    ``merge_settings(RUN_DEFAULTS, load_config(file), {})`` gives ``settings`` again.
+    saying what not giving it means (``# slice = (not given: the middle slice of a stack)``) and reads
+    back as absent, so ``merge_settings(RUN_DEFAULTS, load_config(file), {})`` gives ``settings`` again.
     """
     lines = ["# elastomap run settings", "[run]"]
     for key, value in settings.items():
         name = _file_name(key)
         if value is None:
-            lines.append(f"# {name} = (method default)")
+            lines.append(f"# {name} = (not given: {UNSET_MEANS.get(key, 'the default')})")
         else:
             lines.append(f"{name} = {_toml_value(key, value)}")
     return "\n".join(lines) + "\n"

@@ -3,7 +3,8 @@
 Figures are built on ``matplotlib.figure.Figure`` with the Agg canvas, never through ``pyplot``, so no
 global figure state is created or leaked. Image panels are drawn in mm (x = column * column spacing,
 y = row * row spacing, pixel centres at integer indices, y growing downward) and zoomed to the wall
-plus a margin. ``spacing_mm`` is ``(row spacing, column spacing)``.
+plus a margin. ``spacing_mm`` is ``(row spacing, column spacing)``. The stage debug pictures
+(``pipeline.stage_figures``) share this module's colormap, labels, arrows and convergence panel.
 """
 from __future__ import annotations
 
@@ -14,27 +15,51 @@ from matplotlib import colors, patheffects
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.cm import ScalarMappable
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator, PercentFormatter
 from skimage import measure
 
+from stages.report import POORLY_IDENTIFIED, infarct_in_wall
+
 OVERLAY_FIGSIZE = (7.0, 5.6)  # inches; at OVERLAY_DPI: 700 x 560 px
+UNCERTAINTY_FIGSIZE = (12.0, 5.6)  # inches, two panels; at OVERLAY_DPI: 1200 x 560 px
 OVERLAY_DPI = 100
 SUMMARY_FIGSIZE = (15.0, 9.5)  # inches; at SUMMARY_DPI: 2250 x 1425 px
 SUMMARY_DPI = 150
-STIFFNESS_CMAP = "turbo"
+STIFFNESS_CMAP = "turbo"  # the modulus's colormap in every picture, report and debug
 STIFFNESS_ALPHA = 0.85
 MARGIN_MM = 10.0  # around the wall's bounding box in image panels
-QUIVER_STEP_PX = 3
+# One arrow per 4 mm: a 10 mm wall then shows 2-3 arrows across and a 100 mm field of view about 25,
+# and neighbouring arrows are nearly independent samples (the trackers smooth over about 1 mm).
+ARROW_SPACING_MM = 4.0
 # A dark rim keeps a bright contour legible over colours near its own (cyan over turbo's middle).
-_HALO = [patheffects.Stroke(linewidth=3.0, foreground="black", alpha=0.7), patheffects.Normal()]
+CONTOUR_HALO = [patheffects.Stroke(linewidth=3.0, foreground="black", alpha=0.7), patheffects.Normal()]
 
 
 def stiffness_label(scale: str = "absolute", reference_kpa: float = 75.0) -> str:
-    """Colour-bar label: absolute modulus, or the relative map scaled to its reference median."""
+    """The modulus's label in every colour bar, axis and table: absolute kPa, or relative to its reference median.
+
+    A relative map (no pressure curve) is only known up to a factor; it is scaled so that its median is
+    ``reference_kpa``, and its numbers must not read as kPa.
+    """
     if scale == "absolute":
         return "Young's modulus (kPa)"
     if scale == "relative":
         return f"relative stiffness (scaled to median {reference_kpa:g} kPa)"
     raise ValueError(f"scale must be 'absolute' or 'relative', got {scale!r}")
+
+
+def scores_text(scores: dict | None, skipped: str | None = None) -> str:
+    """One line of the infarct scores (``stages.report.infarct_metrics``), or why there are none.
+
+    ``scores`` holds ``auc``, ``dice``, ``ratio`` and optionally ``ratio_true``; ``skipped`` is the reason
+    (``stages.report.skipped_scores_reason``) where ``scores`` is None.
+    """
+    if scores is None:
+        return f"no scores: {skipped}" if skipped else ""
+    text = f"AUC {scores['auc']:.3f}, Dice {scores['dice']:.3f}, ratio {scores['ratio']:.2f}"
+    if scores.get("ratio_true") is not None:
+        text += f" (true {scores['ratio_true']:.2f})"
+    return text
 
 
 def _spacing(spacing_mm) -> tuple[float, float]:
@@ -130,7 +155,7 @@ def _draw_contours(ax, mask, spacing, *, label=None, **style) -> None:
     sy, sx = spacing
     for contour in measure.find_contours(np.pad(mask.astype(float), 1), 0.5):
         rows, cols = contour[:, 0] - 1, contour[:, 1] - 1
-        ax.plot(cols * sx, rows * sy, label=label, path_effects=_HALO, **style)
+        ax.plot(cols * sx, rows * sy, label=label, path_effects=CONTOUR_HALO, **style)
         label = None
 
 
@@ -146,9 +171,16 @@ def _save(fig: Figure, path, dpi: int) -> Path:
     return path
 
 
+def _title_lines(*lines: str) -> str:
+    return "\n".join(line for line in lines if line)
+
+
 def write_overlay(path, magnitude, spacing_mm, stiffness_map, *, infarct_mask=None, nodes=None, triangles=None,
-                  scale: str = "absolute", reference_kpa: float = 75.0) -> Path:
+                  scale: str = "absolute", reference_kpa: float = 75.0, method: str = "", scores: dict | None = None,
+                  scores_skipped: str | None = None) -> Path:
     """Write the stiffness map over the reference magnitude image as a PNG (about 100 dpi, 700 x 560 px).
+
+    The title names the method and the scale, and gives the infarct scores (or why there are none).
 
     Parameters
     ----------
@@ -169,6 +201,12 @@ def write_overlay(path, magnitude, spacing_mm, stiffness_map, *, infarct_mask=No
         Whether the modulus is absolute or only relative (scaled so its median is ``reference_kpa``).
     reference_kpa : float
         The median of a relative map, kPa (only in the colour-bar label).
+    method : str
+        The identification method (``"npfsi"``, ...), named in the title.
+    scores : dict, optional
+        ``stages.report.infarct_metrics`` (and ``ratio_true``), shown in the title.
+    scores_skipped : str, optional
+        Why there are no scores (``stages.report.skipped_scores_reason``), shown instead.
 
     Returns
     -------
@@ -192,7 +230,8 @@ def write_overlay(path, magnitude, spacing_mm, stiffness_map, *, infarct_mask=No
         if mask.any():
             ax.legend(loc="upper right", fontsize="small", framealpha=0.6)
     _zoom(ax, np.isfinite(stiffness_map), spacing)
-    ax.set_title("stiffness map" + (" (relative)" if scale == "relative" else ""))
+    ax.set_title(_title_lines(f"{method.upper()} stiffness map, {scale} scale".strip(),
+                              scores_text(scores, scores_skipped)), fontsize="medium")
     return _save(fig, path, OVERLAY_DPI)
 
 
@@ -207,19 +246,79 @@ def _arrow_magnification(lengths_mm, step_mm: float) -> float:
     return float(mantissa * 10.0**exponent)
 
 
-def _convergence(ax, history, element_labels) -> None:
+def draw_displacement_arrows(ax, displacement, wall, spacing_mm) -> float:
+    """Displacement arrows in the wall, one per ``ARROW_SPACING_MM``, magnified by one rule; returns the factor.
+
+    Every picture of the motion (summary, track stage) draws its arrows here, so their spacing and
+    magnification (:func:`_arrow_magnification`) agree; the caller states the returned factor.
+
+    Parameters
+    ----------
+    ax : matplotlib Axes
+        An image panel in mm (as drawn by this module).
+    displacement : ndarray, shape (2, H, W)
+        Displacement, mm; component 0 along columns (x), 1 along rows (y).
+    wall : ndarray of bool, shape (H, W)
+        Pixels that get arrows (on the grid).
+    spacing_mm : float or (float, float)
+        Pixel spacing ``(row, column)``, mm.
+
+    Returns
+    -------
+    magnification : float
+        Arrow length / displacement.
+    """
+    sy, sx = _spacing(spacing_mm)
+    wall = np.asarray(wall, dtype=bool)
+    displacement = np.asarray(displacement, dtype=np.float64)
+    if displacement.shape != (2, *wall.shape):
+        raise ValueError(f"displacement must have shape (2, H, W) = (2, {wall.shape[0]}, {wall.shape[1]}), "
+                         f"got {displacement.shape}")
+    grid = np.zeros(wall.shape, dtype=bool)
+    grid[:: max(1, round(ARROW_SPACING_MM / sy)), :: max(1, round(ARROW_SPACING_MM / sx))] = True
+    rows, cols = np.nonzero(grid & wall)
+    u, v = displacement[0, rows, cols], displacement[1, rows, cols]
+    gain = _arrow_magnification(np.hypot(u, v), ARROW_SPACING_MM)
+    if rows.size:
+        ax.quiver(cols * sx, rows * sy, gain * u, gain * v, angles="xy", scale_units="xy", scale=1.0,
+                  color="yellow", width=0.004, headwidth=3.5, headlength=4.0)
+    return gain
+
+
+def arrow_caption(gain: float) -> str:
+    """How the arrows of :func:`draw_displacement_arrows` are drawn, for a title."""
+    return f"arrows x{gain:g}, one per {ARROW_SPACING_MM:g} mm"
+
+
+def draw_convergence(ax, history, element_labels=None, *, label: str = "Young's modulus (kPa)",
+                     truth_kpa: dict | None = None) -> None:
+    """The modulus after each update of the identifier: per-group medians, or the median and 5-95 percentiles.
+
+    Parameters
+    ----------
+    ax : matplotlib Axes
+    history : ndarray, shape (iterations, Ne)
+        Modulus estimate after each update (row k after update k + 1).
+    element_labels : ndarray of int, shape (Ne,), optional
+        1 = infarct, 0 = remote: one median per group.
+    label : str
+        The modulus's axis label (:func:`stiffness_label`).
+    truth_kpa : dict, optional
+        ``{"infarct", "remote"}`` true moduli (None where unknown), drawn as dashed lines.
+    """
     history = np.asarray(history, dtype=np.float64)
     if history.ndim != 2 or history.shape[0] == 0:
         raise ValueError(f"history must have shape (iterations, Ne), got {history.shape}")
-    updates = np.arange(history.shape[0])
+    updates = np.arange(1, history.shape[0] + 1)
     marker = "o" if history.shape[0] < 3 else None
+    groups = ((1, "infarct", "tab:red"), (0, "remote", "tab:blue"))
     if element_labels is not None:
         element_labels = np.asarray(element_labels)
         if element_labels.shape != (history.shape[1],):
             raise ValueError(
                 f"element_labels must have shape (Ne,) = ({history.shape[1]},), got {element_labels.shape}"
             )
-        for value, name, color in ((1, "infarct", "tab:red"), (0, "remote", "tab:blue")):
+        for value, name, color in groups:
             group = element_labels == value
             if group.any():
                 ax.plot(updates, np.median(history[:, group], axis=1), color=color, marker=marker,
@@ -228,20 +327,28 @@ def _convergence(ax, history, element_labels) -> None:
         p05, median, p95 = np.percentile(history, [5.0, 50.0, 95.0], axis=1)
         ax.fill_between(updates, p05, p95, color="tab:blue", alpha=0.25, label="5-95 percentile")
         ax.plot(updates, median, color="tab:blue", marker=marker, label=f"median ({history.shape[1]} elements)")
+    for _, name, color in groups:
+        value = (truth_kpa or {}).get(name)
+        if value is not None:
+            ax.axhline(value, color=color, linestyle="--", linewidth=1.2, label=f"true {name} {value:.3g} kPa")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("update (frame x pass)")
-    ax.set_ylabel("E (kPa)")
+    ax.set_ylabel(label)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
 
 
 def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement, wall, nodes, triangles,
                   stiffness_map, infarct_mask, history, element_labels=None, title: str = "",
-                  scale: str = "absolute", reference_kpa: float = 75.0) -> Path:
+                  scale: str = "absolute", reference_kpa: float = 75.0, scores: dict | None = None,
+                  scores_skipped: str | None = None, truth_kpa: dict | None = None) -> Path:
     """Write a one-page 2 x 3 summary of a run as a PNG (150 dpi, 2250 x 1425 px).
 
     Panels: (a) reference frame with endocardial (red) and epicardial (green) contours, (b) displacement
-    arrows every 3 pixels in the wall, (c) the mesh, (d) the stiffness map, (e) the infarct mask with the
-    wall outline, (f) convergence of the modulus over the identifier's updates.
+    arrows in the wall (:func:`draw_displacement_arrows`), (c) the mesh, (d) the stiffness map, (e) the
+    infarct pixels of the wall (``stages.report.infarct_in_wall``, the pixels the scores count) with the
+    wall outline, (f) convergence of the modulus over the identifier's updates. The title line carries
+    the scores.
 
     Parameters
     ----------
@@ -274,13 +381,17 @@ def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement,
         As in :func:`write_overlay`.
     reference_kpa : float
         As in :func:`write_overlay`.
+    scores, scores_skipped
+        As in :func:`write_overlay`.
+    truth_kpa : dict, optional
+        ``{"infarct", "remote"}`` true moduli, kPa (``stages.report.true_group_moduli``): dashed lines in
+        (f), for an absolute map only (a relative one is not in kPa).
 
     Returns
     -------
     path : Path
     """
     spacing = _spacing(spacing_mm)
-    sy, sx = spacing
     magnitude = _image("magnitude", magnitude)
     shape = magnitude.shape
     wall = _image("wall", wall, shape).astype(bool)
@@ -304,8 +415,9 @@ def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement,
     fig = Figure(figsize=SUMMARY_FIGSIZE, layout="constrained")
     axes = fig.subplots(2, 3)
     (ax_a, ax_b, ax_c), (ax_d, ax_e, ax_f) = axes
-    if title:
-        fig.suptitle(title, fontsize="x-large")
+    heading = _title_lines(title, scores_text(scores, scores_skipped))
+    if heading:
+        fig.suptitle(heading, fontsize="x-large")
 
     _show_magnitude(ax_a, magnitude, spacing)
     ax_a.plot(*contours["endo_mm"].T, color="red", linewidth=1.5, label="endocardium")
@@ -314,16 +426,9 @@ def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement,
     ax_a.set_title("(a) reference frame and contours")
 
     _show_magnitude(ax_b, magnitude, spacing)
-    grid = np.zeros(shape, dtype=bool)
-    grid[::QUIVER_STEP_PX, ::QUIVER_STEP_PX] = True
-    rows, cols = np.nonzero(grid & wall)
-    u, v = displacement[0, rows, cols], displacement[1, rows, cols]
-    gain = _arrow_magnification(np.hypot(u, v), QUIVER_STEP_PX * max(sx, sy))
-    if rows.size:
-        ax_b.quiver(cols * sx, rows * sy, gain * u, gain * v, angles="xy", scale_units="xy", scale=1.0,
-                    color="yellow", width=0.004, headwidth=3.5, headlength=4.0)
-    peak = float(np.hypot(u, v).max()) if rows.size else 0.0
-    ax_b.set_title(f"(b) displacement, max {peak:.2g} mm (arrows x{gain:g})")
+    gain = draw_displacement_arrows(ax_b, displacement, wall, spacing)
+    peak = float(np.hypot(*displacement[:, wall]).max()) if wall.any() else 0.0
+    ax_b.set_title(f"(b) displacement, max {peak:.2g} mm ({arrow_caption(gain)})")
 
     _show_magnitude(ax_c, magnitude, spacing)
     if mesh is None:
@@ -340,34 +445,51 @@ def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement,
 
     _show_magnitude(ax_e, magnitude, spacing)
     _draw_contours(ax_e, wall, spacing, color="lime", linewidth=1.2, label="wall")
-    if mask is None:
-        ax_e.text(0.5, 0.5, "no infarct mask", transform=ax_e.transAxes, ha="center", va="center",
-                  fontsize="x-large", color="white", bbox={"facecolor": "black", "alpha": 0.6})
+    in_wall = None if mask is None else infarct_in_wall(stiffness_map, mask)
+    if in_wall is None or not in_wall.any():
+        note = scores_skipped or ("no infarct mask" if mask is None else "no infarct pixel in the wall")
+        ax_e.text(0.5, 0.5, note, transform=ax_e.transAxes, ha="center", va="center", wrap=True,
+                  fontsize="large", color="white", bbox={"facecolor": "black", "alpha": 0.6})
     else:
-        ax_e.imshow(np.ma.masked_where(~mask, mask.astype(float)), cmap=colors.ListedColormap(["tab:red"]),
+        ax_e.imshow(np.ma.masked_where(~in_wall, in_wall.astype(float)), cmap=colors.ListedColormap(["tab:red"]),
                     alpha=0.6, extent=_extent(shape, spacing), origin="upper", interpolation="nearest")
-        _draw_contours(ax_e, mask, spacing, color="cyan", linewidth=1.2, label=f"infarct ({int(mask.sum())} px)")
+        _draw_contours(ax_e, in_wall, spacing, color="cyan", linewidth=1.2,
+                       label=f"infarct in the mapped wall ({int(in_wall.sum())} px)")
     ax_e.legend(loc="upper right", fontsize="small", framealpha=0.6)
     ax_e.set_title("(e) infarct mask and wall")
 
     for ax in (ax_a, ax_b, ax_c, ax_d, ax_e):
         _zoom(ax, view, spacing)
 
-    _convergence(ax_f, history, element_labels)
+    draw_convergence(ax_f, history, element_labels, label=label, truth_kpa=truth_kpa if scale == "absolute" else None)
     ax_f.set_title("(f) convergence of the modulus")
     return _save(fig, path, SUMMARY_DPI)
 
 
-def write_uncertainty(path, magnitude, spacing_mm, stiffness_map, std_map, *, poorly_identified: float = 0.5) -> Path:
-    """Write the posterior relative std (std / E) of the modulus over the magnitude image as a PNG.
+def write_uncertainty(path, magnitude, spacing_mm, stiffness_map, std_map, *, summary: dict, infarct_mask=None,
+                      scale: str = "absolute", reference_kpa: float = 75.0) -> Path:
+    """Write the stiffness map beside its posterior relative std (std / E, in %) as a PNG (1200 x 560 px).
+
+    Regions with std above ``stages.report.POORLY_IDENTIFIED`` of E are outlined in white, the
+    infarct in cyan on both panels. The title gives the figures of ``summary`` (per element, as in
+    ``report.json``).
 
     Parameters
     ----------
+    path : str or Path
+        Output PNG.
     magnitude : ndarray, shape (H, W)
+        Reference-frame magnitude image.
+    spacing_mm : float or (float, float)
+        Pixel spacing ``(row, column)``, mm.
     stiffness_map, std_map : ndarray, shape (H, W)
-        Modulus and its std (the rms error estimate, kPa, NaN outside the wall).
-    poorly_identified : float
-        Relative std above which a region is outlined as poorly identified (white).
+        Modulus and its std (the rms error estimate), kPa, NaN outside the wall.
+    summary : dict
+        ``stages.report.relative_std_summary``: ``median_relative_std``, ``poorly_identified_fraction``.
+    infarct_mask : ndarray, shape (H, W), optional
+        Nonzero = infarct.
+    scale, reference_kpa
+        As in :func:`write_overlay`.
 
     Returns
     -------
@@ -377,24 +499,38 @@ def write_uncertainty(path, magnitude, spacing_mm, stiffness_map, std_map, *, po
     magnitude = _image("magnitude", magnitude)
     stiffness_map = _image("stiffness_map", stiffness_map, magnitude.shape).astype(np.float64)
     std_map = _image("std_map", std_map, magnitude.shape).astype(np.float64)
+    mask = None if infarct_mask is None else _image("infarct_mask", infarct_mask, magnitude.shape) != 0
     with np.errstate(divide="ignore", invalid="ignore"):
-        relative = std_map / stiffness_map
-    fig = Figure(figsize=OVERLAY_FIGSIZE, layout="constrained")
-    ax = fig.add_subplot()
-    _show_magnitude(ax, magnitude, spacing)
-    finite = relative[np.isfinite(relative)]
-    top = max(float(np.percentile(finite, 99)) if finite.size else 1.0, poorly_identified)
+        relative_pct = 100.0 * std_map / stiffness_map
+    fig = Figure(figsize=UNCERTAINTY_FIGSIZE, layout="constrained")
+    ax_map, ax_std = fig.subplots(1, 2)
+
+    _show_magnitude(ax_map, magnitude, spacing)
+    _show_stiffness(fig, ax_map, stiffness_map, spacing, stiffness_label(scale, reference_kpa))
+    ax_map.set_title("stiffness map" + (" (relative)" if scale == "relative" else ""))
+
+    _show_magnitude(ax_std, magnitude, spacing)
+    finite = relative_pct[np.isfinite(relative_pct)]
+    threshold_pct = 100.0 * POORLY_IDENTIFIED
+    top = max(float(np.percentile(finite, 99)) if finite.size else threshold_pct, threshold_pct)
     norm = colors.Normalize(0.0, top)
-    ax.imshow(np.ma.masked_invalid(relative), cmap="viridis", norm=norm, alpha=STIFFNESS_ALPHA,
-              extent=_extent(relative.shape, spacing), origin="upper", interpolation="nearest")
-    bar = fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), ax=ax, shrink=0.9)
-    bar.set_label("std / E (rms error estimate)")
-    weak = np.isfinite(relative) & (relative > poorly_identified)
+    ax_std.imshow(np.ma.masked_invalid(relative_pct), cmap="viridis", norm=norm, alpha=STIFFNESS_ALPHA,
+                  extent=_extent(relative_pct.shape, spacing), origin="upper", interpolation="nearest")
+    bar = fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), ax=ax_std, shrink=0.9,
+                       format=PercentFormatter(decimals=0))
+    bar.set_label("relative std, std / E (rms error estimate)")
+    weak = np.isfinite(relative_pct) & (relative_pct > threshold_pct)
     if weak.any():
-        _draw_contours(ax, weak, spacing, color="white", linewidth=1.2,
-                       label=f"std > {100 * poorly_identified:.0f} % of E")
-        ax.legend(loc="upper right", fontsize="small", framealpha=0.6)
-    _zoom(ax, np.isfinite(stiffness_map), spacing)
-    share = 100.0 * weak.sum() / max(np.isfinite(relative).sum(), 1)
-    ax.set_title(f"uncertainty of the modulus ({share:.0f} % of the wall poorly identified)")
+        _draw_contours(ax_std, weak, spacing, color="white", linewidth=1.2, label=f"std > {threshold_pct:.0f} % of E")
+    ax_std.set_title("relative std of the modulus")
+
+    for ax in (ax_map, ax_std):
+        if mask is not None and mask.any():
+            _draw_contours(ax, mask, spacing, color="cyan", linewidth=1.5, label="infarct")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper right", fontsize="small", framealpha=0.6)
+        _zoom(ax, np.isfinite(stiffness_map), spacing)
+    fig.suptitle(f"uncertainty: median std / E {100 * summary['median_relative_std']:.1f} % per element, "
+                 f"{100 * summary['poorly_identified_fraction']:.0f} % of the elements poorly identified "
+                 f"(std > {threshold_pct:.0f} % of E)")
     return _save(fig, path, OVERLAY_DPI)

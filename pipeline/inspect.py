@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from pathlib import Path
 
-from pipeline.config import STAGE_NAMES
+from pipeline.config import RUN_DEFAULTS, STAGE_NAMES
+from pipeline.figures import stiffness_label
 
-SETTINGS_WIDTH = 60
+SETTINGS_WIDTH = 60  # the settings column wraps onto continuation lines beyond this
 
 
 def _read_record(folder: Path) -> dict | None:
@@ -86,19 +88,30 @@ def format_value(value) -> str:
     return str(value)
 
 
-def format_pairs(pairs: dict, width: int | None = None) -> str:
-    """``key=value key=value ...``, cut to ``width`` characters with an ellipsis."""
-    text = " ".join(f"{key}={format_value(value)}" for key, value in pairs.items())
-    if width is not None and len(text) > width:
-        text = text[: width - 1] + "…"
-    return text
+def format_pairs(pairs: dict) -> str:
+    """``key=value key=value ...``, every pair whole."""
+    return " ".join(f"{key}={format_value(value)}" for key, value in pairs.items())
+
+
+def format_summary(record: dict) -> str:
+    """A stage's key figures; a relative modulus (``scale=relative``) is said to be so, its ``_kpa`` keys unitless.
+
+    A relative map is only known up to a factor (scaled to a median of ``reference_kpa``): its numbers are not kPa.
+    """
+    summary = record["summary"]
+    if summary.get("scale") != "relative":
+        return format_pairs(summary)
+    reference = record["settings"].get("reference_kpa", RUN_DEFAULTS["reference_kpa"])
+    pairs = {key.removesuffix("_kpa"): value for key, value in summary.items()}
+    return f"{format_pairs(pairs)} [{stiffness_label('relative', reference)}]"
 
 
 def inspect_run(out) -> str:
     """A plain-text table of the stages of the run in ``out``, in pipeline order.
 
     Columns: stage, state (ok / interrupted / unreadable / missing), seconds, settings
-    (``key=value``, cut to about 60 characters) and the key figures of the stage's ``summary``.
+    (``key=value``, all of them, wrapped onto continuation lines at about 60 characters) and the key
+    figures of the stage's ``summary``.
     A header line gives the folder, the elastomap version that wrote it and whether
     ``OUT/run.toml`` is there.
 
@@ -116,8 +129,10 @@ def inspect_run(out) -> str:
     rows = [("stage", "state", "seconds", "settings", "key figures")]
     for r in records:
         seconds = "-" if r["seconds"] is None else f"{r['seconds']:.2f}"
-        rows.append((r["stage"], r["state"], seconds, format_pairs(r["settings"], SETTINGS_WIDTH) or "-",
-                     format_pairs(r["summary"]) or "-"))
+        settings = textwrap.wrap(format_pairs(r["settings"]), SETTINGS_WIDTH, break_long_words=False,
+                                 break_on_hyphens=False) or ["-"]
+        rows.append((r["stage"], r["state"], seconds, settings[0], format_summary(r) or "-"))
+        rows += [("", "", "", more, "") for more in settings[1:]]
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
 
     def line(row):

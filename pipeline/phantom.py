@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import json
 import shutil
+import tempfile
 import time
 from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
 
+from pipeline.artifacts import make_folder
 from stages.phantom.physics import (
     DENSITY_KG_MM3,
     ENDO_RADIUS_MM,
@@ -18,9 +20,22 @@ from stages.phantom.physics import (
     PhantomGeometry,
     simulate_filling,
 )
-from stages.phantom.render import RenderSettings, encode_velocity_png, render_frames
+from stages.phantom.render import RenderSettings, render_frames
+from stages.velocity_encoding import encode_velocity_png
 
 MAGNITUDE_FULL_SCALE = 1.5  # magnitude value stored as 65535 in the 16-bit PNGs
+DESCRIPTION = "elastomap synthetic short-axis phantom"
+# What a phantom study consists of: the only entries ``make_phantom`` ever replaces in an existing folder.
+STUDY_ENTRIES = ("meta.json", "magnitude", "velocity_x", "velocity_y", "infarct_mask.png", "myocardium_mask.png",
+                 "truth", "preview.png")
+TRUTH_NOTES = {
+    "truth_displacement": "Lagrangian: displacement (mm) of the material point at each frame-0 pixel centre, "
+    "relative to frame 0, on the reference grid (zero outside the frame-0 wall)",
+    "truth_velocity": "Eulerian: tissue velocity (mm/s) at each pixel centre of frame t inside the frame-t wall",
+    "truth_myocardium_mask": "Eulerian: pixel centres inside the deformed wall at each frame",
+    "truth_precision": "displacement and velocity stored as float16 (relative resolution 5e-4)",
+    "fem": "6-node triangles, Newmark average acceleration, statically determinate epicardial support",
+}
 
 
 def make_phantom(
@@ -41,14 +56,18 @@ def make_phantom(
     realistic: bool = False,
     venc_mm_s: float | None = None,
     seed: int = 0,
+    force: bool = False,
     progress=None,
 ) -> dict:
     """Simulate, render and write one study; returns the timings (s) of the three steps.
 
     ``endo_radius_mm``, ``epi_radius_mm``: the ring's reference radii (a small cavity and a thick
     wall for a hypertrophic ventricle). ``progress(done, total)`` is called as the frames are written.
+    An existing ``out`` is written over only when it is a phantom study written by elastomap, or with
+    ``force``; either way only the study's own entries (``STUDY_ENTRIES``) are replaced there.
     """
     out = Path(out)
+    check_destination(out, force=force)
     if size * spacing < 2 * epi_radius_mm * 1.35:
         raise ValueError(
             f"--size {size} at --spacing {spacing} mm covers {size * spacing:g} mm: too small for a ring of "
@@ -72,9 +91,68 @@ def make_phantom(
     )
     times["render"] = time.perf_counter() - start
     start = time.perf_counter()
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    params = {
+        "size": size, "spacing_mm": spacing, "frames": frames, "frame_interval_s": frame_interval_s,
+        "infarct_center_deg": infarct_center_deg, "infarct_width_deg": infarct_width_deg,
+        "infarct_ratio": infarct_ratio, "shape_irregularity": shape_irregularity, "snr_db": snr_db,
+        "tags": tags, "realistic": realistic, "venc_mm_s": study.venc_mm_s, "seed": seed,
+        "normal_modulus_kpa": NORMAL_KPA, "poisson_ratio": POISSON, "density_kg_mm3": DENSITY_KG_MM3,
+        "endo_radius_mm": endo_radius_mm, "epi_radius_mm": epi_radius_mm, "center_mm": list(center),
+        "peak_pressure_kpa": float(motion.pressure_kpa[-1]),
+        **TRUTH_NOTES,
+    }
+    make_folder(out.parent, "folder")
+    # A fresh hidden name beside OUT: never a folder of the user's, removed again on any failure.
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        write_study(tmp, study, motion, params, progress=progress)
+        install(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    times["write"] = time.perf_counter() - start
+    return times
+
+
+def is_phantom_study(folder: Path) -> bool:
+    """Whether ``folder`` holds a study that ``make_phantom`` wrote (its meta.json and truth/params.json)."""
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return str(meta.get("description", "")).startswith(DESCRIPTION) and (folder / "truth" / "params.json").is_file()
+
+
+def check_destination(out: Path, *, force: bool) -> None:
+    """Refuse to write over anything that is not a phantom of ours, before minutes of simulation."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out} is a file, not a folder: choose another folder for the phantom study")
+    make_folder(out.parent, "folder")
+    if out.is_dir() and any(out.iterdir()) and not force and not is_phantom_study(out):
+        raise ValueError(f"{out} exists and is not a phantom study written by elastomap: choose a new folder, or add "
+                         f"--force to write the study's files into it ({', '.join(STUDY_ENTRIES)} are replaced, "
+                         "nothing else there is touched)")
+
+
+def install(tmp: Path, out: Path) -> None:
+    """Move the finished study from ``tmp`` to ``out``: all at once if ``out`` is new, else entry by entry,
+    replacing only the study's own entries (a user's notes beside them stay)."""
+    if not out.exists():
+        tmp.rename(out)
+        return
+    for entry in STUDY_ENTRIES:
+        target = out / entry
+        if target.is_dir() and not target.is_symlink():
+            shutil.rmtree(target)
+        elif target.exists() or target.is_symlink():
+            target.unlink()
+        (tmp / entry).rename(target)
+    tmp.rmdir()
+
+
+def write_study(tmp: Path, study, motion, params: dict, *, progress=None) -> None:
+    """The study's files (SPEC sections 4 and 7) into the empty folder ``tmp``."""
+    mesh, frames, spacing = motion.mesh, params["frames"], params["spacing_mm"]
     for sub in ("magnitude", "velocity_x", "velocity_y", "truth"):
         (tmp / sub).mkdir(parents=True)
     magnitude16 = np.clip(np.rint(study.magnitude / MAGNITUDE_FULL_SCALE * 65535), 0, 65535).astype(np.uint16)
@@ -92,11 +170,11 @@ def make_phantom(
     iio.imwrite(tmp / "myocardium_mask.png", (wall0 * 255).astype(np.uint8))
     meta = {
         "pixel_spacing_mm": [spacing, spacing],
-        "frame_interval_s": frame_interval_s,
+        "frame_interval_s": params["frame_interval_s"],
         "venc_mm_s": study.venc_mm_s,
         "pressure_kpa": [float(p) for p in motion.pressure_kpa],
         "reference_frame": 0,
-        "description": "elastomap synthetic short-axis phantom: passive filling of a ring with a stiff infarct",
+        "description": DESCRIPTION + ": passive filling of a ring with a stiff infarct",
     }
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
     np.save(tmp / "truth" / "myocardium_mask.npy", study.myocardium_mask)
@@ -107,28 +185,8 @@ def make_phantom(
     np.save(tmp / "truth" / "youngs_modulus.npy", study.modulus_map.astype(np.float32))
     np.savez(tmp / "truth" / "mesh.npz", nodes=mesh.nodes, triangles=mesh.elements, E=motion.E,
              endo=mesh.boundary["endo"], epi=mesh.boundary["epi"])
-    params = {
-        "size": size, "spacing_mm": spacing, "frames": frames, "frame_interval_s": frame_interval_s,
-        "infarct_center_deg": infarct_center_deg, "infarct_width_deg": infarct_width_deg,
-        "infarct_ratio": infarct_ratio, "shape_irregularity": shape_irregularity, "snr_db": snr_db,
-        "tags": tags, "realistic": realistic, "venc_mm_s": study.venc_mm_s, "seed": seed,
-        "normal_modulus_kpa": NORMAL_KPA, "poisson_ratio": POISSON, "density_kg_mm3": DENSITY_KG_MM3,
-        "endo_radius_mm": endo_radius_mm, "epi_radius_mm": epi_radius_mm, "center_mm": list(center),
-        "peak_pressure_kpa": float(motion.pressure_kpa[-1]),
-        "truth_displacement": "Lagrangian: displacement (mm) of the material point at each frame-0 pixel centre, "
-        "relative to frame 0, on the reference grid (zero outside the frame-0 wall)",
-        "truth_velocity": "Eulerian: tissue velocity (mm/s) at each pixel centre of frame t inside the frame-t wall",
-        "truth_myocardium_mask": "Eulerian: pixel centres inside the deformed wall at each frame",
-        "truth_precision": "displacement and velocity stored as float16 (relative resolution 5e-4)",
-        "fem": "6-node triangles, Newmark average acceleration, statically determinate epicardial support",
-    }
     (tmp / "truth" / "params.json").write_text(json.dumps(params, indent=2))
     write_preview(tmp / "preview.png", study, infarct, spacing)
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-    times["write"] = time.perf_counter() - start
-    return times
 
 
 def write_preview(path: Path, study, infarct: np.ndarray, spacing: float) -> None:
@@ -137,6 +195,8 @@ def write_preview(path: Path, study, infarct: np.ndarray, spacing: float) -> Non
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from pipeline.figures import STIFFNESS_CMAP
 
     T = len(study.magnitude)
     frames = [0, T // 2, T - 1]
@@ -150,9 +210,13 @@ def write_preview(path: Path, study, infarct: np.ndarray, spacing: float) -> Non
     im = axes[0, 3].imshow(v[0], cmap="RdBu_r", vmin=-vmax, vmax=vmax, extent=extent)
     axes[0, 3].set_title(f"velocity x, frame {T // 2} (mm/s)")
     fig.colorbar(im, ax=axes[0, 3], fraction=0.046)
-    im = axes[1, 0].imshow(study.modulus_map, cmap="viridis", extent=extent)
-    axes[1, 0].contour(np.arange(infarct.shape[1]) * spacing, np.arange(infarct.shape[0]) * spacing, infarct, levels=[0.5], colors="r", linewidths=1)
-    axes[1, 0].set_title("truth modulus (kPa), infarct in red")
+    # The report's modulus colormap, the infarct outlined in the report's cyan: legible over any of its colours.
+    im = axes[1, 0].imshow(study.modulus_map, cmap=STIFFNESS_CMAP, extent=extent)
+    if infarct.any():
+        axes[1, 0].contour(np.arange(infarct.shape[1]) * spacing, np.arange(infarct.shape[0]) * spacing, infarct,
+                           levels=[0.5], colors="cyan", linewidths=1.5)
+    axes[1, 0].set_title("truth modulus (kPa), infarct outlined in cyan" if infarct.any()
+                         else "truth modulus (kPa), no infarct")
     fig.colorbar(im, ax=axes[1, 0], fraction=0.046)
     disp = np.hypot(*study.truth_displacement[-1])
     disp[~study.myocardium_mask[0]] = np.nan
@@ -170,7 +234,7 @@ def write_preview(path: Path, study, infarct: np.ndarray, spacing: float) -> Non
     axes[1, 3].set_title(f"truth |velocity|, frame {T // 2} (mm/s)")
     fig.colorbar(im, ax=axes[1, 3], fraction=0.046)
     for ax in axes.ravel():
-        ax.set_xlabel("x (mm)")
+        ax.set(xlabel="x (mm)", ylabel="y (mm)")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)

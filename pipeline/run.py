@@ -10,15 +10,10 @@ import numpy as np
 
 from pipeline.artifacts import ArtifactStore, fingerprint
 from pipeline.config import RUN_DEFAULTS, dump_toml, merge_settings
-from pipeline.export import write_vtu
-from pipeline.figures import write_overlay, write_summary, write_uncertainty
 from pipeline.progress import ProgressBar
 from pipeline.study import LOAD_OPTIONS, load_study
 from stages.fem.mesh import Mesh
-from stages.identify.wall import identify_wall
 from stages.mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
-from stages.report import infarct_metrics, modulus_summary, rasterize_elements, true_ratio
-from stages.sample import sample_kinematics
 from stages.segment import SegmentSettings, segment
 from stages.track import TrackSettings, track_flow, track_velocity, unwrap_velocity
 
@@ -40,18 +35,26 @@ class Runner:
     def __init__(self, store: ArtifactStore, settings: dict, log, verbose: bool):
         self.store, self.settings, self.log, self.verbose = store, settings, log, verbose
         self.status: dict = {}
+        self.current = "load"
         start = settings.get("from_stage")
         self.first_forced = STAGES.index(start) if start else (0 if settings["force"] else len(STAGES))
 
     def needs(self, name: str, key: str) -> bool:
         forced = STAGES.index(name) >= self.first_forced
         run = forced or not self.store.is_current(name, key)
+        if run and not forced and self.settings.get("from_stage") and self.log is not None:
+            # `--from` / `stage` promise to reuse what comes before: say when that cannot be kept.
+            reason = "was not computed yet" if not (self.store.root / name).exists() else "is not current for these settings"
+            self.log(f"note: {name} {reason}: recomputing it before {self.settings['from_stage']}")
         self.status[name] = "ran" if run else "reused"
+        self.current = name
         return run
 
     def done(self, name: str, summary: str) -> None:
         if self.log is not None:
-            self.log(f"{name:<8} {self.status[name]:<7} {self.store.seconds(name):6.2f} s  {summary}")
+            # A reused stage took no time now: its old wall time would read as time spent.
+            timing = f"{self.store.seconds(name):6.2f} s" if self.status[name] == "ran" else f"{'cached':>8}"
+            self.log(f"{name:<8} {self.status[name]:<7} {timing}  {summary}")
             if self.verbose:
                 record = json.loads((self.store.root / name / "stage.json").read_text())
                 self.log(f"         settings {record['settings']}  fingerprint {record['fingerprint']}")
@@ -68,13 +71,35 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
     if settings["from_stage"] and STAGES.index(settings["from_stage"]) > STAGES.index(until):
         raise ValueError(f"--from {settings['from_stage']} comes after --until {until}")
     study_path = Path(study_path)
+    check_output_outside(study_path, Path(out))
     load_options = {key: settings[key] for key in LOAD_OPTIONS}
-    sequence = load_study(study_path, **load_options)
+    try:
+        sequence = load_study(study_path, **load_options)
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt("interrupted while reading the study; nothing was written") from None
     if settings["truth_motion"] and not (study_path / "truth" / "displacement.npy").exists():
         raise FileNotFoundError(f"--truth-motion needs {study_path / 'truth' / 'displacement.npy'} (a phantom study)")
     store = ArtifactStore(out)
     (store.root / "run.toml").write_text(dump_toml(settings))
     runner = Runner(store, settings, log, verbose)
+    try:
+        return run_stages(runner, sequence, study_path, load_options, settings, log=log, show_progress=show_progress)
+    except KeyboardInterrupt:
+        # Finished stages are on disk (each written atomically); the one in progress left nothing a run trusts.
+        raise KeyboardInterrupt(f"interrupted during {runner.current}; the next run resumes there") from None
+
+
+def check_output_outside(study_path: Path, out: Path) -> None:
+    """Refuse an output folder inside the study folder: stage folders must not be written into the input."""
+    if study_path.is_dir() and out.resolve().is_relative_to(study_path.resolve()):
+        raise ValueError(f"--out {out} is inside the study {study_path}: the run would write its stage folders into "
+                         "the input; choose an output folder outside it")
+
+
+def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, settings: dict, *, log,
+               show_progress: bool) -> dict:
+    """The stages load .. ``until`` on a loaded study, each reused when current; {stage: 'ran'|'reused'}."""
+    store, until = runner.store, settings["until"]
     stop = STAGES.index(until)
     status = runner.status
 
@@ -91,13 +116,15 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
                     "source": sequence.source, "slice": sequence.slice_info, "frames": len(sequence.times),
                     "velocity": sequence.velocity is not None, "warnings": list(sequence.warnings)}
             (folder / "study.json").write_text(json.dumps(info, indent=2))
+            from pipeline.stage_figures import debug_load  # matplotlib: only when a stage is computed
+
             debug_load(folder / "load.png", sequence)
             folder.summary = {"frames": len(sequence.times), "pressure": sequence.pressure_kpa is not None}
     chosen = sequence.slice_info
     runner.done("load", f"{len(sequence.times)} frames {sequence.magnitude.shape[1:]}, "
                 f"velocity {'yes' if sequence.velocity is not None else 'no'}, "
                 f"pressure {'yes' if sequence.pressure_kpa is not None else 'no'}"
-                + (f", slice {chosen['index']} of {chosen['count']}" if chosen else ""))
+                + (f", slice {chosen['index']} (0-based, of 0..{chosen['count'] - 1})" if chosen else ""))
     if log is not None:
         for warning in sequence.warnings:
             log(f"warning: {warning}")
@@ -130,6 +157,8 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
             (folder / "contours.json").write_text(json.dumps({
                 "endo_mm": contours.endo.tolist(), "epi_mm": contours.epi.tolist(),
                 "endo_px": px(contours.endo), "epi_px": px(contours.epi)}))
+            from pipeline.stage_figures import debug_segment  # matplotlib: only when a stage is computed
+
             debug_segment(folder / "segment.png", sequence, masks, contours)
             folder.summary = {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled),
                               "thick_wall_reading": result.thick_wall}
@@ -152,6 +181,8 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
             bar.close()
             np.save(folder / "displacement.npy", tracked.displacement)
             np.save(folder / "velocity.npy", tracked.velocity)
+            from pipeline.stage_figures import debug_track  # matplotlib: only when a stage is computed
+
             debug_track(folder / "track.png", sequence, masks, tracked.displacement)
             folder.summary = {"peak_mm": float(np.hypot(*tracked.displacement[:, :, masks[0]].transpose(1, 0, 2)).max())}
     displacement = np.load(store.root / "track" / "displacement.npy")
@@ -171,7 +202,11 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
                 mesh = label_regions(mesh, sequence.infarct_mask, sequence.spacing_mm)
             np.savez(folder / "mesh.npz", nodes=mesh.nodes, triangles=mesh.elements, endo=mesh.boundary["endo"],
                      epi=mesh.boundary["epi"], regions=mesh.regions)
+            from pipeline.export import write_vtu  # meshio: only when a mesh is written
+
             write_vtu(folder / "mesh.vtu", mesh)
+            from pipeline.stage_figures import debug_mesh  # matplotlib: only when a stage is computed
+
             debug_mesh(folder / "mesh.png", sequence, mesh)
             folder.summary = {"nodes": mesh.n_nodes, "elements": mesh.n_elements,
                               "min_angle_deg": float(element_angles(mesh).min())}
@@ -184,6 +219,8 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
     key_sample = fingerprint("sample", key_track, key_mesh, truth_motion)
     if runner.needs("sample", key_sample):
         with store.stage("sample", key_sample, {"truth_motion": truth_motion}) as folder:
+            from stages.sample import sample_kinematics
+
             if truth_motion:
                 # Debug path: the phantom's true Lagrangian motion in place of the tracked one.
                 field = np.load(study_path / "truth" / "displacement.npy").astype(np.float64)
@@ -194,6 +231,8 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
                 velocity = np.load(store.root / "track" / "velocity.npy")
                 U, Udot = sample_kinematics(mesh.nodes, displacement, velocity, masks[0], sequence.spacing_mm)
             np.savez(folder / "kinematics.npz", U=U, Udot=Udot)
+            from pipeline.stage_figures import debug_sample  # matplotlib: only when a stage is computed
+
             debug_sample(folder / "sample.png", sequence, mesh.nodes, mesh.elements, U)
             folder.summary = {"peak_nodal_mm": float(np.abs(U).max())}
     U = np.load(store.root / "sample" / "kinematics.npz")["U"]
@@ -206,6 +245,8 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
     key_identify = fingerprint("identify", key_sample, key_mesh, identify_settings)
     if runner.needs("identify", key_identify):
         with store.stage("identify", key_identify, identify_settings) as folder:
+            from stages.identify.wall import data_warnings, identify_wall  # scipy.linalg: only when identifying
+
             bar = ProgressBar(f"identify ({settings['method']})", enabled=show_progress)
             outcome = identify_wall(mesh, U, sequence.pressure_kpa, identify_settings, progress=bar)
             bar.close()
@@ -217,17 +258,26 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
             if result.std is not None:
                 np.save(folder / "std.npy", outcome.scale_factor * result.std)
             record = {"method": result.method, "settings": result.settings, "diagnostics": result.diagnostics,
-                      "scale": outcome.scale, "warning": outcome.warning, "scale_factor": outcome.scale_factor}
+                      "scale": outcome.scale, "warning": outcome.warning, "scale_factor": outcome.scale_factor,
+                      "data_warnings": data_warnings(U, min(sequence.spacing_mm))}
             (folder / "identify.json").write_text(json.dumps(record, indent=2, default=float))
+            from pipeline.stage_figures import debug_identify  # matplotlib: only when a stage is computed
+
             debug_identify(folder / "identify.png", mesh, outcome)
             folder.summary = {"median_kpa": float(np.median(outcome.E)), "scale": outcome.scale,
                               "diverged": bool(result.diagnostics["diverged"])}
     E = np.load(store.root / "identify" / "youngs_modulus.npy")
     record = json.loads((store.root / "identify" / "identify.json").read_text())
+    if log is not None:
+        for warning in record.get("data_warnings", []):
+            log(f"warning: {warning}")
     if record["diagnostics"]["diverged"] and log is not None:
         log(f"warning: {record['method']} diverged: {record['diagnostics']['reason']}")
-    runner.done("identify", f"{record['method']}: E median {np.median(E):.1f} kPa "
-                f"(p05 {np.percentile(E, 5):.1f}, p95 {np.percentile(E, 95):.1f}), scale {record['scale']}")
+    median, p05, p95 = np.median(E), np.percentile(E, 5), np.percentile(E, 95)
+    runner.done("identify", f"{record['method']}: E median {median:.1f} kPa (p05 {p05:.1f}, p95 {p95:.1f}), scale absolute"
+                if record["scale"] == "absolute" else
+                f"{record['method']}: relative stiffness, p05 {p05 / median:.2f} and p95 {p95 / median:.2f} of the median "
+                f"(the map is scaled to a median of {median:.0f} kPa)")
     if stop < 6:
         return status
 
@@ -235,13 +285,15 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
     if runner.needs("report", key_report):
         with store.stage("report", key_report, {}) as folder:
             report = build_report(store, sequence, study_path, mesh, E, record, folder)
-            folder.summary = {k: report["infarct"][k] for k in ("auc", "dice", "ratio")} if "infarct" in report else {}
+            folder.summary = {k: report["infarct"][k] for k in ("auc", "dice", "ratio")} if report.get("infarct") else {}
+        from pipeline.export import write_vtu
+
         # The mesh stage's export gains the modulus; replaced atomically, its fingerprint stays valid.
         write_vtu(store.root / "mesh" / "mesh.vtu", mesh, cell_data={"youngs_modulus_kpa": E})
     report = json.loads((store.root / "report" / "report.json").read_text())
     scores = report.get("infarct")
     runner.done("report", "infarct auc {auc:.3f}, dice {dice:.3f}, ratio {ratio:.2f}".format(**scores) if scores
-                else "no infarct mask: no scores")
+                else f"{report.get('scores_skipped', 'no infarct mask')}: no scores")
     return status
 
 
@@ -253,9 +305,11 @@ def run_stage(name: str, source, out, *, log=print, verbose=False, show_progress
     """
     source, out = Path(source), Path(out)
     study_json = source / "load" / "study.json"
-    if not study_json.exists():
-        raise FileNotFoundError(f"{source} holds no completed load stage ({study_json} is missing): "
-                                "run `elastomap run STUDY --out {source}` first")
+    missing = [stage for stage in STAGES[: STAGES.index(name)] if not (source / stage / "stage.json").exists()]
+    if missing or not study_json.exists():
+        before = STAGES[STAGES.index(name) - 1] if name != "load" else "load"
+        raise FileNotFoundError(f"{source} lacks the stage(s) {', '.join(missing or ['load'])} that {name} needs: "
+                                f"run `elastomap run STUDY --out {source} --until {before}` first")
     if source.resolve() != out.resolve():
         out.mkdir(parents=True, exist_ok=True)
         for stage in STAGES[: STAGES.index(name)]:
@@ -300,144 +354,66 @@ def peak_frame(displacement, wall) -> int:
 
 
 def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
-    """The report stage's files: stiffness map, overlay, summary page and report.json."""
-    shape = sequence.magnitude.shape[1:]
-    stiffness_map = rasterize_elements(mesh.nodes, mesh.elements, E, shape, sequence.spacing_mm)
+    """The report stage's files: stiffness map, overlay, uncertainty and summary pages, report.json.
+
+    Where no infarct scores can be computed (no mask, or an empty one: a healthy control) the report
+    has no ``infarct`` entry and ``scores_skipped`` says why.
+    """
+    # matplotlib and scipy.stats: imported only when a report is drawn, so that a cached rerun stays quick.
+    from pipeline.figures import write_overlay, write_summary, write_uncertainty
+    from stages.report import (
+        infarct_metrics,
+        modulus_summary,
+        rasterize_elements,
+        relative_std_summary,
+        skipped_scores_reason,
+        true_group_moduli,
+        true_ratio,
+    )
+
+    shape, spacing, mask = sequence.magnitude.shape[1:], sequence.spacing_mm, sequence.infarct_mask
+    stiffness_map = rasterize_elements(mesh.nodes, mesh.elements, E, shape, spacing)
     np.save(folder / "stiffness_map.npy", stiffness_map)
+    # The median a relative map was scaled to: the identify stage's own setting.
+    reference_kpa = json.loads((store.root / "identify" / "stage.json").read_text())["settings"]["reference_kpa"]
+    labels = {"scale": record["scale"], "reference_kpa": reference_kpa}
     report = {"method": record["method"], "n_nodes": mesh.n_nodes, "n_elements": mesh.n_elements,
               "E_kpa": modulus_summary(E), "scale": record["scale"],
               "stages": {name: store.seconds(name) for name in STAGES[:-1]},
-              "diverged": record["diagnostics"]["diverged"], "reason": record["diagnostics"]["reason"]}
-    if sequence.infarct_mask is not None:
-        report["infarct"] = infarct_metrics(stiffness_map, sequence.infarct_mask, sequence.spacing_mm)
-        truth_map = study_path / "truth" / "youngs_modulus.npy"
-        if truth_map.exists():
-            report["infarct"]["ratio_true"] = true_ratio(np.load(truth_map), sequence.infarct_mask, sequence.spacing_mm)
-    (folder / "report.json").write_text(json.dumps(report, indent=2, default=float))
+              "diverged": record["diagnostics"]["diverged"], "reason": record["diagnostics"]["reason"],
+              "warnings": list(record.get("data_warnings", []))}
+    truth_path = study_path / "truth" / "youngs_modulus.npy"
+    truth_map = np.load(truth_path) if truth_path.exists() else None
+    skipped = skipped_scores_reason(mask)
+    if skipped is None:
+        report["infarct"] = infarct_metrics(stiffness_map, mask, spacing)
+        if truth_map is not None:
+            report["infarct"]["ratio_true"] = true_ratio(truth_map, mask, spacing)
+    else:
+        report["scores_skipped"] = skipped
     std_path = store.root / "identify" / "std.npy"
     if std_path.exists():
-        std_map = rasterize_elements(mesh.nodes, mesh.elements, np.load(std_path), shape, sequence.spacing_mm)
+        std = np.load(std_path)
+        std_map = rasterize_elements(mesh.nodes, mesh.elements, std, shape, spacing)
         np.save(folder / "std_map.npy", std_map)
-        write_uncertainty(folder / "uncertainty.png", sequence.magnitude[0], sequence.spacing_mm, stiffness_map, std_map)
-        relative = np.load(std_path) / E
-        report["uncertainty"] = {"median_relative_std": float(np.median(relative)),
-                                 "poorly_identified_fraction": float(np.mean(relative > 0.5))}
-        (folder / "report.json").write_text(json.dumps(report, indent=2, default=float))
-    write_overlay(folder / "overlay.png", sequence.magnitude[0], sequence.spacing_mm, stiffness_map,
-                  infarct_mask=sequence.infarct_mask, nodes=mesh.nodes, triangles=mesh.elements, scale=record["scale"])
+        report["uncertainty"] = relative_std_summary(E, std)
+        write_uncertainty(folder / "uncertainty.png", sequence.magnitude[0], spacing, stiffness_map, std_map,
+                          summary=report["uncertainty"], infarct_mask=mask, **labels)
+    (folder / "report.json").write_text(json.dumps(report, indent=2, default=float))
+    scores = {"scores": report.get("infarct"), "scores_skipped": skipped}
+    write_overlay(folder / "overlay.png", sequence.magnitude[0], spacing, stiffness_map, infarct_mask=mask,
+                  nodes=mesh.nodes, triangles=mesh.elements, method=record["method"], **labels, **scores)
     contours = json.loads((store.root / "segment" / "contours.json").read_text())
     displacement = np.load(store.root / "track" / "displacement.npy", mmap_mode="r")
     masks = np.load(store.root / "segment" / "myocardium.npy", mmap_mode="r")
     history = np.load(store.root / "identify" / "history.npy")
-    write_summary(folder / "summary.png", magnitude=sequence.magnitude[0], spacing_mm=sequence.spacing_mm,
+    truth_kpa = None if truth_map is None or mask is None else true_group_moduli(truth_map, mask, spacing)
+    write_summary(folder / "summary.png", magnitude=sequence.magnitude[0], spacing_mm=spacing,
                   endo_mm=np.array(contours["endo_mm"]), epi_mm=np.array(contours["epi_mm"]),
-                  displacement=np.asarray(displacement[peak_frame(displacement, masks[0])]), wall=np.asarray(masks[0]).astype(bool), nodes=mesh.nodes,
-                  triangles=mesh.elements, stiffness_map=stiffness_map, infarct_mask=sequence.infarct_mask,
-                  history=history, element_labels=mesh.regions if sequence.infarct_mask is not None else None,
-                  title=f"{Path(sequence.source).name}: {record['method'].upper()}, scale {record['scale']}")
+                  displacement=np.asarray(displacement[peak_frame(displacement, masks[0])]),
+                  wall=np.asarray(masks[0]).astype(bool), nodes=mesh.nodes, triangles=mesh.elements,
+                  stiffness_map=stiffness_map, infarct_mask=mask, history=history,
+                  element_labels=mesh.regions if mask is not None else None, truth_kpa=truth_kpa,
+                  title=f"{Path(sequence.source).name}: {record['method'].upper()}, scale {record['scale']}",
+                  **labels, **scores)
     return report
-
-
-def _figure(n=1, size=(5, 5)):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, n, figsize=(size[0] * n, size[1]))
-    return plt, fig, np.atleast_1d(axes)
-
-
-def _extent(sequence):
-    H, W = sequence.magnitude.shape[1:]
-    r, c = sequence.spacing_mm
-    return [-0.5 * c, (W - 0.5) * c, (H - 0.5) * r, -0.5 * r]
-
-
-def debug_load(path, sequence):
-    plt, fig, axes = _figure(3)
-    T = len(sequence.magnitude)
-    for ax, t in zip(axes, (0, T // 2, T - 1)):
-        ax.imshow(sequence.magnitude[t], cmap="gray", extent=_extent(sequence))
-        ax.set(title=f"magnitude frame {t}", xlabel="x (mm)", ylabel="y (mm)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-
-
-def debug_segment(path, sequence, masks, contours):
-    plt, fig, axes = _figure(2)
-    axes[0].imshow(sequence.magnitude[0], cmap="gray", extent=_extent(sequence))
-    for poly, color in ((contours.endo, "r"), (contours.epi, "g")):
-        closed = np.vstack([poly, poly[:1]])
-        axes[0].plot(closed[:, 0], closed[:, 1], color, lw=1)
-    axes[0].set_title("reference frame: endo (red), epi (green)")
-    axes[1].imshow(masks.mean(axis=0), cmap="viridis", extent=_extent(sequence))
-    axes[1].set_title("wall mask, fraction of frames")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-
-
-def debug_track(path, sequence, masks, displacement):
-    plt, fig, axes = _figure(1, (6, 6))
-    t = len(displacement) - 1
-    r, c = sequence.spacing_mm
-    rows, cols = np.nonzero(masks[0])
-    keep = (rows % 3 == 0) & (cols % 3 == 0)
-    axes[0].imshow(sequence.magnitude[0], cmap="gray", extent=_extent(sequence))
-    axes[0].quiver(cols[keep] * c, rows[keep] * r, displacement[t, 0, rows[keep], cols[keep]],
-                   displacement[t, 1, rows[keep], cols[keep]], color="y", angles="xy", scale_units="xy", scale=0.25)
-    axes[0].set_title(f"displacement frame {t} (arrows x4)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-
-
-def debug_sample(path, sequence, nodes, triangles, U):
-    plt, fig, axes = _figure(1, (6, 6))
-    u = U[-1].reshape(-1, 2)
-    axes[0].imshow(sequence.magnitude[-1], cmap="gray", extent=_extent(sequence))
-    axes[0].triplot(nodes[:, 0], nodes[:, 1], triangles[:, :3], color="c", lw=0.3)
-    axes[0].triplot(nodes[:, 0] + u[:, 0], nodes[:, 1] + u[:, 1], triangles[:, :3], color="y", lw=0.4)
-    axes[0].set_title("mesh: reference (cyan), moved by U, last frame (yellow)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-
-
-def debug_identify(path, mesh: Mesh, outcome):
-    plt, fig, axes = _figure(2, (6, 5))
-    art = axes[0].tripcolor(mesh.nodes[:, 0], mesh.nodes[:, 1], mesh.elements[:, :3], facecolors=outcome.E,
-                            cmap="inferno")
-    axes[0].set(aspect="equal", title=f"{outcome.result.method.upper()}: E per element ({outcome.scale})",
-                xlabel="x (mm)", ylabel="y (mm)")
-    axes[0].invert_yaxis()
-    fig.colorbar(art, ax=axes[0], label="E (kPa)")
-    history = outcome.history
-    if len(history):
-        steps = np.arange(1, len(history) + 1)
-        if np.any(mesh.regions == 1):
-            for label, name, color in ((1, "infarct", "r"), (0, "remote", "b")):
-                axes[1].plot(steps, np.median(history[:, mesh.regions == label], axis=1), color, label=f"{name} median")
-        else:
-            axes[1].plot(steps, np.median(history, axis=1), "k", label="median")
-        axes[1].fill_between(steps, *np.percentile(history, [5, 95], axis=1), color="0.85", label="5-95 %")
-        axes[1].legend()
-    axes[1].set(title="convergence", xlabel="update (frame x pass)", ylabel="E (kPa)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-
-
-def debug_mesh(path, sequence, mesh: Mesh):
-    plt, fig, axes = _figure(1, (6, 6))
-    axes[0].imshow(sequence.magnitude[0], cmap="gray", extent=_extent(sequence))
-    axes[0].triplot(mesh.nodes[:, 0], mesh.nodes[:, 1], mesh.elements[:, :3], color="c", lw=0.4)
-    if np.any(mesh.regions == 1):
-        c = mesh.centroids()[mesh.regions == 1]
-        axes[0].plot(c[:, 0], c[:, 1], "r.", ms=2)
-    axes[0].set_title(f"mesh: {mesh.n_elements} elements (infarct labels red)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)

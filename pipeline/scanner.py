@@ -21,9 +21,15 @@ each frame's Per-Frame Functional Groups (5200,9230) item, else the Shared Funct
    PlaneOrientationSequence) and IPP = ImagePositionPatient (0020,0032) (enhanced:
    PlanePositionSequence), both in DICOM patient coordinates (LPS); where either tag is missing, by
    SliceLocation (0020,1041). Slices are sorted by increasing position. ``slice`` (``--slice K``) is
-   the K-th of them, 0-based; ``slice_location_mm`` (``--slice-location MM``) the one whose position is
-   nearest; the default is the middle one, index ``n // 2``: on a short-axis stack from base to apex,
-   the mid-ventricular slice. ``elastomap inspect-study`` lists the positions.
+   the K-th of them, 0-based (every message names a slice by this index); the default is the middle
+   one, index ``n // 2``: on a short-axis stack from base to apex, the mid-ventricular slice.
+   ``slice_location_mm`` (``--slice-location MM``) is matched against both positions a slice has, its
+   position along the normal and its SliceLocation tag (scanner-defined: GE writes the coordinate on
+   the patient axis nearest the normal, so on an oblique stack the two differ), and picks the slice
+   nearest on a basis where it lies within half that basis's slice spacing; ``slice_info`` says which
+   basis matched (``matched_basis``). A location no slice matches, or one near different slices on
+   the two bases (unless it matches one of them to 0.1 mm), is refused, listing every slice's
+   positions. ``elastomap inspect-study`` shows the positions on both bases.
 3. Phases of a slice are ordered by TriggerTime (0018,1060) (enhanced: NominalCardiacTriggerDelayTime
    (0020,9153) in CardiacSynchronizationSequence or FrameContentSequence, or a TriggerTime there).
    Without trigger times they are ordered by InstanceNumber (0020,0013) (enhanced: TemporalPositionIndex
@@ -88,7 +94,8 @@ and i, in mm (the header's spatial unit: m and um are converted, unknown is take
 Frame interval: pixdim[4] (4-D) or pixdim[3] (3-D) in the header's time unit (s, ms, us); when the time
 unit is unknown (nibabel's default, with pixdim 1) the ``frame_interval_s`` setting must give it, else
 the image counts as having no time axis. Slices k are sorted by position (the slice centre's world
-coordinate along the k axis, mm), so ``slice`` = k; the default is ``Z // 2``.
+coordinate along the k axis, mm, the only basis ``slice_location_mm`` is matched on), so ``slice`` = k;
+the default is ``Z // 2``.
 """
 from __future__ import annotations
 
@@ -114,6 +121,21 @@ SIEMENS_DIRECTIONS = {"rl": (1.0, 0.0, 0.0), "ap": (0.0, 1.0, 0.0), "fh": (0.0, 
 # degrees of that image axis (real scans encode along the readout / phase axes exactly).
 ALIGNED = 0.98
 POSITION_TOL_MM = 0.1  # images of one slice share their position to rounding
+# The two positions a DICOM slice has. SliceLocation is scanner-defined: GE writes the slice centre's
+# coordinate on the patient axis nearest the normal (Sunnybrook: R-L, stepping 6.72 mm where the
+# normal position steps 10 mm), so the two differ on every oblique stack.
+NORMAL_BASIS = "position along the slice normal"
+TAG_BASIS = "SliceLocation (0020,1041)"
+NIFTI_BASIS = "position along the slice axis k (affine)"
+# Why a file with one of these suffixes is not read, and what to do instead.
+SUFFIX_HINTS = {
+    **{suffix: f"{name} is not supported: convert the images to DICOM, NIfTI or a study folder of PNG / TIFF frames "
+               f"(README, 'Scanner input'; SPEC section 4)"
+       for suffix, name in ((".jpg", "JPEG"), (".jpeg", "JPEG"), (".bmp", "BMP"), (".gif", "GIF"), (".webp", "WebP"))},
+    **dict.fromkeys((".png", ".tif", ".tiff", ".npy"),
+                    "a frame of a study folder: put the frames in magnitude/ beside a meta.json (SPEC section 4)"),
+    **dict.fromkeys((".zip", ".tar", ".tgz", ".gz", ".7z"), "an archive: unpack it and pass the folder"),
+}
 TIME_UNITS_S = {"sec": 1.0, "msec": 1e-3, "usec": 1e-6}
 SPACE_UNITS_MM = {"mm": 1.0, "meter": 1000.0, "micron": 1e-3, "unknown": 1.0}
 
@@ -171,11 +193,13 @@ class DicomImage:
 
 @dataclass
 class Slice:
-    """The images of one slice position, in phase order; ``location_mm`` as in the module docstring."""
+    """The images of one slice position, in phase order; ``location_mm`` as in the module docstring;
+    ``slice_location_tag`` the SliceLocation (0020,1041) its images share, mm, or None (missing or unequal)."""
 
     location_mm: float | None
     images: list
     timed: bool
+    slice_location_tag: float | None = None
 
 
 @dataclass
@@ -340,7 +364,12 @@ def _encoding(look: _Frame, manufacturer: str) -> Encoding:
     return Encoding(venc, source, direction, through, values, value_map)
 
 
-def _read_header(path: Path):
+def _read_header(path: Path) -> tuple:
+    """``(dataset, "", "")`` for a DICOM image file, else ``(None, kind, why)``: why it is not read, grouped
+    by kind (its suffix, "unreadable as DICOM", "DICOM without an image") for :func:`unread_files`.
+
+    Raises StudyError for a file with the DICM marker that pydicom cannot read (a corrupt DICOM file).
+    """
     import pydicom
     from pydicom.errors import InvalidDicomError
 
@@ -348,17 +377,22 @@ def _read_header(path: Path):
         marked = handle.read(132)[128:] == b"DICM"
     suffix = path.suffix.lower()
     if not marked and suffix not in DICOM_SUFFIXES and suffix != "":
-        return None
+        return None, suffix, SUFFIX_HINTS.get(suffix, f"not DICOM: no 'DICM' marker, and not named {', '.join(DICOM_SUFFIXES)}")
     try:
         ds = pydicom.dcmread(path, stop_before_pixels=True, force=not marked)
     except (InvalidDicomError, OSError, ValueError, KeyError, TypeError, EOFError, AttributeError) as error:
         if marked:
             raise StudyError(f"{path} has the DICOM marker but cannot be read ({type(error).__name__}: {error}); "
                              f"the file is corrupt: replace or remove it") from error
-        return None
-    if "Rows" not in ds or "Columns" not in ds or (not marked and "SOPClassUID" not in ds):
-        return None
-    return ds
+        return None, "unreadable as DICOM", f"{type(error).__name__}: {error}"
+    if not marked and "SOPClassUID" not in ds:
+        # pydicom reads any bytes without the marker (force=True); without a SOP class they are not DICOM
+        return None, "unreadable as DICOM", "no 'DICM' marker at byte 128, and no DICOM header (SOPClassUID) when read without it"
+    if "Rows" not in ds or "Columns" not in ds:
+        sop = ds.get("SOPClassUID") or getattr(getattr(ds, "file_meta", None), "MediaStorageSOPClassUID", None)
+        return None, "DICOM without an image", (f"{getattr(sop, 'name', sop) or 'no SOP class'}, no Rows / Columns "
+                                                f"(0028,0010 / 0028,0011): not an image, or truncated")
+    return ds, "", ""
 
 
 def _images_of(path: Path, ds) -> list[DicomImage]:
@@ -428,7 +462,7 @@ def scan_dicom(path: Path) -> tuple[list[DicomImage], int]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # pydicom validates values as they are read: real headers break rules harmlessly
         for file in files:
-            ds = _read_header(file)
+            ds = _read_header(file)[0]
             if ds is None:
                 skipped += 1
                 continue
@@ -471,10 +505,10 @@ def stack(image_set: ImageSet) -> ImageSet:
             image_set.problem = image_set.problem or "images of several orientations (a localizer?)"
         normal = image_set.normal
         locations = [float(np.dot(normal, im.position)) for im in images]
-        image_set.basis = "position along the slice normal"
+        image_set.basis = NORMAL_BASIS
     elif all(im.slice_location is not None for im in images):
         locations = [im.slice_location for im in images]
-        image_set.basis = "SliceLocation"
+        image_set.basis = TAG_BASIS
     else:
         locations = [None] * len(images)
         image_set.basis = "none (no ImagePositionPatient or SliceLocation)"
@@ -489,7 +523,9 @@ def stack(image_set: ImageSet) -> ImageSet:
     for location, members in groups:
         timed = all(im.trigger_ms is not None for im in members)
         members.sort(key=(lambda im: (im.trigger_ms, im.order)) if timed else (lambda im: im.order))
-        slices.append(Slice(location, members, timed))
+        tags = [im.slice_location for im in members]
+        shared = None not in tags and max(tags) - min(tags) <= POSITION_TOL_MM
+        slices.append(Slice(location, members, timed, tags[0] if shared else None))
     image_set.slices = slices
     return image_set
 
@@ -536,21 +572,109 @@ def choose_magnitude(sets: list[ImageSet], series: str | None) -> ImageSet:
     )
 
 
-def choose_slice(slices: list, slice_index: int | None, slice_location_mm: float | None, where: str) -> tuple[int, str]:
-    """Index into sorted ``slices`` (each with ``location_mm``) and how it was chosen."""
-    n = len(slices)
+def slice_label(index: int, count: int) -> str:
+    """How every message names a slice: by the 0-based index that ``--slice`` takes."""
+    return f"slice {index} (0-based, of 0..{count - 1})"
+
+
+@dataclass(frozen=True)
+class SliceChoice:
+    """The slice to read: its index into the sorted stack and how it was chosen; for ``--slice-location``
+    also the basis (or bases, joined by 'and') it matched on and a line saying so for the warnings."""
+
+    index: int
+    chosen_by: str
+    matched_basis: str | None = None
+    note: str | None = None
+
+
+def dicom_bases(image_set: ImageSet) -> dict:
+    """The positions of each slice of ``image_set``, mm (None where unknown), keyed by basis name.
+
+    The position the stack is sorted by (NORMAL_BASIS, or TAG_BASIS without ImagePositionPatient) and,
+    when it is another one, SliceLocation, where every slice has its own value (a tag written alike on
+    all slices tells none apart).
+    """
+    bases = {image_set.basis: [sl.location_mm for sl in image_set.slices]}
+    tags = [sl.slice_location_tag for sl in image_set.slices]
+    if image_set.basis != TAG_BASIS and None not in tags and np.all(np.diff(np.sort(tags)) > POSITION_TOL_MM):
+        bases[TAG_BASIS] = tags
+    return bases
+
+
+def _half_spacing(positions: list, thickness_mm: float | None) -> float:
+    """Half the median step between the known ``positions``, mm; a single slice: half its thickness."""
+    known = np.sort([p for p in positions if p is not None])
+    if len(known) > 1:
+        return 0.5 * float(np.median(np.diff(known)))
+    return 0.5 * thickness_mm if thickness_mm else POSITION_TOL_MM
+
+
+def _positions_text(bases: dict) -> str:
+    """Every slice's position on every basis, in slice order, for an error message."""
+    count = len(next(iter(bases.values())))
+    listed = "; ".join(f"{name} {', '.join('-' if p is None else f'{p:.2f}' for p in positions)} mm"
+                       for name, positions in bases.items())
+    return f"slices 0..{count - 1} lie at: {listed}"
+
+
+def choose_slice(bases: dict, slice_index: int | None, slice_location_mm: float | None, where: str, *,
+                 thickness_mm: float | None = None) -> SliceChoice:
+    """The slice ``--slice`` or ``--slice-location`` names, else the middle one.
+
+    Parameters
+    ----------
+    bases : dict
+        Basis name -> the position of each sorted slice on it, mm (None where unknown); see ``dicom_bases``.
+    slice_index, slice_location_mm
+        At most one given. A location matches a basis when its nearest slice there is at most half that
+        basis's slice spacing away; when two bases match different slices, the one matched to header
+        rounding (POSITION_TOL_MM) wins, else the location is ambiguous.
+    where : str
+        Names the stack in messages.
+    thickness_mm : float, optional
+        Slice thickness: the spacing of a single-slice stack.
+
+    Raises
+    ------
+    StudyError
+        An index out of range; a location no slice matches, or two slices match alike (the message lists
+        every slice's positions).
+    """
+    n = len(next(iter(bases.values())))
     if slice_index is not None:
         if not 0 <= slice_index < n:
             raise StudyError(f"{where}: --slice {slice_index} is out of range; it holds {n} slice{'s' if n != 1 else ''} "
                              f"(0 .. {n - 1})")
-        return slice_index, "--slice"
-    if slice_location_mm is not None:
-        known = [i for i in range(n) if slices[i].location_mm is not None]
-        if not known:
-            raise StudyError(f"{where}: no slice positions in the headers, so --slice-location cannot pick one; use --slice")
-        index = min(known, key=lambda i: abs(slices[i].location_mm - slice_location_mm))
-        return index, "--slice-location"
-    return n // 2, "default (middle slice)"
+        return SliceChoice(slice_index, "--slice")
+    if slice_location_mm is None:
+        return SliceChoice(n // 2, "default (middle slice)")
+    x = slice_location_mm
+    if all(p is None for positions in bases.values() for p in positions):
+        raise StudyError(f"{where}: no slice positions in the headers, so --slice-location cannot pick one; use --slice")
+    hits = {}  # basis -> (index, distance mm)
+    for name, positions in bases.items():
+        known = [i for i, p in enumerate(positions) if p is not None]
+        if known:
+            i = min(known, key=lambda i: abs(positions[i] - x))
+            if abs(positions[i] - x) <= _half_spacing(positions, thickness_mm):
+                hits[name] = (i, abs(positions[i] - x))
+    if not hits:
+        raise StudyError(f"{where}: --slice-location {x:g} mm is farther than half the slice spacing from every slice; "
+                         f"{_positions_text(bases)}; pass one of these or --slice K")
+    if len({i for i, _ in hits.values()}) > 1:
+        exact = {name: hit for name, hit in hits.items() if hit[1] <= POSITION_TOL_MM}
+        if len(exact) != 1:
+            named = " but ".join(f"slice {i} on {name} ({bases[name][i]:.2f} mm)" for name, (i, _) in hits.items())
+            raise StudyError(f"{where}: --slice-location {x:g} mm is ambiguous: it is near {named}; "
+                             f"{_positions_text(bases)}; pass --slice K or a position to 0.1 mm")
+        hits = exact
+    index = next(iter(hits.values()))[0]
+    matched = " and ".join(hits)
+    there = ", ".join(f"{name} {positions[index]:.2f} mm" for name, positions in bases.items()
+                      if positions[index] is not None)
+    note = f"--slice-location {x:g} mm matched {slice_label(index, n)} on {matched}: it lies at {there}"
+    return SliceChoice(index, "--slice-location", matched, note)
 
 
 def _position_tolerance(image: DicomImage) -> float:
@@ -713,7 +837,10 @@ def load_dicom(path: Path, *, slice_index=None, slice_location_mm=None, venc=Non
     if magnitude.problem:
         raise StudyError(f"{first.name}: {magnitude.label} holds {magnitude.problem}; pick another series with --series:\n"
                          f"{series_table(sets)}")
-    index, chosen_by = choose_slice(magnitude.slices, slice_index, slice_location_mm, f"{path} ({magnitude.label})")
+    bases = dicom_bases(magnitude)
+    choice = choose_slice(bases, slice_index, slice_location_mm, f"{path} ({magnitude.label})",
+                          thickness_mm=first.thickness_mm)
+    index = choice.index
     chosen = magnitude.slices[index]
     _check_phases(magnitude, chosen)
     members = chosen.images
@@ -727,6 +854,7 @@ def load_dicom(path: Path, *, slice_index=None, slice_location_mm=None, venc=Non
     trigger = [im.trigger_ms for im in members] if chosen.timed else None
     missing = next((im for im in members if im.trigger_ms is None), members[0])
     interval, found = frame_interval(trigger, frame_interval_s, missing.name, "TriggerTime (0018,1060)")
+    found = ([choice.note] if choice.note else []) + found
     magnitude_frames = _normalised(
         read_pixels(members) * np.array([im.rescale[0] for im in members])[:, None, None]
         + np.array([im.rescale[1] for im in members])[:, None, None], [im.name for im in members])
@@ -767,8 +895,8 @@ def load_dicom(path: Path, *, slice_index=None, slice_location_mm=None, venc=Non
     slice_info = {
         "format": "dicom", "series_uid": first.series_uid, "series_number": first.series_number,
         "series_description": first.description, "index": index, "count": len(magnitude.slices),
-        "chosen_by": chosen_by, "position_basis": magnitude.basis, "location_mm": chosen.location_mm,
-        "slice_location_tag": members[0].slice_location, "trigger_times_ms": trigger,
+        "chosen_by": choice.chosen_by, "matched_basis": choice.matched_basis, "position_basis": magnitude.basis,
+        "location_mm": chosen.location_mm, "slice_location_tag": members[0].slice_location, "trigger_times_ms": trigger,
         "files": [im.name for im in members[:1]] + ([f"... {T - 1} more"] if T > 1 else []),
         "velocity_series": [c[0].label for c in components if c is not None] if velocity is not None else [],
     }
@@ -795,6 +923,7 @@ class NiftiLayout:
     flip_cols: bool
     spacing_mm: tuple
     locations_mm: tuple
+    slice_step_mm: float
     interval_s: float | None
     interval_source: str
 
@@ -860,7 +989,7 @@ def nifti_layout(image, path: Path, frame_interval_s: float | None) -> NiftiLayo
     centre = np.array([(shape[0] - 1) / 2, (shape[1] - 1) / 2, 0.0])
     locations = tuple(float(np.dot(affine[:3, :3] @ (centre + [0, 0, k]) + affine[:3, 3], unit_k)) * unit for k in range(Z))
     return NiftiLayout(shape, Z, shape[-1], _toward_left_posterior_inferior(row_dir), _toward_left_posterior_inferior(col_dir),
-                       spacing, locations, interval, source)
+                       spacing, locations, float(norm) * unit, interval, source)
 
 
 def _open_nifti(path: Path):
@@ -880,18 +1009,21 @@ def load_nifti(path: Path, *, slice_index=None, slice_location_mm=None, venc=Non
     found = [f"--{name} is ignored for NIfTI input" for name, value in (("venc", venc), ("series", series)) if value is not None]
     if layout.interval_source != "--frame-interval" and frame_interval_s is not None:
         found.append(f"--frame-interval is ignored: the header gives {layout.interval_source}")
-    slices = [Slice(location, [], True) for location in layout.locations_mm]
-    index, chosen_by = choose_slice(slices, slice_index, slice_location_mm, str(path))
+    choice = choose_slice({NIFTI_BASIS: list(layout.locations_mm)}, slice_index, slice_location_mm, str(path),
+                          thickness_mm=layout.slice_step_mm)
+    index = choice.index
+    found = ([choice.note] if choice.note else []) + found
     if layout.frames < 2:
         raise StudyError(f"{path}: the time axis holds {layout.frames} frame; a cine needs at least 2")
     data = np.asarray(image.dataobj, dtype=np.float64).reshape(layout.shape if len(layout.shape) == 4
                                                                else layout.shape[:2] + (1, layout.shape[2]))
     if not np.all(np.isfinite(data[:, :, index])):
-        raise StudyError(f"{path}: slice {index} holds NaN or infinite values; frames must be finite")
+        raise StudyError(f"{path}: {slice_label(index, layout.slices)} holds NaN or infinite values; frames must be finite")
     frames = np.stack([layout.frame(data, index, t) for t in range(layout.frames)])
     names = [f"{path} (slice {index}, frame {t})" for t in range(layout.frames)]
     magnitude = _normalised(frames, names)
-    slice_info = {"format": "nifti", "file": str(path), "index": index, "count": layout.slices, "chosen_by": chosen_by,
+    slice_info = {"format": "nifti", "file": str(path), "index": index, "count": layout.slices,
+                  "chosen_by": choice.chosen_by, "matched_basis": choice.matched_basis, "position_basis": NIFTI_BASIS,
                   "location_mm": layout.locations_mm[index], "axes": layout.axes, "frame_interval": layout.interval_source}
     return ImageSequence(
         magnitude=magnitude, velocity=None, spacing_mm=layout.spacing_mm, times=layout.interval_s * np.arange(layout.frames),
@@ -910,9 +1042,37 @@ def scanner_kind(path: Path) -> str | None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for file in candidate_files(path):
-            if _read_header(file) is not None:
+            if _read_header(file)[0] is not None:
                 return "dicom"
     return None
+
+
+def unread_files(path: Path) -> str:
+    """What ``path`` holds and why none of it is read as DICOM: its one file's reason, or (a folder) the
+    files counted by kind with one example each, e.g. 'found 12 files: 10 .jpg (e.g. a.jpg: ...), ...'."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if path.is_file():
+            return f"{path.name}: {_read_header(path)[2]}"
+        kinds: dict = {}  # kind -> [count, example file, its reason]
+        files = candidate_files(path)
+        for file in files:
+            _, kind, why = _read_header(file)
+            kinds.setdefault(kind, [0, file.relative_to(path), why])[0] += 1
+    if not files:
+        return "found no files (hidden files and folders are skipped)"
+    ordered = sorted(kinds.items(), key=lambda item: -item[1][0])
+    return (f"found {len(files)} file{'s' if len(files) != 1 else ''}: "
+            + ", ".join(f"{count} {kind} (e.g. {example}: {why})" for kind, (count, example, why) in ordered))
+
+
+def no_study_error(path: Path) -> StudyError:
+    """The error for input that is neither a study folder, nor DICOM images, nor NIfTI: what was found and why."""
+    if path.is_file():
+        return StudyError(f"{path} is not a study folder (a folder with meta.json and magnitude/), a DICOM image or a "
+                          f"NIfTI (.nii, .nii.gz) file: {unread_files(path)}")
+    return StudyError(f"{path} is not a study folder (it has no meta.json) and holds no DICOM image or NIfTI (.nii, "
+                      f".nii.gz) file: {unread_files(path)}")
 
 
 def load_scanner_study(path: Path, kind: str, options: dict) -> ImageSequence:
@@ -956,6 +1116,15 @@ def _range(values, unit: str, digits: int = 1) -> str:
     return f"{low:.{digits}f} {unit}" if math.isclose(low, high) else f"{low:.{digits}f}-{high:.{digits}f} {unit}"
 
 
+def _spread(basis: str, positions: list) -> str:
+    """Where the slices of a stack lie on one basis, first to last in ``--slice`` order."""
+    n = len(positions)
+    if n == 1:
+        return f"slice 0: {basis} {positions[0]:.2f} mm"
+    return (f"slices 0..{n - 1}: {basis} {positions[0]:.2f} .. {positions[-1]:.2f} mm, "
+            f"step {np.median(np.diff(positions)):.2f} mm")
+
+
 def series_table(sets: list[ImageSet], venc: float | None = None) -> str:
     """One block of lines per image set: what ``elastomap inspect-study`` prints for a DICOM folder."""
     lines = []
@@ -987,11 +1156,9 @@ def series_table(sets: list[ImageSet], venc: float | None = None) -> str:
                 venc_text = "venc unknown (pass --venc MM_S)"
             values = "phase-encoded values" if e.values == "phase" else f"values in {e.values}"
             lines.append(f"    phase contrast: {direction}, {venc_text}, {values}")
-        located = [sl.location_mm for sl in s.slices if sl.location_mm is not None]
-        if located:
-            spread = (f"{located[0]:.2f} .. {located[-1]:.2f} mm, step {np.median(np.diff(located)):.2f} mm"
-                      if len(located) > 1 else f"{located[0]:.2f} mm")
-            lines.append(f"    slice position{'s' if len(located) > 1 else ''} ({s.basis}): {spread}")
+        for basis, positions in dicom_bases(s).items():
+            if None not in positions:
+                lines.append(f"    {_spread(basis, positions)}")
         if s.problem:
             lines.append(f"    cannot be read as a cine: {s.problem}")
     return "\n".join(lines)
@@ -1017,7 +1184,7 @@ def inspect_study(path, *, venc: float | None = None) -> str:
         return "\n".join(lines)
     kind = scanner_kind(path)
     if kind is None:
-        raise StudyError(f"{path} is neither a study folder (no meta.json), nor a DICOM folder, nor a NIfTI file")
+        raise no_study_error(path)
     if kind == "nifti":
         file = find_nifti(path)
         image = _open_nifti(file)
@@ -1032,8 +1199,9 @@ def inspect_study(path, *, venc: float | None = None) -> str:
         lines += [f"  {layout.axes}",
                   f"  spacing (row, col) {layout.spacing_mm[0]:.3f} x {layout.spacing_mm[1]:.3f} mm, "
                   f"{layout.slices} slice{'s' if layout.slices != 1 else ''} x {layout.frames} frames",
-                  f"  slice positions (along k): {layout.locations_mm[0]:.2f} .. {layout.locations_mm[-1]:.2f} mm",
-                  f"  default: slice {layout.slices // 2} of {layout.slices}; magnitude only (no velocity, no pressure)"]
+                  f"  {_spread(NIFTI_BASIS, list(layout.locations_mm))}",
+                  f"  default: {slice_label(layout.slices // 2, layout.slices)}, the middle one; magnitude only "
+                  f"(no velocity, no pressure)"]
         return "\n".join(lines)
     images, skipped = scan_dicom(path)
     sets = image_sets(images)
@@ -1047,11 +1215,16 @@ def inspect_study(path, *, venc: float | None = None) -> str:
         lines.append(f"  default: none ({str(error).splitlines()[0].rstrip(':')})")
     else:
         info = sequence.slice_info
-        located = f" at {info['location_mm']:.2f} mm" if info["location_mm"] is not None else ""
-        lines.append(f"  default: series {info['series_number']}, slice {info['index']} of {info['count']} (the middle one)"
-                     f"{located}, SliceLocation {info['slice_location_tag']}, {len(sequence.times)} phases, "
-                     f"frame interval {1000 * sequence.times[1]:.2f} ms, "
+        located = f", {info['position_basis']} {info['location_mm']:.2f} mm" if info["location_mm"] is not None else ""
+        tag = info["slice_location_tag"]
+        tagged = f", {TAG_BASIS} {tag:.2f} mm" if tag is not None and info["position_basis"] != TAG_BASIS else ""
+        lines.append(f"  default: series {info['series_number']}, {slice_label(info['index'], info['count'])}, the middle "
+                     f"one{located}{tagged}, {len(sequence.times)} phases, frame interval {1000 * sequence.times[1]:.2f} ms, "
                      f"velocity {'yes' if sequence.velocity is not None else 'no'}")
+        if tagged and abs(tag - info["location_mm"]) > POSITION_TOL_MM:
+            lines.append("  SliceLocation is the scanner's own coordinate, not the position along the normal (row x column "
+                         "direction of ImageOrientationPatient, dot ImagePositionPatient): --slice-location MM takes "
+                         "either, --slice K the 0-based index")
         lines += [f"  warning: {w}" for w in sequence.warnings]
     return "\n".join(lines)
 

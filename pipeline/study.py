@@ -14,7 +14,7 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-from stages.phantom.render import decode_velocity_png
+from stages.velocity_encoding import decode_velocity_png
 
 FRAME_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
 # The reader for each image suffix, so a corrupt file fails in its own decoder instead of every plugin.
@@ -391,14 +391,13 @@ def load_study(path: str | Path, **options) -> ImageSequence:
     if not path.exists():
         raise FileNotFoundError(f"study folder {path} does not exist")
     if not (path / "meta.json").exists():
-        from pipeline.scanner import load_scanner_study, scanner_kind
+        from pipeline.scanner import load_scanner_study, no_study_error, scanner_kind
 
         kind = scanner_kind(path)
         if kind is not None:
             return load_scanner_study(path, kind, options)
-    if not path.is_dir():
-        raise StudyError(f"{path} is a file, not a study folder; pass the folder that holds meta.json and magnitude/, "
-                         f"a DICOM folder or a NIfTI (.nii, .nii.gz) file")
+        if not (path / "magnitude").is_dir():  # with magnitude/ it is a study folder lacking meta.json: read_meta says so
+            raise no_study_error(path)
     sequence = read_study_folder(path)
     given = [name for name in LOAD_OPTIONS if options.get(name) is not None]
     if given:

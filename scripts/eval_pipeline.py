@@ -27,14 +27,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.phantom import make_phantom  # noqa: E402
 from pipeline.run import run_pipeline  # noqa: E402
+from stages.phantom.anatomy import wall_region  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+# Named by the infarct's wall region in the radiological convention (stages.phantom.anatomy: 0 lateral,
+# 90 inferior, 180 septal, 270 anterior); the check below keeps names and angles from drifting apart.
 PHANTOMS = {
-    "inferior_60": dict(infarct_center_deg=160.0, infarct_width_deg=60.0, seed=11),
-    "septal_100": dict(infarct_center_deg=270.0, infarct_width_deg=100.0, seed=12),
-    "lateral_70_irregular": dict(infarct_center_deg=-20.0, infarct_width_deg=70.0, shape_irregularity=0.08, seed=13),
-    "realistic_90": dict(infarct_center_deg=110.0, infarct_width_deg=90.0, realistic=True, seed=14),
+    "inferoseptal_60": dict(infarct_center_deg=160.0, infarct_width_deg=60.0, seed=11),
+    "anterior_100": dict(infarct_center_deg=270.0, infarct_width_deg=100.0, seed=12),
+    "anterolateral_70_irregular": dict(infarct_center_deg=-20.0, infarct_width_deg=70.0, shape_irregularity=0.08, seed=13),
+    "realistic_inferior_90": dict(infarct_center_deg=110.0, infarct_width_deg=90.0, realistic=True, seed=14),
 }
+assert all(name.removeprefix("realistic_").startswith(wall_region(p["infarct_center_deg"])) for name, p in PHANTOMS.items())
 METHODS = ("npfsi", "ekf", "ls", "fsdi")
 TARGET_METHODS = ("npfsi", "ekf")
 OUTPUT_LS = "ls-output"  # LS on the output error (--ls-residual output), reported beside the paper's LS
@@ -96,7 +100,7 @@ def main() -> int:
     parser.add_argument("--markdown", help="write a compact table (auc / ratio per study and method) as Markdown")
     args = parser.parse_args()
     work = Path(args.out)
-    studies = {"sample (45 deg, 80 deg)": ROOT / "sample_data" / "phantom_default"}
+    studies = {"sample, inferolateral (45 deg, 80 deg)": ROOT / "sample_data" / "phantom_default"}
     for name, params in PHANTOMS.items():
         path = work / "studies" / name
         if not (path / "meta.json").exists():

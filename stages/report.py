@@ -19,6 +19,8 @@ from skimage.filters import threshold_otsu
 
 # Barycentric coordinates are dimensionless: a pixel centre on an element's edge is inside it.
 _EDGE_TOLERANCE = 1e-9
+# Relative posterior std (std / E) above which an element counts as poorly identified.
+POORLY_IDENTIFIED = 0.5
 
 
 def _spacing(spacing_mm) -> tuple[float, float]:
@@ -120,15 +122,58 @@ def _check_map_and_mask(stiffness_map, infarct_mask, map_name: str) -> tuple[np.
     return stiffness_map, infarct_mask != 0
 
 
-def _infarct_and_remote(stiffness_map, infarct, spacing_mm, remote_distance_mm, map_name):
-    """Wall, infarct-in-wall and remote-wall pixel masks (H, W) bool; raises when a group is empty."""
+def infarct_in_wall(stiffness_map, infarct_mask) -> np.ndarray:
+    """The infarct pixels that every score and picture counts: nonzero in the mask and inside the wall.
+
+    Parameters
+    ----------
+    stiffness_map : ndarray, shape (H, W)
+        The wall is its finite pixels (NaN outside).
+    infarct_mask : ndarray, shape (H, W)
+        Nonzero = infarct, on the same grid.
+
+    Returns
+    -------
+    in_infarct : ndarray of bool, shape (H, W)
+    """
+    stiffness_map, infarct = _check_map_and_mask(stiffness_map, infarct_mask, "stiffness_map")
+    return np.isfinite(stiffness_map) & infarct
+
+
+def _remote_wall(wall, infarct, spacing_mm, remote_distance_mm) -> np.ndarray:
+    """Wall pixels farther than ``remote_distance_mm`` from every infarct pixel: all of it without an infarct."""
     if not remote_distance_mm >= 0:
         raise ValueError(f"remote_distance_mm must be >= 0 mm, got {remote_distance_mm}")
-    wall = np.isfinite(stiffness_map)
+    if not infarct.any():
+        return wall.copy()
     # Distance (mm) from each pixel centre to the nearest infarct pixel centre, 0 inside the infarct.
     distance = ndimage.distance_transform_edt(~infarct, sampling=_spacing(spacing_mm))
+    return wall & (distance > remote_distance_mm)
+
+
+def skipped_scores_reason(infarct_mask) -> str | None:
+    """Why the infarct scores are not computed, or None when they are.
+
+    A missing mask and an empty one (a healthy control: nothing to find) are no error; a mask that
+    misses the wall still is one (:func:`infarct_metrics` raises).
+
+    Parameters
+    ----------
+    infarct_mask : ndarray, shape (H, W), or None
+        Nonzero = infarct.
+    """
+    if infarct_mask is None:
+        return "no infarct mask"
+    if not np.any(infarct_mask):
+        return "infarct mask is empty (a healthy control)"
+    return None
+
+
+def _infarct_and_remote(stiffness_map, infarct, spacing_mm, remote_distance_mm, map_name):
+    """Wall, infarct-in-wall and remote-wall pixel masks (H, W) bool; raises when a group is empty."""
+    wall = np.isfinite(stiffness_map)
     in_infarct = wall & infarct
-    remote = wall & (distance > remote_distance_mm)
+    remote = _remote_wall(wall, infarct, spacing_mm, remote_distance_mm)
     if not in_infarct.any():
         raise ValueError(f"the wall (finite pixels of {map_name}) holds no infarct pixel: cannot compare")
     if not remote.any():
@@ -237,6 +282,56 @@ def true_ratio(true_modulus_map, infarct_mask, spacing_mm, *, remote_distance_mm
     true_map, infarct = _check_map_and_mask(true_modulus_map, infarct_mask, "true_modulus_map")
     _, in_infarct, remote = _infarct_and_remote(true_map, infarct, spacing_mm, remote_distance_mm, "true_modulus_map")
     return _median_ratio(true_map, in_infarct, remote)
+
+
+def true_group_moduli(true_modulus_map, infarct_mask, spacing_mm, *, remote_distance_mm: float = 5.0) -> dict:
+    """Median true modulus of the infarct and of the remote wall, the groups of :func:`infarct_metrics`.
+
+    Parameters
+    ----------
+    true_modulus_map : ndarray, shape (H, W)
+        True Young's modulus, kPa, NaN outside its wall.
+    infarct_mask : ndarray, shape (H, W)
+        Nonzero = infarct; may be empty (then the whole wall is remote).
+    spacing_mm : float or (float, float)
+        Pixel spacing ``(row, column)`` in mm.
+    remote_distance_mm : float
+        As in :func:`infarct_metrics`.
+
+    Returns
+    -------
+    moduli : dict
+        ``{"infarct", "remote"}``, kPa, each None where its group holds no pixel.
+    """
+    true_map, infarct = _check_map_and_mask(true_modulus_map, infarct_mask, "true_modulus_map")
+    wall = np.isfinite(true_map)
+    groups = {"infarct": wall & infarct, "remote": _remote_wall(wall, infarct, spacing_mm, remote_distance_mm)}
+    return {name: float(np.median(true_map[group])) if group.any() else None for name, group in groups.items()}
+
+
+def relative_std_summary(E, std, *, poorly_identified: float = POORLY_IDENTIFIED) -> dict:
+    """Median posterior relative std and the share of poorly identified elements.
+
+    Parameters
+    ----------
+    E, std : ndarray, shape (Ne,)
+        Young's modulus per element and its posterior std, kPa.
+    poorly_identified : float
+        Relative std (std / E) above which an element counts as poorly identified.
+
+    Returns
+    -------
+    summary : dict
+        ``median_relative_std`` (median of std / E over the elements, a fraction) and
+        ``poorly_identified_fraction`` (fraction of the elements with std / E above ``poorly_identified``).
+    """
+    E = np.asarray(E, dtype=np.float64)
+    std = np.asarray(std, dtype=np.float64)
+    if std.shape != E.shape or E.ndim != 1 or E.size == 0:
+        raise ValueError(f"E and std must both have shape (Ne,), got {E.shape} and {std.shape}")
+    relative = std / E
+    return {"median_relative_std": float(np.median(relative)),
+            "poorly_identified_fraction": float(np.mean(relative > poorly_identified))}
 
 
 def modulus_summary(E) -> dict:

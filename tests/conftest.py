@@ -1,7 +1,14 @@
-import numpy as np
-import pytest
+import os
 
-from stages import rect_benchmark as rect
+# One BLAS / OpenMP / OpenCV thread per test process, set before numpy is imported: on a 2-core
+# machine the libraries' default pools oversubscribe the cores and made the suite about 5x slower.
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
+    os.environ.setdefault(_name, "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from stages import rect_benchmark as rect  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -57,6 +57,7 @@ def stage_mtimes(run: Path) -> dict:
     return {stage: (run / stage / "stage.json").stat().st_mtime_ns for stage in STAGES}
 
 
+@pytest.mark.slow
 def test_a_broken_study_fails_alone_naming_the_missing_key_and_the_others_report_scores(first_batch):
     root, rows, lines = first_batch
     assert [(row["study"], row["status"]) for row in rows] == [("study-1", "ok"), (BROKEN, "failed"), ("study-3", "ok")]
@@ -75,6 +76,7 @@ def test_a_broken_study_fails_alone_naming_the_missing_key_and_the_others_report
     assert len(finished) == 3 and sum("failed" in line for line in finished) == 1
 
 
+@pytest.mark.slow
 def test_the_table_is_written_as_csv_and_json_with_a_row_per_study_and_the_figure_is_legible(first_batch):
     root, rows, _ = first_batch
     with open(root / "cohort.csv", newline="") as handle:
@@ -88,6 +90,7 @@ def test_the_table_is_written_as_csv_and_json_with_a_row_per_study_and_the_figur
     assert picture.shape[0] >= 450 and picture.shape[1] >= 1500
 
 
+@pytest.mark.slow
 def test_workers_start_with_blas_openmp_and_opencv_threads_bounded(cluster):
     with Client(cluster) as client:
         environments = client.run(worker_thread_environment)
@@ -106,6 +109,7 @@ def test_workers_start_with_blas_openmp_and_opencv_threads_bounded(cluster):
         assert all(counts and set(counts) == {min(2, os.cpu_count())} for counts in pools.values())
 
 
+@pytest.mark.slow
 def test_a_rerun_on_an_existing_scheduler_recomputes_nothing_for_the_good_studies_and_exits_1(
         studies, first_batch, cluster, capsys):
     root = first_batch[0]
@@ -141,6 +145,7 @@ def test_bad_options_exit_2_before_any_work(studies, tmp_path, arguments):
     assert code == 2 and not out.exists()
 
 
+@pytest.mark.slow
 def test_no_study_exits_2_and_a_study_that_does_not_exist_is_a_failed_row(tmp_path, cluster):
     with pytest.raises(SystemExit) as exit:
         main(["batch", "--out", str(tmp_path / "root")])
@@ -156,6 +161,7 @@ def test_two_studies_with_one_folder_name_exit_2(studies, tmp_path):
     assert not (tmp_path / "root").exists()
 
 
+@pytest.mark.slow
 def test_all_slices_runs_a_study_folder_once_as_slice_0_into_its_slice_folder(studies, tmp_path, cluster):
     assert count_slices(studies[0]) == 1
     rows = run_batch([studies[0]], tmp_path / "root", scheduler=cluster.scheduler_address, all_slices=True,
@@ -165,6 +171,7 @@ def test_all_slices_runs_a_study_folder_once_as_slice_0_into_its_slice_folder(st
     assert rows[0]["auc"] is None and rows[0]["ran"] == "load"
 
 
+@pytest.mark.slow
 def test_all_slices_of_a_nifti_cine_run_one_task_per_slice_each_reading_its_own(studies, tmp_path, cluster):
     import nibabel as nib
     import numpy as np

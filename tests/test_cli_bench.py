@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from pipeline.cli import main
 
@@ -26,12 +27,21 @@ def test_bench_rect_json_has_the_spec_fields_and_recovers_noise_free(tmp_path, c
     assert history.shape[1] == 56
 
 
-def test_bench_rect_noisy_ls_reports_its_collapse_honestly(tmp_path):
+def test_bench_rect_flags_failed_exactly_when_a_region_mean_leaves_half_to_twice_its_truth(tmp_path):
     out = tmp_path / "ls20.json"
     main(["bench", "rect", "--method", "ls", "--noise", "gaussian", "--snr", "20", "--h", "4", "--json", str(out), "-q"])
     record = json.loads(out.read_text())
-    # Noisy displacements inside the regressor (errors in variables) drive LS far from the truth.
-    assert record["failed"] is True
+    outside = any(not 0.5 * r["true"] <= r["mean"] <= 2.0 * r["true"] for r in record["regions"].values())
+    assert record["failed"] is (outside or not all(np.isfinite(r["mean"]) for r in record["regions"].values()))
+
+
+@pytest.mark.xfail(strict=True, reason="LS on the paper's equation error collapses under noise (errors in variables: "
+                   "the noisy displacement sits inside the regressor); the paper reports FAILED too. "
+                   "`--ls-residual output` is the remedy")
+def test_bench_rect_ls_on_the_equation_error_survives_20_db_noise(tmp_path):
+    out = tmp_path / "ls20.json"
+    main(["bench", "rect", "--method", "ls", "--noise", "gaussian", "--snr", "20", "--h", "4", "--json", str(out), "-q"])
+    assert json.loads(out.read_text())["failed"] is False
 
 
 def test_bench_rejects_noise_without_a_finite_snr(capsys):

@@ -33,7 +33,8 @@ def test_every_kind_of_value_round_trips_exactly(tmp_path):
 
 def test_none_is_written_as_a_comment_and_reads_back_as_the_default(tmp_path):
     text = dump_toml(RUN_DEFAULTS)
-    assert "# passes = (method default)" in text and "# from = (method default)" in text
+    assert "# passes = (not given: the method's own number of passes)" in text
+    assert "# slice = (not given: the middle slice of a DICOM / NIfTI stack)" in text and "method default" not in text
     loaded = load_config(write(tmp_path, text))
     assert "passes" not in loaded and "from_stage" not in loaded
     assert loaded == {k: v for k, v in RUN_DEFAULTS.items() if v is not None}
@@ -185,16 +186,34 @@ def test_table_shows_states_seconds_settings_and_figures(tmp_path):
     assert "interrupted" in rows["track"] and "missing" in rows["mesh"] and "missing" in rows["report"]
 
 
-def test_table_mentions_run_toml_and_cuts_long_settings(tmp_path):
+def test_table_mentions_run_toml_and_prints_long_settings_whole_on_wrapped_lines(tmp_path):
     out = fake_run(tmp_path / "out")
     (out / "run.toml").write_text(dump_toml(RUN_DEFAULTS))
     record = json.loads((out / "load" / "stage.json").read_text())
     record["settings"] = {f"setting_{i}": i for i in range(30)}
     (out / "load" / "stage.json").write_text(json.dumps(record))
     text = inspect_run(out)
-    assert "run.toml" in text.splitlines()[0]
-    load_row = next(line for line in text.splitlines() if line.startswith("load"))
-    assert "…" in load_row and "setting_29" not in load_row
+    assert "run.toml" in text.splitlines()[0] and "…" not in text
+    lines = text.splitlines()
+    start = next(k for k, line in enumerate(lines) if line.startswith("load"))
+    end = next(k for k, line in enumerate(lines) if line.startswith("segment"))
+    column = lines[start].index("setting_0")
+    # The load row and its continuation lines hold the settings column; two spaces end the column.
+    pieces = [line[column:].split("  ")[0] for line in lines[start:end]]
+    assert " ".join(pieces).split() == [f"setting_{i}={i}" for i in range(30)]
+    assert end - start > 1 and all(len(piece) <= 60 for piece in pieces)
+
+
+def test_a_relative_modulus_is_labelled_relative_not_kpa(tmp_path):
+    out = fake_run(tmp_path / "out")
+    (out / "identify").mkdir()
+    record = {"stage": "identify", "fingerprint": "abc", "version": "0.1.0", "seconds": 1.0,
+              "settings": {"method": "ekf", "reference_kpa": 50.0},
+              "summary": {"median_kpa": 50.0, "scale": "relative", "diverged": False}}
+    (out / "identify" / "stage.json").write_text(json.dumps(record))
+    row = next(line for line in inspect_run(out).splitlines() if line.startswith("identify"))
+    assert "relative stiffness (scaled to median 50 kPa)" in row
+    assert "median_kpa" not in row and "median=50" in row
 
 
 @pytest.mark.parametrize("make", ["empty", "absent"])

@@ -13,11 +13,12 @@ def test_ls_recovers_every_element_to_1e_6(small_rect, small_problem):
     assert relative_error(result.E, small_rect.E).max() < 1e-6
 
 
-def test_ls_with_hermite_quadrature_is_limited_by_unresolved_modes(small_rect, small_problem):
-    # Without the model between frames, the interpolated int U dt misses modes above the
-    # frame rate: the error is far above 1e-6 (it is the reason for the model quadrature).
+@pytest.mark.xfail(strict=True, reason="without the model between frames the interpolated int U dt misses the "
+                   "modes above the frame rate, so the Hermite quadrature stays above 1e-5 (the reason for the "
+                   "default model quadrature)")
+def test_ls_with_hermite_quadrature_recovers_every_element_to_1e_5(small_rect, small_problem):
     result = identify("ls", small_problem, IdentifierSettings(quadrature="hermite"))
-    assert relative_error(result.E, small_rect.E).max() > 1e-5
+    assert relative_error(result.E, small_rect.E).max() < 1e-5
 
 
 def test_fsdi_recovers_every_element_to_1e_6(small_rect, small_problem):

@@ -10,6 +10,7 @@ from stages import rect_benchmark as rect
 from stages.identify import IdentifierSettings, identify
 from stages.identify.npfsi import ExistenceError, identify_npfsi
 from stages.identify.npfsi_sparse import (
+    DENSE_WARNING_STATE,
     DensePathWarning,
     IncidencePattern,
     choose_path,
@@ -56,6 +57,7 @@ def test_sparse_npfsi_gives_the_dense_estimates_history_and_std_to_1e_8(rect_30d
     assert relative(result.posterior_std, reference.posterior_std) < 1e-7
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("prior", ["smooth", "tv"])
 def test_sparse_npfsi_keeps_the_spatial_prior_and_equals_the_dense_one(rect_30db, prior):
     """The graph-Laplacian and TV priors enter Sigma(0) sparse; TV's IRLS passes as on the dense path."""
@@ -93,9 +95,10 @@ def test_sparse_npfsi_reports_the_failed_existence_condition_at_the_dense_frame(
 def test_auto_path_warns_naming_the_setting_that_keeps_it_dense(rect_30db):
     assert IdentifierSettings().npfsi_path == "auto"
     with pytest.warns(DensePathWarning, match="npfsi_regressor='estimate'"):
-        assert choose_path(IdentifierSettings(), 100) == "dense"
+        assert choose_path(IdentifierSettings(), DENSE_WARNING_STATE + 1) == "dense"
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        assert choose_path(IdentifierSettings(), DENSE_WARNING_STATE) == "dense"  # small: dense is right, quietly
         assert choose_path(IdentifierSettings(npfsi_path="dense")) == "dense"
         assert choose_path(MEASURED) == "sparse"
     with pytest.raises(ValueError, match="npfsi_regressor"):

@@ -14,14 +14,13 @@ from scipy import ndimage
 from stages.fem.mesh import annulus_mesh, circle_projection, signed_areas, to_quadratic
 from stages.phantom.render import (
     RenderSettings,
-    decode_velocity_png,
     default_venc,
-    encode_velocity_png,
     render_frames,
     sample_mesh,
     split_quadratic,
     wrap_phase,
 )
+from stages.velocity_encoding import decode_velocity_png, encode_velocity_png
 
 CENTER = (56.0, 56.0)
 R_ENDO, R_EPI = 25.0, 35.0

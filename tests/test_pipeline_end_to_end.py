@@ -41,7 +41,9 @@ def test_a_run_writes_the_report_files_of_the_spec_and_finds_the_infarct(finishe
     assert set(report["stages"]) == {"load", "segment", "track", "mesh", "sample", "identify"}
     infarct = report["infarct"]
     assert infarct["ratio_true"] == pytest.approx(3.0)
-    assert infarct["auc"] >= 0.85 and abs(infarct["ratio"] / infarct["ratio_true"] - 1) <= 0.35
+    # Seeds 3-8 of this study: auc 0.993-0.997, dice 0.959-0.969, ratio 2.82-3.03 (true 3).
+    assert infarct["auc"] >= 0.98 and infarct["dice"] >= 0.93
+    assert abs(infarct["ratio"] / infarct["ratio_true"] - 1) <= 0.10
     stiffness = np.load(finished / "report" / "stiffness_map.npy")
     assert stiffness.shape == iio.imread(study / "infarct_mask.png").shape and stiffness.dtype == np.float32
     assert np.isnan(stiffness[0, 0]) and np.isfinite(stiffness).sum() > 500
@@ -159,6 +161,7 @@ def test_a_frame_without_a_ring_takes_its_neighbours_contours_and_the_run_says_s
     assert summary["thick_wall_reading"] is False and not any("thick" in line for line in lines)
 
 
+@pytest.mark.slow
 def test_a_thick_walled_phantom_runs_end_to_end_and_the_run_says_how_it_read_the_wall(tmp_path):
     from pipeline.phantom import make_phantom
 
@@ -169,4 +172,4 @@ def test_a_thick_walled_phantom_runs_end_to_end_and_the_run_says_how_it_read_the
     segment = json.loads((tmp_path / "out" / "segment" / "stage.json").read_text())["summary"]
     assert segment["thick_wall_reading"] is True
     report = json.loads((tmp_path / "out" / "report" / "stage.json").read_text())["summary"]
-    assert report["auc"] > 0.85, report  # measured 0.995, ratio 3.03 (true 3)
+    assert report["auc"] >= 0.97 and abs(report["ratio"] / 3.0 - 1) <= 0.15, report  # measured 0.995, ratio 3.03

@@ -84,6 +84,7 @@ def contoured_slices():
     return out
 
 
+@pytest.mark.slow
 def test_segmentation_meets_the_issue_targets_over_every_contoured_slice():
     myocardium, endo_ed, endo_es = [], [], []
     for numbers, frames, spacing in contoured_slices():
@@ -103,6 +104,7 @@ def test_segmentation_meets_the_issue_targets_over_every_contoured_slice():
     assert np.median(endo_ed) >= 0.90 and np.median(endo_es) >= 0.90, (endo_ed, endo_es)
 
 
+@pytest.mark.slow
 def test_the_left_ventricle_is_located_at_a_coarser_resolution_too():
     # Resampled to 1.8 mm pixels the thin inferior wall is bridged in several frames of a
     # mid slice, and its pool leaks; judged by its median roundness over the cycle (the rule

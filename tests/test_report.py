@@ -253,3 +253,46 @@ def test_overlay_rejects_a_map_on_another_grid(tmp_path, small_case):
     c = small_case
     with pytest.raises(ValueError, match="stiffness_map has shape"):
         figures.write_overlay(tmp_path / "o.png", c["magnitude"], c["spacing_mm"], c["stiffness_map"][:, :-1])
+
+
+def test_scores_are_skipped_without_a_mask_or_with_an_empty_one_but_not_for_a_mask_off_the_wall():
+    assert report.skipped_scores_reason(None) == "no infarct mask"
+    assert report.skipped_scores_reason(np.zeros((5, 5), dtype=np.uint8)) == "infarct mask is empty (a healthy control)"
+    off_wall = np.zeros((5, 5), dtype=bool)
+    off_wall[0, 0] = True
+    assert report.skipped_scores_reason(off_wall) is None
+    with pytest.raises(ValueError, match="no infarct pixel"):
+        report.infarct_metrics(np.where(off_wall, np.nan, 1.0), off_wall, 1.0)
+
+
+def test_infarct_in_wall_is_the_count_the_metrics_report():
+    rng = np.random.default_rng(5)
+    stiffness = rng.uniform(10.0, 90.0, (30, 30))
+    stiffness[:, 20:] = np.nan
+    mask = np.zeros((30, 30), dtype=bool)
+    mask[2:10, 15:25] = True  # 5 of its 10 columns outside the wall
+    in_wall = report.infarct_in_wall(stiffness, mask)
+    assert in_wall.sum() == 8 * 5 and in_wall.sum() < mask.sum()
+    assert report.infarct_metrics(stiffness, mask, 1.0)["n_infarct_px"] == in_wall.sum()
+
+
+def test_true_group_moduli_are_the_medians_of_the_metric_groups_and_the_whole_wall_without_infarct():
+    spacing = (0.7, 1.3)
+    mask = np.zeros((26, 18), dtype=bool)
+    mask[8:14, 3:7] = True
+    distance = brute_force_distance_mm(mask, spacing)
+    # 200 in the infarct, 50 in the 5 mm band (in neither group), 75 in the remote wall.
+    truth = np.where(mask, 200.0, np.where(distance > 5.0, 75.0, 50.0))
+    assert report.true_group_moduli(truth, mask, spacing) == {"infarct": 200.0, "remote": 75.0}
+    healthy = np.full((10, 10), 75.0)
+    healthy[0] = np.nan
+    assert report.true_group_moduli(healthy, np.zeros((10, 10)), 1.0) == {"infarct": None, "remote": 75.0}
+
+
+def test_relative_std_summary_counts_elements_above_the_threshold():
+    E = np.array([10.0, 20.0, 40.0, 80.0])
+    std = np.array([1.0, 4.0, 24.0, 8.0])  # 10 %, 20 %, 60 %, 10 %
+    assert report.relative_std_summary(E, std) == {"median_relative_std": pytest.approx(0.15),
+                                                   "poorly_identified_fraction": 0.25}
+    with pytest.raises(ValueError, match="shape"):
+        report.relative_std_summary(E, std[:3])

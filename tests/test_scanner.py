@@ -124,7 +124,7 @@ def test_a_shuffled_cine_loads_the_middle_slice_in_trigger_time_order(cine):
 
 
 @pytest.mark.parametrize("options, index", [({"slice": 0}, 0), ({"slice_location_mm": -3.0}, 0),
-                                            ({"slice_location_mm": 100.0}, 1)])
+                                            ({"slice_location_mm": 49.0}, 1)])
 def test_slice_and_slice_location_choose_from_the_stack_sorted_along_the_normal(cine, options, index):
     seq = load_study(cine, **options)
     assert seq.slice_info["index"] == index
@@ -369,7 +369,7 @@ def test_inspect_study_lists_series_slices_phases_and_the_default_slice(cine, ca
     text = inspect_study(cine)
     assert "12 images in 12 files (2 other files skipped), 1 series" in text
     assert f"magnitude, {N} x {N} px, spacing 1.500 x 1.250 mm, 2 slices x 6 phases, trigger 15.0-215.0 ms" in text
-    assert "default: series 1, slice 1 of 2" in text
+    assert "default: series 1, slice 1 (0-based, of 0..1), the middle one" in text
     pc = inspect_study(cine.parent / "pc")
     assert "phase contrast: direction [1.0, 0.0, 0.0] (LPS), venc 200 mm/s from SequenceName" in pc
     assert "velocity yes" in pc
@@ -425,7 +425,7 @@ def test_run_on_magnitude_only_dicom_picks_the_flow_tracker_records_the_slice_an
     out = tmp_path / "out"
     assert main(["run", str(dicom), "--out", str(out), "--method", "ls"]) == 0
     printed = capsys.readouterr().out
-    assert "tracking with --tracker flow" in printed and "slice 1 of 2" in printed
+    assert "tracking with --tracker flow" in printed and "slice 1 (0-based, of 0..1)" in printed
     study = json.loads((out / "load" / "study.json").read_text())
     assert study["slice"]["index"] == 1 and study["slice"]["count"] == 2 and study["velocity"] is False
     assert json.loads((out / "track" / "stage.json").read_text())["settings"]["tracker"] == "flow"
@@ -451,3 +451,14 @@ def test_the_sunnybrook_cine_loads_12_slices_of_20_phases_and_its_middle_slice()
     assert seq.times[0] == 0 and seq.times[1] == pytest.approx(np.median(np.diff(triggers)) / 1000)
     assert info["slice_location_tag"] == pytest.approx(-50.23)  # images 101-120 of the original series
     assert info["files"][0].endswith("101.dcm")
+
+
+@pytest.mark.skipif(not SUNNYBROOK.exists(), reason=f"the Sunnybrook study is not at {SUNNYBROOK} (../shared/data)")
+def test_sunnybrook_slice_location_takes_the_header_tag_or_the_normal_position_and_refuses_neither():
+    # Image 101's header: SliceLocation -50.23; its position along the normal is -88.90 (GE's tag steps 6.72 mm).
+    by_tag = load_study(SUNNYBROOK, slice_location_mm=-50.23).slice_info
+    by_normal = load_study(SUNNYBROOK, slice_location_mm=-88.90).slice_info
+    assert (by_tag["index"], by_tag["matched_basis"]) == (6, "SliceLocation (0020,1041)")
+    assert (by_normal["index"], by_normal["matched_basis"]) == (6, "position along the slice normal")
+    with pytest.raises(StudyError, match=r"64.99 mm is farther than half the slice spacing.*-148.90, .*-90.55, "):
+        load_study(SUNNYBROOK, slice_location_mm=64.99)

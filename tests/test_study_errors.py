@@ -16,7 +16,8 @@ from pipeline.study import (
     load_study,
     wrap_fraction,
 )
-from stages.phantom.render import encode_velocity_png, wrap_phase
+from stages.phantom.render import wrap_phase
+from stages.velocity_encoding import encode_velocity_png
 
 T, N = 4, 16
 VENC = 10.0

@@ -108,6 +108,12 @@ from stages.identify.settings import IdentificationResult, IdentifierSettings, c
 ORDERING = "MMD_AT_PLUS_A"
 
 
+# A dense update costs O(n^3): at n = 2000 about 10^10 flops, seconds per frame on one core. Below
+# it (the benchmark's h = 2 mesh: n = 710) the dense path is simply the right one and says nothing;
+# at h = 1 (n = 2766) and finer the sparse path is worth the user's choosing.
+DENSE_WARNING_STATE = 2000
+
+
 class DensePathWarning(UserWarning):
     """NPFSI takes the dense path because a setting breaks the sparse structure."""
 
@@ -136,9 +142,10 @@ def structure_breaker(settings: IdentifierSettings) -> str:
 def choose_path(settings: IdentifierSettings, n_state: int | None = None) -> str:
     """``"sparse"`` or ``"dense"`` for ``settings.npfsi_path``.
 
-    ``"auto"`` takes the sparse path when the settings keep the structure and warns
-    (``DensePathWarning``) naming the setting that breaks it otherwise; ``"sparse"`` raises
-    ``ValueError`` naming it; ``"dense"`` is always honoured.
+    ``"auto"`` takes the sparse path when the settings keep the structure, else the dense one, and
+    warns (``DensePathWarning``) naming the setting that breaks it when the augmented state is larger
+    than ``DENSE_WARNING_STATE`` (or of unknown size): only there is the dense path slow enough for a
+    user to act on. ``"sparse"`` raises ``ValueError`` naming the setting; ``"dense"`` is always honoured.
     """
     path = settings.npfsi_path
     if path == "dense":
@@ -148,6 +155,8 @@ def choose_path(settings: IdentifierSettings, n_state: int | None = None) -> str
         return "sparse"
     if path == "sparse":
         raise ValueError(f"npfsi_path='sparse' needs the structure-keeping settings, but {reason}")
+    if n_state is not None and n_state <= DENSE_WARNING_STATE:
+        return "dense"
     size = f" (augmented state n = {n_state}: O(n^2) memory, O(n^3) time per frame)" if n_state else ""
     warnings.warn(
         f"NPFSI takes the dense path{size} because {reason}; npfsi_regressor='measured' keeps Sigma sparse, "

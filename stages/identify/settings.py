@@ -6,8 +6,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from stages.identify.problem import IdentificationProblem, estimate_noise_std
-
-METHODS = ("ls", "ekf", "fsdi", "npfsi")
+from stages.names import METHODS  # noqa: F401  (re-exported: the identifiers' names)
 
 
 @dataclass(frozen=True)
@@ -75,7 +74,7 @@ class IdentifierSettings:
     prior_weight : float or None
         W of Q0 = q0 (I / Ne + W L): a neighbour difference held with the std
         prior_std theta0 / sqrt(W). None: chosen from the data by the evidence of the
-        regularised output-error LS (``priors.select_weight``; the filters run that LS first).
+        regularised output-error LS (``weight_choice``; the filters run that LS first).
     robust : bool
         Huber weights on the innovation per measurement component in the EKF and NPFSI
         updates (``robust``).

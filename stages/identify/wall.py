@@ -16,6 +16,8 @@ from stages.identify.settings import IdentificationResult, IdentifierSettings
 from stages.identify.static import identify_static, pressure_problem
 
 MYOCARDIUM_DENSITY_KG_MM3 = 1.05e-6
+# The measurement noise is estimated from 4th temporal differences (problem.estimate_noise_std): 6 frames at least.
+MIN_NOISE_FRAMES = 6
 RELATIVE_WARNING = ("the study has no cavity pressure curve (meta.json pressure_kpa): only relative stiffness "
                     "is determined; the map is scaled to a median of {reference:g} kPa")
 
@@ -46,6 +48,29 @@ def identifier_settings(settings: dict) -> IdentifierSettings:
         model_error=settings["model_error"],
         ls_residual=settings.get("ls_residual", "equation"),
     )
+
+
+def data_warnings(U: np.ndarray, pixel_mm: float) -> list[str]:
+    """Why a map identified from the nodal displacement U (T, 2N) mm may not mean much, for the user.
+
+    Two limits of the data, not of the method: too few frames after the reference for the noise
+    estimate, and a wall that deforms by less than a pixel (``pixel_mm``, the finer spacing), where
+    tracking error is as large as the motion. The deformation is measured after removing each frame's
+    mean translation, as bulk motion of the heart carries no strain.
+    """
+    warnings = []
+    frames = len(U) - 1
+    if frames < MIN_NOISE_FRAMES:
+        warnings.append(f"only {frames} frame(s) after the reference: too few to estimate the measurement noise "
+                        f"(its 4th differences need {MIN_NOISE_FRAMES}); the map rests on {frames} equilibrium(s) "
+                        "and the filters' assumed noise alone")
+    nodal = np.asarray(U, dtype=np.float64).reshape(len(U), -1, 2)
+    deformation = nodal - nodal.mean(axis=1, keepdims=True)
+    peak = float(np.hypot(deformation[..., 0], deformation[..., 1]).max())
+    if peak < pixel_mm:
+        warnings.append(f"the wall moves at most {peak:.2f} mm apart from translation, less than a pixel "
+                        f"({pixel_mm:g} mm): tracking error is as large as the motion, so the map is not meaningful")
+    return warnings
 
 
 def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, settings: dict, *,

@@ -20,8 +20,8 @@ import numpy as np
 from stages.fem.assembly import ElasticModel, pressure_load, rayleigh_damping
 from stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, circle_projection, edges_within, to_quadratic
 from stages.fem.solvers import newmark_average_acceleration
+from stages.phantom.anatomy import ENDO_RADIUS_MM, EPI_RADIUS_MM  # noqa: F401  (re-exported)
 
-ENDO_RADIUS_MM, EPI_RADIUS_MM = 25.0, 35.0
 NORMAL_KPA = 75.0
 POISSON = 0.47
 DENSITY_KG_MM3 = 1.05e-6

@@ -1,0 +1,4 @@
+"""Names the command line offers before anything heavy is imported (a user feels a slow ``--help``)."""
+
+METHODS = ("ls", "ekf", "fsdi", "npfsi")
+NOISE_KINDS = ("none", "gaussian", "poisson")
