@@ -33,7 +33,7 @@ def run_rect(
     prior_weight: float | None = None,
     robust: bool = False,
     log_modulus: bool = False,
-    initial_state: str = "measured",
+    initial_state: str | None = None,
     process_std: float | None = None,
     ls_residual: str = "equation",
     show_progress: bool = False,
@@ -41,7 +41,7 @@ def run_rect(
     """Run one cell; returns (the JSON record of SPEC section 6, the history (iterations, Ne)).
 
     ``prior`` .. ``ls_residual`` are the options beyond the paper (``IdentifierSettings``;
-    ``process_std`` None keeps its default). Where the method gives a std (its rms error estimate) the record
+    ``initial_state`` and ``process_std`` None take the prior's companions or the paper's values). Where the method gives a std (its rms error estimate) the record
     also holds it per element (``"std"``), its median relative to the truth per region
     (``"relative_std"``) and the count of elements above RELATIVE_STD_LIMIT (``"poorly_identified"``).
 
@@ -55,11 +55,10 @@ def run_rect(
     U, V = rect.noisy_measurements(data, noise, snr_db, seed)
     problem = rect.identification_problem(data, U, V)
     options = dict(prior=prior, prior_weight=prior_weight, robust=robust, log_modulus=log_modulus,
-                   initial_state=initial_state, ls_residual=ls_residual)
-    if process_std is not None:
-        options["process_std"] = process_std
+                   initial_state=initial_state, ls_residual=ls_residual, process_std=process_std)
     settings = IdentifierSettings(theta0=theta0, passes=passes, npfsi_regressor=npfsi_regressor, npfsi_path=npfsi_path,
                                   **options)
+    options.update(initial_state=settings.initial_state, process_std=settings.process_std)
     bar = ProgressBar(f"{method} {noise} {snr_db:g} dB", enabled=show_progress)
     start = time.perf_counter()
     result = identify(method, problem, settings, progress=bar)
@@ -131,6 +130,8 @@ def format_table(record: dict) -> str:
                if options.get(key, default) != default]
     if beyond:
         lines.append("options: " + ", ".join(beyond))
+    for warning in record["diagnostics"].get("prior_weight_warnings", []):
+        lines.append(f"warning: {warning}")
     if "poorly_identified" in record:
         lines.append(f"std / E above {RELATIVE_STD_LIMIT:.0%}: {record['poorly_identified']} of {record['n_elements']} elements")
     lines.append("FAILED" + (f": {record['diagnostics'].get('reason')}" if record["diagnostics"].get("reason") else "") if record["failed"] else "ok")

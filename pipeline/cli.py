@@ -115,10 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
                       help="its weight W (default: chosen from the data by the evidence of the output-error LS)")
     rect.add_argument("--robust", action="store_true", help="Huber-weighted measurement updates (EKF, NPFSI)")
     rect.add_argument("--log-modulus", action="store_true", help="estimate log(E / theta0) (EKF, NPFSI)")
-    rect.add_argument("--initial-state", choices=("measured", "rest"), default="measured",
-                      help="the filters' start: the first measurement (the paper's) or at rest, known")
+    rect.add_argument("--initial-state", choices=("measured", "rest"), default=None,
+                      help="the filters' start: the first measurement (the paper's) or at rest, known (default: "
+                      "rest with --prior or --ls-residual output, else measured)")
     rect.add_argument("--process-std", type=float, metavar="REL",
-                      help="state process noise of EKF and NPFSI relative to the measurement noise (default 0.1)")
+                      help="state process noise of EKF and NPFSI relative to the measurement noise (default: 0.01 "
+                      "with --prior or --ls-residual output, else 0.1)")
     rect.add_argument("--ls-residual", choices=("equation", "output"), default="equation",
                       help="what LS fits: the paper's equation error or the measurements against the model's motion")
     rect.add_argument("--json", metavar="FILE", help="write the result as JSON (and the history beside it)")

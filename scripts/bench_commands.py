@@ -66,8 +66,8 @@ def main() -> int:
     if args.slow:
         base = ["bench", "rect", "--method", "npfsi", "--noise", "gaussian", "--snr", "30", "--seed", "0", "-q"]
         rows.append(("elastomap bench rect --method npfsi ... --crb", seconds(ELASTOMAP + base + ["--crb"]), 1))
-        rows.append(("elastomap bench rect --method npfsi ... --prior tv ...",
-                     seconds(ELASTOMAP + base + ["--prior", "tv", "--initial-state", "rest", "--process-std", "0.01"]), 1))
+        rows.append(("elastomap bench rect --method npfsi ... --prior tv",
+                     seconds(ELASTOMAP + base + ["--prior", "tv"]), 1))
     shutil.rmtree(work, ignore_errors=True)
     print(f"machine: {machine()}")
     print(f"{'command':<62}{'median s':>10}{'x python':>10}{'runs':>6}")

@@ -24,3 +24,13 @@ def small_problem(small_rect):
 
 def relative_error(estimate, truth):
     return np.abs(np.asarray(estimate) / np.asarray(truth) - 1)
+
+
+def grid_wall_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """A rectangular 'wall' (x 8..40 mm, y 6..26 mm) meshed with 80 grid triangles: nodes (54, 2), triangles (80, 3)."""
+    x, y = np.meshgrid(np.linspace(8.0, 40.0, 9), np.linspace(6.0, 26.0, 6))
+    nodes = np.column_stack([x.ravel(), y.ravel()])
+    i, j = np.meshgrid(np.arange(8), np.arange(5))
+    n00 = (j * 9 + i).ravel()
+    cells = np.column_stack([n00, n00 + 1, n00 + 10, n00 + 9])
+    return nodes, np.vstack([cells[:, [0, 1, 2]], cells[:, [0, 2, 3]]])

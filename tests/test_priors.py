@@ -13,11 +13,11 @@ from stages.identify.priors import (
     initial_state_prior,
     neighbour_pairs,
     prior_information,
-    select_weight,
     tv_weights,
 )
 from stages.identify.problem import IdentificationProblem
 from stages.identify.robust import HUBER_K, huber_weights
+from stages.identify.weight_choice import choose_weight, discrepancy_weight
 from tests.conftest import relative_error
 
 
@@ -68,9 +68,21 @@ def test_prior_information_scaling_keeps_the_paper_prior_on_the_mean(mesh):
     assert np.allclose(prior_information(mesh, "none", 1e3, q0).toarray(), q0 * np.eye(ne))
 
 
-def test_evidence_picks_the_weight_the_data_were_drawn_with(mesh):
+def linear_gaussian_map(mesh, J, y, q0):
+    """solve_map for y = J theta + e (unit noise, theta0 = 0): the exact MAP and its evidence."""
+    from stages.identify.weight_choice import MapFit, evidence_of
+
+    def solve(weight, start):
+        Q = prior_information(mesh, "smooth", weight, q0).toarray()
+        theta = np.linalg.solve(J.T @ J + Q, J.T @ y)
+        r = y - J @ theta
+        return MapFit(weight, theta, float(r @ r), evidence_of(J.T @ J, J.T @ r, float(r @ r), theta, Q), True)
+    return solve
+
+
+def test_the_weight_path_picks_the_weight_the_data_were_drawn_with(mesh):
     # A linear Gaussian problem y = J theta + e with theta drawn from the smooth prior of W = 300:
-    # the evidence over W peaks within a factor 3 of it (ground truth: the generative W).
+    # the evidence along the path peaks within a factor 3 of it (ground truth: the generative W).
     rng = np.random.default_rng(1)
     ne, q0, W_true = mesh.n_elements, 1.0, 300.0
     Q_true = prior_information(mesh, "smooth", W_true, q0).toarray()
@@ -79,11 +91,50 @@ def test_evidence_picks_the_weight_the_data_were_drawn_with(mesh):
         theta = np.linalg.cholesky(np.linalg.inv(Q_true)) @ rng.standard_normal(ne)
         J = rng.standard_normal((400, ne))
         y = J @ theta + rng.standard_normal(400)
-        F, g, chi2 = J.T @ J, J.T @ y, float(y @ y)  # linearised at theta = theta0 = 0
-        W, at_end = select_weight(F, g, chi2, np.zeros(ne), lambda w: prior_information(mesh, "smooth", w, q0))
-        assert not at_end
-        chosen.append(W)
+        choice = choose_weight(linear_gaussian_map(mesh, J, y, q0), n_measurements=400)
+        assert not any("largest at the" in w for w in choice.warnings), choice.warnings
+        chosen.append(choice.weight)
     assert W_true / 3 <= np.exp(np.mean(np.log(chosen))) <= 3 * W_true
+
+
+def test_a_diverging_solve_on_the_path_is_left_out_and_the_path_recovers(mesh):
+    rng = np.random.default_rng(2)
+    ne, q0 = mesh.n_elements, 1.0
+    theta = np.linalg.cholesky(np.linalg.inv(prior_information(mesh, "smooth", 300.0, q0).toarray())) @ rng.standard_normal(ne)
+    J = rng.standard_normal((400, ne))
+    y = J @ theta + rng.standard_normal(400)
+    exact = linear_gaussian_map(mesh, J, y, q0)
+    honest = choose_weight(exact, n_measurements=400)
+    starts = []
+
+    def sometimes_diverging(weight, start):
+        # The solve at W = 10^2.5 runs away (misfit 100x, evidence higher than any other: a trap).
+        starts.append(start)
+        fit = exact(weight, start)
+        if np.isclose(np.log10(weight), 2.5):
+            return fit.__class__(weight, 10 * fit.theta, 100 * fit.chi2, fit.log_evidence + 1e6, False)
+        return fit
+
+    choice = choose_weight(sometimes_diverging, n_measurements=400)
+    assert any("diverged" in w and "316" in w for w in choice.warnings), choice.warnings
+    assert not np.isclose(np.log10(choice.weight), 2.5)
+    assert abs(np.log10(choice.weight / honest.weight)) <= 0.5
+    # No later solve starts from the runaway: the path goes on from the last sound estimate.
+    assert not any(s is not None and np.isclose(np.log10(s.weight), 2.5) for s in starts)
+
+
+def test_a_best_weight_at_the_end_of_the_path_is_reported():
+    from stages.identify.weight_choice import MapFit
+
+    flat = lambda weight, start: MapFit(weight, np.zeros(3), 10.0, np.log10(weight), True)  # noqa: E731
+    choice = choose_weight(flat, n_measurements=10)
+    assert any("strongest prior tried" in w for w in choice.warnings)
+
+
+def test_discrepancy_weight_is_the_strongest_within_two_chi2_std_of_the_floor():
+    tried = [(1.0, 0.0, 1000.0), (10.0, 0.0, 1050.0), (100.0, 0.0, 1200.0)]
+    # n = 400: 2 sqrt(2 n) = 56.6 above the floor of 1000.
+    assert discrepancy_weight(tried, 400) == 10.0
 
 
 @pytest.fixture(scope="module")
@@ -208,3 +259,73 @@ def test_error_std_is_the_rms_error_of_a_regularised_linear_estimate_over_noise(
     # The posterior std is larger than the spread of the estimate when the prior is informative.
     spread = np.std(estimates, axis=0)
     assert np.all(np.sqrt(np.diag(P)) > 1.05 * spread)
+
+
+def test_the_prior_brings_its_companions_as_defaults_and_the_paper_keeps_its_own():
+    paper = IdentifierSettings()
+    assert (paper.initial_state, paper.process_std) == ("measured", 0.1)
+    for settings in (IdentifierSettings(prior="tv"), IdentifierSettings(prior="smooth"),
+                     IdentifierSettings(ls_residual="output")):
+        assert (settings.initial_state, settings.process_std) == ("rest", 0.01)
+    given = IdentifierSettings(prior="tv", initial_state="measured", process_std=0.2)
+    assert (given.initial_state, given.process_std) == ("measured", 0.2)
+
+
+@pytest.fixture(scope="module")
+def rect_30db_small():
+    data = rect.simulate(4.0, n_frames=60)
+    U, V = rect.noisy_measurements(data, "gaussian", 30.0, 3)
+    return data, rect.identification_problem(data, U, V)
+
+
+@pytest.mark.slow
+def test_the_weight_choice_does_not_depend_on_the_initial_modulus(rect_30db_small):
+    # From 35, 75 and 95 kPa (the issue's starts) the W path reaches the same smoothing and estimate:
+    # each weight's MAP is warm-started from a stronger prior's, never from theta0 alone. W itself is
+    # relative to the prior std prior_std theta0, so the comparable number is the neighbour-difference
+    # std it holds, prior_std theta0 / sqrt(W), in kPa.
+    from stages.identify.ls_regularised import identify_ls_regularised
+
+    data, problem = rect_30db_small
+    results = {t: identify_ls_regularised(problem, IdentifierSettings(theta0=t, prior="tv", ls_residual="output"))
+               for t in (35.0, 75.0, 95.0)}
+    held = np.array([0.5 * t / np.sqrt(r.diagnostics["prior_weight"]) for t, r in results.items()])
+    assert held.max() / held.min() <= 2.0, held
+    estimates = np.array([r.E for r in results.values()])
+    assert np.abs(estimates - estimates.mean(axis=0)).max() <= 0.05 * estimates.mean(), "the starts disagree"
+    for t, result in results.items():
+        regions, failed = rect.region_scores(result.E, data.model.mesh)
+        assert not failed and not any("largest at the" in w for w in result.diagnostics["prior_weight_warnings"])
+        for name, r in regions.items():
+            assert abs(r["mean"] / r["true"] - 1) < 0.02, (t, name, r)
+
+
+@pytest.mark.parametrize("initial_state", ["rest", "measured"])
+def test_output_error_normal_equations_in_modal_coordinates_equal_the_substep_tangent_sweep(rect_30db_small,
+                                                                                         initial_state):
+    # The reference: the tangents pushed through every Newmark substep (bridge.advance), by hand.
+    from stages.identify.bridge import NewmarkBridge
+    from stages.identify.output_error import output_error_normal_equations
+    from stages.identify.settings import measurement_noise
+
+    data, problem = rect_30db_small
+    settings = IdentifierSettings(prior="tv", initial_state=initial_state)
+    sigma_u, sigma_v = measurement_noise(problem, settings)
+    R = np.concatenate([np.full(problem.n_free, sigma_u**2), np.full(problem.n_free, sigma_v**2)])
+    x0, _ = initial_state_prior(problem, settings, R)
+    theta = data.E * np.random.default_rng(4).uniform(0.8, 1.2, problem.n_elements)
+    F, g, chi2 = output_error_normal_equations(problem, theta, x0, sigma_u, sigma_v, settings.substeps)
+    bridge = NewmarkBridge(problem, theta, settings.substeps)
+    nf, f = problem.n_free, problem.free
+    u, v, du, dv = x0[:nf], x0[nf:], None, None
+    F_ref, g_ref, chi2_ref = np.zeros_like(F), np.zeros_like(g), 0.0
+    for k in range(problem.n_frames - 1):
+        moved = bridge.advance(k, u, v, sensitivities=True, du0=du, dv0=dv)
+        u, v, du, dv = moved.u_end, moved.v_end, moved.du_end, moved.dv_end
+        ru, rv = (problem.U[k + 1, f] - u) / sigma_u, (problem.V[k + 1, f] - v) / sigma_v
+        chi2_ref += ru @ ru + rv @ rv
+        F_ref += du.T @ du / sigma_u**2 + dv.T @ dv / sigma_v**2
+        g_ref += du.T @ ru / sigma_u + dv.T @ rv / sigma_v
+    assert chi2 == pytest.approx(chi2_ref, rel=1e-12)
+    assert np.abs(F - F_ref).max() <= 1e-8 * np.abs(F_ref).max()
+    assert np.abs(g - g_ref).max() <= 1e-8 * np.abs(g_ref).max()

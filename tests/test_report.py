@@ -10,6 +10,7 @@ from matplotlib.tri import Triangulation
 
 from pipeline import figures
 from stages import report
+from tests.conftest import grid_wall_mesh
 
 NAN = np.nan
 
@@ -175,12 +176,7 @@ def small_case():
     rng = np.random.default_rng(0)
     spacing = (0.8, 1.0)
     shape = (40, 48)
-    x, y = np.meshgrid(np.linspace(8.0, 40.0, 9), np.linspace(6.0, 26.0, 6))
-    nodes = np.column_stack([x.ravel(), y.ravel()])
-    i, j = np.meshgrid(np.arange(8), np.arange(5))
-    n00 = (j * 9 + i).ravel()
-    cells = np.column_stack([n00, n00 + 1, n00 + 10, n00 + 9])
-    triangles = np.vstack([cells[:, [0, 1, 2]], cells[:, [0, 2, 3]]])
+    nodes, triangles = grid_wall_mesh()
     centroids = nodes[triangles].mean(axis=1)
     labels = (centroids[:, 0] > 30.0).astype(int)
     E = np.where(labels == 1, 90.0, 30.0) * rng.uniform(0.9, 1.1, len(triangles))

@@ -15,6 +15,7 @@ from pipeline import figures, stage_figures
 from pipeline.study import ImageSequence
 from stages.fem.mesh import Mesh
 from stages.report import infarct_metrics, rasterize_elements
+from tests.conftest import grid_wall_mesh
 
 SPACING = (0.8, 1.0)  # (row, column) mm
 SHAPE = (40, 48)
@@ -44,12 +45,7 @@ def saved(monkeypatch):
 def case():
     """A rectangular wall around a cavity, meshed with grid triangles; an infarct mask that overhangs the wall."""
     rng = np.random.default_rng(0)
-    x, y = np.meshgrid(np.linspace(8.0, 40.0, 9), np.linspace(6.0, 26.0, 6))
-    nodes = np.column_stack([x.ravel(), y.ravel()])
-    i, j = np.meshgrid(np.arange(8), np.arange(5))
-    n00 = (j * 9 + i).ravel()
-    cells = np.column_stack([n00, n00 + 1, n00 + 10, n00 + 9])
-    triangles = np.vstack([cells[:, [0, 1, 2]], cells[:, [0, 2, 3]]])
+    nodes, triangles = grid_wall_mesh()
     labels = (nodes[triangles].mean(axis=1)[:, 0] > 30.0).astype(int)
     E = np.where(labels == 1, 90.0, 30.0) * rng.uniform(0.9, 1.1, len(triangles))
     stiffness = rasterize_elements(nodes, triangles, E, SHAPE, SPACING)

@@ -6,7 +6,7 @@ With the measurements y_k = (U_f, V_f)(t_k; theta) + e_k, e_k independent with s
     F = sum_k  S_U,k^T S_U,k / sigma_U^2 + S_V,k^T S_V,k / sigma_V^2,   S_k = d(U_f, V_f)(t_k) / d theta,
 
 the sensitivities carried through the whole trajectory from the known initial state by the
-tangent of the same Newmark scheme that makes the data (``bridge``). The bound on the std
+tangent of the same Newmark scheme that makes the data (``output_error``, in modal coordinates). The bound on the std
 of an unbiased estimate of element e is sqrt((F^-1)_ee). Combinations of moduli the data
 cannot see make F singular; the elements that take part in them get an infinite bound.
 """
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as la
 
-from stages.identify.bridge import NewmarkBridge
+from stages.identify.output_error import output_error_normal_equations
 from stages.identify.problem import IdentificationProblem
 
 
@@ -33,16 +33,8 @@ def fisher_information(
     problem: IdentificationProblem, theta: np.ndarray, sigma_u: float, sigma_v: float, *, substeps: int = 10
 ) -> np.ndarray:
     """F (Ne, Ne) at theta for the noise-free trajectory of ``problem``'s model from its frame-0 state."""
-    f = problem.free
-    bridge = NewmarkBridge(problem, theta, substeps)
-    u, v = problem.U[0, f].copy(), problem.V[0, f].copy()
-    du = dv = None
-    F = np.zeros((problem.n_elements, problem.n_elements))
-    for k in range(problem.n_frames - 1):
-        moved = bridge.advance(k, u, v, sensitivities=True, du0=du, dv0=dv)
-        u, v, du, dv = moved.u_end, moved.v_end, moved.du_end, moved.dv_end
-        F += du.T @ du / sigma_u**2 + dv.T @ dv / sigma_v**2
-    return 0.5 * (F + F.T)
+    x0 = np.concatenate([problem.U[0, problem.free], problem.V[0, problem.free]])
+    return output_error_normal_equations(problem, theta, x0, sigma_u, sigma_v, substeps)[0]
 
 
 def cramer_rao_bound(fisher: np.ndarray, *, rtol: float = 1e-10) -> CramerRaoBound:

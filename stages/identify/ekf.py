@@ -97,13 +97,13 @@ def identify_ekf(
     param = ModulusParametrisation(settings.theta0, settings.log_modulus)
     lo, hi = param.bounds(settings.bounds)
     x0, P0x = initial_state_prior(problem, settings, R)
-    weight, weight_source = filter_prior_weight(problem, settings)
+    weight, weight_info = filter_prior_weight(problem, settings)
     tv = settings.prior == "tv"
     theta = np.full(ne, float(settings.theta0))
     history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": [sigma_u, sigma_v], "negative_updates": 0}
     if weight is not None:
-        diagnostics.update(prior_weight=weight, prior_weight_source=weight_source)
+        diagnostics.update(weight_info)
     downweighted = []
     P = None
     passes = settings.passes or (TV_PASSES if tv else DEFAULT_PASSES)

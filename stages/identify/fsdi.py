@@ -76,12 +76,12 @@ def identify_fsdi(
     problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
 ) -> IdentificationResult:
     form = DiscreteForm.build(problem)
-    weight, weight_source = filter_prior_weight(problem, settings)
+    weight, weight_info = filter_prior_weight(problem, settings)
     theta = np.full(problem.n_elements, float(settings.theta0))
     history = []
     diagnostics = {"diverged": False, "reason": ""}
     if weight is not None:
-        diagnostics.update(prior_weight=weight, prior_weight_source=weight_source)
+        diagnostics.update(weight_info)
     passes = settings.passes or DEFAULT_PASSES
     for p in range(passes):
         Sigma = fsdi_prior_information(problem, settings, weight, theta if settings.prior == "tv" and p else None)

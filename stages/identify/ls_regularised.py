@@ -25,9 +25,10 @@ Each iterate, Levenberg-Marquardt: g = J^T R^-1 r, solve (A + mu diag(A)) d = g 
 with A = F + Q0, project onto ``bounds``; accept when the criterion falls (then mu / 3), else
 mu * 4 and solve again (at most 12 times). Plain Gauss-Newton steps (mu -> 0) overshoot from
 theta0 on noise-free data, whose tiny noise floor makes the long trajectory's misfit steep and
-non-convex in theta (h = 2: the first full step left RMSE 40 kPa). Before each solve W is
-re-chosen by ``priors.select_weight`` when ``prior_weight`` is None and the TV weights are
-refreshed at the current theta (iteratively reweighted least squares). Stop when the step is
+non-convex in theta (h = 2: the first full step left RMSE 40 kPa). The TV weights are refreshed
+at the current theta before each solve (iteratively reweighted least squares). With
+``prior_weight`` None, W is chosen by ``weight_choice`` along a path of weights, each with its
+own converged MAP estimate (``solve_map``), and the chosen one is then solved to the full tolerance. Stop when the step is
 below 1e-4 of |theta| or after ``max_iterations`` (``TV_ITERATIONS`` at least for TV, whose
 reweighting converges linearly). The returned std is the rms error of the estimate,
 ``priors.error_std`` of the Laplace posterior (F + Q0)^-1 at the final estimate (with
@@ -38,43 +39,21 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from stages.identify.bridge import NewmarkBridge
 from stages.identify.ls import pseudo_inverse
-from stages.identify.priors import error_std, initial_state_prior, parameter_information, select_weight
+from stages.identify.output_error import output_error_normal_equations
+from stages.identify.priors import error_std, initial_state_prior, parameter_information
 from stages.identify.problem import DiscreteForm, IdentificationProblem
 from stages.identify.settings import IdentificationResult, IdentifierSettings, measurement_noise
+from stages.identify.weight_choice import MapFit, choose_weight, evidence_of
 
 MAX_REJECTIONS = 12
 DAMPING_START, DAMPING_FLOOR = 1e-3, 1e-9
 STEP_TOLERANCE = 1e-4
 TV_ITERATIONS = 12  # at least, with prior "tv": IRLS converges linearly (h = 2, 30 dB: soft RMSE 2.1 after 8, 1.9 after 12)
-
-
-def output_error_normal_equations(
-    problem: IdentificationProblem, theta: np.ndarray, x0: np.ndarray, sigma_u: float, sigma_v: float,
-    substeps: int, *, sensitivities: bool = True,
-):
-    """(F (Ne, Ne), g (Ne,), chi2) of the output error at theta from the free-dof state x0 (2nf,).
-
-    Without ``sensitivities`` F and g are None (the line search needs chi2 only).
-    """
-    f, nf = problem.free, problem.n_free
-    bridge = NewmarkBridge(problem, theta, substeps)
-    u, v = x0[:nf].copy(), x0[nf:].copy()
-    du = dv = None
-    F = np.zeros((problem.n_elements,) * 2) if sensitivities else None
-    g = np.zeros(problem.n_elements) if sensitivities else None
-    chi2 = 0.0
-    for k in range(problem.n_frames - 1):
-        moved = bridge.advance(k, u, v, sensitivities=sensitivities, du0=du, dv0=dv)
-        u, v, du, dv = moved.u_end, moved.v_end, moved.du_end, moved.dv_end
-        ru = (problem.U[k + 1, f] - u) / sigma_u
-        rv = (problem.V[k + 1, f] - v) / sigma_v
-        chi2 += float(ru @ ru + rv @ rv)
-        if sensitivities:
-            F += du.T @ du / sigma_u**2 + dv.T @ dv / sigma_v**2
-            g += du.T @ ru / sigma_u + dv.T @ rv / sigma_v
-    return (0.5 * (F + F.T) if sensitivities else None), g, chi2
+PATH_ITERATIONS = 20  # at most, per weight on the W path (warm-started: 1-3 where it is converged)
+PATH_STEP_TOLERANCE = 1e-3
+LEVEL_POINTS_PER_DECADE = 4  # of the level grid over the bounds, before the golden-section refinement
+LEVEL_TOLERANCE = 1e-3  # relative, of the golden-section search for the level
 
 
 def equation_error_normal_equations(
@@ -96,10 +75,9 @@ def equation_error_normal_equations(
     return F, g, chi2
 
 
-def identify_ls_regularised(
-    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
-) -> IdentificationResult:
-    mesh, ne = problem.model.mesh, problem.n_elements
+def misfit_of(problem: IdentificationProblem, settings: IdentifierSettings):
+    """(normal_equations(theta, sensitivities=True) -> (F, g, chi2), the number of scalar measurements)
+    for ``settings.ls_residual``."""
     sigma_u, sigma_v = measurement_noise(problem, settings)
     if settings.ls_residual == "output":
         R = np.concatenate([np.full(problem.n_free, sigma_u**2), np.full(problem.n_free, sigma_v**2)])
@@ -108,59 +86,130 @@ def identify_ls_regularised(
         def normal_equations(theta, sensitivities=True):
             return output_error_normal_equations(problem, theta, x0, sigma_u, sigma_v, settings.substeps,
                                                  sensitivities=sensitivities)
-        n_measurements = 2 * problem.n_free * (problem.n_frames - 1)
-    else:
-        form = DiscreteForm.build(problem)
-        sigma_b = np.sqrt(2.0) * sigma_v
+        return normal_equations, 2 * problem.n_free * (problem.n_frames - 1)
+    form = DiscreteForm.build(problem)
+    sigma_b = np.sqrt(2.0) * sigma_v
 
-        def normal_equations(theta, sensitivities=True):
-            return equation_error_normal_equations(form, theta, sigma_b, settings, sensitivities=sensitivities)
-        n_measurements = problem.n_free * (problem.n_frames - 1)
+    def normal_equations(theta, sensitivities=True):
+        return equation_error_normal_equations(form, theta, sigma_b, settings, sensitivities=sensitivities)
+    return normal_equations, problem.n_free * (problem.n_frames - 1)
 
+
+def solve_map(normal_equations, problem: IdentificationProblem, settings: IdentifierSettings, weight: float | None,
+              start: np.ndarray, *, max_iterations: int, step_tolerance: float = STEP_TOLERANCE, progress=None) -> MapFit:
+    """The MAP estimate at a fixed prior weight W (None: no prior), by Levenberg-Marquardt from ``start`` (Ne,).
+
+    TV weights are refreshed at each iterate (IRLS). Returns a ``MapFit`` whose ``state`` is
+    (F, g, prior information Qd (Ne, Ne) at the estimate, history (iterations, Ne), iterations);
+    its log evidence is evaluated at the estimate (``-inf`` for no prior).
+    """
+    mesh, ne = problem.model.mesh, problem.n_elements
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     theta0 = np.full(ne, float(settings.theta0))
-    theta = theta0.copy()
-    regularised = settings.prior != "none"
-    weight = settings.prior_weight
-    diagnostics = {"diverged": False, "reason": "", "iterations": 0, "noise_std": [sigma_u, sigma_v],
-                   "ls_residual": settings.ls_residual, "prior": settings.prior}
-    history = []
+    regularised = weight is not None
+    tv = settings.prior == "tv"
+
+    def information(at):
+        if not regularised:
+            return np.zeros((ne, ne))
+        return parameter_information(mesh, settings, weight, at if tv else None).toarray()
+
+    theta = np.clip(np.asarray(start, dtype=np.float64).copy(), lo, hi)
     F, g, chi2 = normal_equations(theta)
-    iterations = max(settings.max_iterations, TV_ITERATIONS) if settings.prior == "tv" else settings.max_iterations
-    damping = DAMPING_START
-    for it in range(iterations):
+    history, converged, damping, iterations = [], False, DAMPING_START, 0
+    for it in range(max_iterations):
         offset = theta - theta0
-        if regularised:
-            tv_at = theta if settings.prior == "tv" else None
-            if settings.prior_weight is None:
-                weight, at_end = select_weight(F, g, chi2, offset,
-                                               lambda w: parameter_information(mesh, settings, w, tv_at))
-                diagnostics["prior_weight_at_grid_end"] = at_end
-                diagnostics.setdefault("prior_weights", []).append(float(weight))
-            Qd = parameter_information(mesh, settings, weight, tv_at).toarray()
-        else:
-            Qd = np.zeros((ne, ne))
+        Qd = information(theta)
         A, rhs = F + Qd, g - Qd @ offset
         objective = chi2 + offset @ Qd @ offset
-        criterion = lambda c: normal_equations(c, sensitivities=False)[2] + (c - theta0) @ Qd @ (c - theta0)
+        criterion = lambda c: normal_equations(c, sensitivities=False)[2] + (c - theta0) @ Qd @ (c - theta0)  # noqa: E731
         candidate, damping = damped_step(A, rhs, theta, objective, criterion, damping, (lo, hi), tries=MAX_REJECTIONS + 1,
                                          solve=None if regularised else (lambda M, r: pseudo_inverse(M)[0](r)))
         if candidate is None:
-            break  # no descent even along short damped steps: converged to the data's floor
+            converged = True  # no descent even along short damped steps: the criterion's floor
+            break
         moved = np.linalg.norm(candidate - theta)
         theta = candidate
         F, g, chi2 = normal_equations(theta)
         history.append(theta.copy())
-        diagnostics.update(iterations=it + 1, chi2_per_measurement=chi2 / n_measurements)
+        iterations = it + 1
         if progress is not None:
-            progress(it + 1, iterations)
-        if moved <= STEP_TOLERANCE * np.linalg.norm(theta):
+            progress(it + 1, max_iterations)
+        if moved <= step_tolerance * np.linalg.norm(theta):
+            converged = True
             break
+    Qd = information(theta)
+    evidence = evidence_of(F, g, chi2, theta - theta0, Qd) if regularised else -np.inf
+    return MapFit(float(weight) if regularised else 0.0, theta, float(chi2), evidence, converged,
+                  (F, g, Qd, np.array(history) if history else theta[None, :], iterations))
+
+
+def best_level(normal_equations, settings: IdentifierSettings, n_elements: int) -> float:
+    """The constant modulus (kPa) of least misfit within ``settings.bounds`` around theta0.
+
+    A log grid of ``LEVEL_POINTS_PER_DECADE`` per decade brackets the minimum, a golden-section
+    search refines it. One number, by misfit evaluations only (no tangents): the global start of the
+    W path, which no local method can give from a far theta0.
+    """
+    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
+
+    def misfit(log_level: float) -> float:
+        return normal_equations(np.full(n_elements, np.exp(log_level)), sensitivities=False)[2]
+
+    grid = np.linspace(np.log(lo), np.log(hi), int(np.ceil(np.log10(hi / lo) * LEVEL_POINTS_PER_DECADE)) + 1)
+    values = [misfit(x) for x in grid]
+    i = int(np.argmin(values))
+    a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    ratio = (np.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    fc, fd = misfit(c), misfit(d)
+    while b - a > LEVEL_TOLERANCE:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - ratio * (b - a)
+            fc = misfit(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + ratio * (b - a)
+            fd = misfit(d)
+    return float(np.exp(0.5 * (a + b)))
+
+
+def identify_ls_regularised(
+    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
+) -> IdentificationResult:
+    ne = problem.n_elements
+    normal_equations, n_measurements = misfit_of(problem, settings)
+    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
+    theta0 = np.full(ne, float(settings.theta0))
+    regularised = settings.prior != "none"
+    diagnostics = {"diverged": False, "reason": "", "iterations": 0, "noise_std": list(measurement_noise(problem, settings)),
+                   "ls_residual": settings.ls_residual, "prior": settings.prior}
+    iterations = max(settings.max_iterations, TV_ITERATIONS) if settings.prior == "tv" else settings.max_iterations
+    if regularised and settings.prior_weight is None:
+        # The path's intermediate estimates only rank the weights: the evidence of the linearised problem
+        # is second order in their error, so they stop at a looser step; the chosen one is then polished.
+        # The path starts from the data's level, not theta0: a far start is a far level, and the misfit
+        # is far from quadratic in it (from 35 kPa, Gauss-Newton had not reached 75 after 40 steps).
+        level = np.full(ne, best_level(normal_equations, settings, ne))
+        diagnostics["level_kpa"] = float(level[0])
+
+        def path_solve(weight, start):
+            return solve_map(normal_equations, problem, settings, weight, level if start is None else start.theta,
+                             max_iterations=PATH_ITERATIONS, step_tolerance=PATH_STEP_TOLERANCE)
+        choice = choose_weight(path_solve, n_measurements)
+        weight = choice.weight
+        diagnostics.update(choice.diagnostics())
+        fit = solve_map(normal_equations, problem, settings, weight, choice.fit.theta, max_iterations=iterations,
+                        progress=progress)
+    else:
+        weight = settings.prior_weight if regularised else None
+        fit = solve_map(normal_equations, problem, settings, weight, theta0, max_iterations=iterations, progress=progress)
+    theta = fit.theta
+    F, _, Qd, history, n_iterations = fit.state
+    diagnostics.update(iterations=n_iterations, chi2_per_measurement=fit.chi2 / n_measurements, converged=fit.converged)
     if regularised:
-        tv_at = theta if settings.prior == "tv" else None
-        Q = parameter_information(mesh, settings, weight, tv_at)
         diagnostics["prior_weight"] = float(weight)
-        Qd = Q.toarray()
         cov_diag = error_std(la.cho_solve(la.cho_factor(F + Qd), np.eye(ne)), Qd, theta - theta0) ** 2
     else:
         w, V = la.eigh(F)
@@ -170,7 +219,6 @@ def identify_ls_regularised(
     if not np.all(np.isfinite(theta)):
         diagnostics.update(diverged=True, reason="least-squares estimate is not finite")
     diagnostics["at_bounds"] = int(np.count_nonzero((theta <= lo) | (theta >= hi)))
-    history = np.array(history) if history else theta[None, :]
     return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict(), np.sqrt(cov_diag))
 
 
@@ -193,15 +241,16 @@ def damped_step(A: np.ndarray, rhs: np.ndarray, theta: np.ndarray, objective: fl
     return None, damping
 
 
-def filter_prior_weight(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float | None, str]:
-    """(W, where it came from) for the EKF and NPFSI: None for prior ``none``, the given
-    ``prior_weight``, or the evidence choice of the regularised output-error LS on the same
-    data and prior (one LS run: the filters' own runs are too costly to search W over)."""
+def filter_prior_weight(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float | None, dict]:
+    """(W, diagnostics of the choice) for the EKF and NPFSI: None for prior ``none``, the given
+    ``prior_weight``, or the evidence choice of the regularised output-error LS on the same data and
+    prior (``weight_choice``: the filters' own runs are too costly to search W over)."""
     from dataclasses import replace
 
     if settings.prior == "none":
-        return None, "none"
+        return None, {}
     if settings.prior_weight is not None:
-        return float(settings.prior_weight), "given"
+        return float(settings.prior_weight), {"prior_weight": float(settings.prior_weight), "prior_weight_source": "given"}
     result = identify_ls_regularised(problem, replace(settings, ls_residual="output"))
-    return result.diagnostics["prior_weight"], "output-error LS evidence"
+    keys = ("prior_weight", "prior_weight_source", "prior_weights_tried", "discrepancy_weight", "prior_weight_warnings")
+    return result.diagnostics["prior_weight"], {key: result.diagnostics[key] for key in keys}

@@ -90,6 +90,22 @@ def modal_force_contraction(bridge: NewmarkBridge, modes_full: np.ndarray, weigh
     return out
 
 
+def mode_element_stiffness(bridge: NewmarkBridge, modes_full: np.ndarray) -> np.ndarray:
+    """[phi_i,e^T K'_e]_(i, e, b), (nf, Ne, nd): the modes' unit-modulus element forces, for a fixed theta.
+
+    With it the contraction of :func:`modal_force_contraction` for any ``weighted`` is one product
+    per element dof (:func:`contract_modal_forces`), nd times cheaper; worth it where one theta
+    serves many frames (the output-error least squares), not in the filters' frame-by-frame modes.
+    """
+    model = bridge.problem.model
+    return np.einsum("iea,eab->ieb", modes_full[:, model.dofs], model.unit_stiffness, optimize=True)
+
+
+def contract_modal_forces(mode_stiffness: np.ndarray, dofs: np.ndarray, weighted: np.ndarray) -> np.ndarray:
+    """:func:`modal_force_contraction` from :func:`mode_element_stiffness`: (..., nf, Ne) for weighted (..., nf, n_dofs)."""
+    return np.einsum("ieb,...ieb->...ie", mode_stiffness, weighted[..., dofs])
+
+
 def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.ndarray):
     """Mean and Jacobian of ``bridge.advance`` from frame k: (x^- (2nf,), Jx (2nf, 2nf), Jt (2nf, Ne)).
 

@@ -192,14 +192,14 @@ def identify_npfsi(
     transitions = [form.transition(k) for k in range(problem.n_frames - 1)] if measured else None
     free_inverse = lambda X: inverse_free_transition(X, form.phi_dt, form.decay_dt, nf)  # noqa: E731
     x0, P0x = initial_state_prior(problem, settings, R)
-    weight, weight_source = filter_prior_weight(problem, settings)
+    weight, weight_info = filter_prior_weight(problem, settings)
     tv = settings.prior == "tv"
     theta = np.full(ne, float(settings.theta0))
     history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": [sigma_u, sigma_v], "path": "dense",
                    "negative_updates": 0}
     if weight is not None:
-        diagnostics.update(prior_weight=weight, prior_weight_source=weight_source)
+        diagnostics.update(weight_info)
     downweighted = []
     factor = None
     passes = settings.passes or (TV_PASSES if tv else DEFAULT_PASSES)

@@ -494,9 +494,9 @@ def identify_npfsi_sparse(
     history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": [sigma_u, sigma_v], "path": "sparse", "negative_updates": 0}
     factor = None
-    weight, weight_source = filter_prior_weight(problem, settings)
+    weight, weight_info = filter_prior_weight(problem, settings)
     if weight is not None:
-        diagnostics.update(prior_weight=weight, prior_weight_source=weight_source)
+        diagnostics.update(weight_info)
     tv = settings.prior == "tv"
     passes = settings.passes or (TV_PASSES if tv else DEFAULT_PASSES)
     for p in range(passes):

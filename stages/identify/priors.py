@@ -34,8 +34,8 @@ Priors (``PRIORS``):
 
 W from the data (``prior_weight=None``): the weight of largest evidence (the marginal
 likelihood of the data given W; MacKay 1992, doi:10.1162/neco.1992.4.3.415), evaluated on the
-Gauss-Newton linearisation of the least-squares problem at the current estimate, where it is
-closed-form (``select_weight``). Measured on the benchmark (h = 2, 30 dB): the discrepancy
+Gauss-Newton linearisation of the least-squares problem at each weight's own MAP estimate, where
+it is closed-form (``log_evidence``); the search over W is ``weight_choice``. Measured on the benchmark (h = 2, 30 dB): the discrepancy
 principle has no solution (the fit's chi^2 stays above the number of measurements at every W,
 by the model error of the first frame's velocity noise), and GCV and the unbiased predictive
 risk pick the smallest W of the grid (their dof term, <= Ne, is negligible against 10^5
@@ -60,7 +60,6 @@ PRIORS = ("none", "smooth", "tv")
 INITIAL_STATES = ("measured", "rest")
 TV_DELTA = 0.02  # delta of the TV weights relative to theta0
 REST_STD = 0.01  # std of the known initial state ("rest") relative to the measurement noise std
-WEIGHT_GRID = 10.0 ** np.arange(0.0, 6.01, 0.25)  # candidate W of select_weight
 
 
 def neighbour_pairs(mesh: Mesh) -> np.ndarray:
@@ -203,13 +202,3 @@ def log_evidence(F: np.ndarray, g: np.ndarray, chi2: float, offset: np.ndarray, 
         raise ValueError("the prior information Q must be positive definite")
     value = -0.5 * (fit + (offset + d) @ Q @ (offset + d)) - np.sum(np.log(np.diag(L))) + 0.5 * logdet_q
     return float(value), d
-
-
-def select_weight(F: np.ndarray, g: np.ndarray, chi2: float, offset: np.ndarray, information, grid=WEIGHT_GRID) -> tuple[float, bool]:
-    """W of largest evidence over ``grid``, and whether it lies at the grid's end.
-
-    ``information(W)`` returns the prior information (Ne, Ne) for weight W.
-    """
-    values = [log_evidence(F, g, chi2, offset, information(w).toarray())[0] for w in grid]
-    best = int(np.argmax(values))
-    return float(grid[best]), best in (0, len(grid) - 1)

@@ -8,6 +8,15 @@ import numpy as np
 from stages.identify.problem import IdentificationProblem, estimate_noise_std
 from stages.names import METHODS  # noqa: F401  (re-exported: the identifiers' names)
 
+# What the output-error fit and the spatial prior need to work, made their defaults: the model's
+# motion started from the first frame's noisy displacement strains it with noise that nu = 0.49
+# multiplies by lambda / mu ~ 50 (chi^2 27 per measurement at the true moduli against 1.01 from
+# rest: ``priors``), and the filters with the prior then want a small state noise (the TV weights
+# and the prior carry what process noise otherwise absorbs). Measured on the rect benchmark (h = 2,
+# 30 dB): ``--prior tv`` without these gave region RMSE 24-67 kPa, with them 1.2-2.1 (issue 16).
+PRIOR_COMPANIONS = {"initial_state": "rest", "process_std": 0.01}
+PAPER_DEFAULTS = {"initial_state": "measured", "process_std": 0.1}
+
 
 @dataclass(frozen=True)
 class IdentifierSettings:
@@ -22,9 +31,10 @@ class IdentifierSettings:
     measurement_std : (float, float) or None
         Std of the displacement and velocity measurement noise (R_e); None estimates
         them from the data (``estimate_noise_std``).
-    process_std : float
+    process_std : float or None
         Std of the model error per frame on the state (Q_v for the EKF, the state
-        disturbance weight for NPFSI), relative to the measurement std.
+        disturbance weight for NPFSI), relative to the measurement std. None: the
+        companion of the prior (``PRIOR_COMPANIONS``), else 0.1.
     prior_std : float
         Std of the initial modulus error relative to theta0: P0 = (prior_std theta0)^2 I
         for the EKF, Q0 = P0^-1 for FSDI and NPFSI.
@@ -80,9 +90,11 @@ class IdentifierSettings:
         updates (``robust``).
     log_modulus : bool
         EKF and NPFSI estimate phi with theta = theta0 exp(phi) (``parametrisation``).
-    initial_state : {"measured", "rest"}
+    initial_state : {"measured", "rest"} or None
         Prior on the filters' (and output-error LS's) initial state: the first measurement
         with covariance R (the paper's), or at rest, known (``priors.initial_state_prior``).
+        None: ``"rest"`` with a spatial prior or the output-error LS (``PRIOR_COMPANIONS``),
+        else ``"measured"``.
     ls_residual : {"equation", "output"}
         What LS fits when ``prior`` is set or this is ``"output"``: the paper's equation
         error or the measurements against the model's motion (``ls_regularised``).
@@ -91,7 +103,7 @@ class IdentifierSettings:
     theta0: float = 75.0
     gamma: float = 3.0
     measurement_std: tuple | None = None
-    process_std: float = 0.1
+    process_std: float | None = None
     prior_std: float = 0.5
     error_weight: float = 1.0
     q_form: str = "information"
@@ -109,10 +121,14 @@ class IdentifierSettings:
     prior_weight: float | None = None
     robust: bool = False
     log_modulus: bool = False
-    initial_state: str = "measured"
+    initial_state: str | None = None
     ls_residual: str = "equation"
 
     def __post_init__(self):
+        beyond = self.prior != "none" or self.ls_residual == "output"
+        for name, value in PRIOR_COMPANIONS.items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value if beyond else PAPER_DEFAULTS[name])
         if not np.isfinite(self.theta0) or self.theta0 <= 0:
             raise ValueError(f"theta0 must be a positive modulus in kPa, got {self.theta0}")
         if not self.gamma > 1:

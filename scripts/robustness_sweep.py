@@ -1,0 +1,141 @@
+"""The spatial prior's results over noise draws and starts: every cell, and the worst case.
+
+    python scripts/robustness_sweep.py [--seeds 10 | --seed-list 0 7] [--theta0 35 75 95] [--noise gaussian poisson]
+                                       [--snr 20 30] [--methods npfsi ekf] [--h 2] [--prior tv]
+                                       [--workers 2] [--out results/robustness]
+
+For each noise draw (seed), initial modulus theta0, noise kind and SNR the weight W of the prior is
+chosen once, as ``elastomap bench rect --prior tv`` chooses it (``filter_prior_weight``: the
+evidence along the W path of the output-error LS), and each filter then runs with that W (the same
+deterministic computation the bench command does inside the filter). The prior's companions are
+the defaults (start at rest, process_std 0.01). Each cell is saved as JSON under ``--out`` as it
+finishes, so a rerun resumes. Targets (issue 16), on the worst cell, not the median: never
+FAILED, every region mean within 2 % of the truth, region RMSE <= 3 kPa at 30 dB and <= 5 kPa at 20 dB.
+"""
+from __future__ import annotations
+
+import os
+
+# One BLAS thread per worker process, set before numpy is imported here or in the workers.
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+RMSE_TARGET_KPA = {20.0: 5.0, 30.0: 3.0}
+MEAN_TARGET = 0.02
+
+
+def cell_name(seed, theta0, noise, snr, method=None) -> str:
+    return f"s{seed}_t{theta0:g}_{noise}_{snr:g}" + (f"_{method}" if method else "")
+
+
+def run_condition(seed: int, theta0: float, noise: str, snr: float, methods: tuple, h: float, prior: str,
+                  out: str) -> list[dict]:
+    """W for one noise draw and start, then each method with it; returns the method records."""
+    from pipeline.bench import run_rect
+    from stages import rect_benchmark as rect
+    from stages.identify import IdentifierSettings
+    from stages.identify.ls_regularised import filter_prior_weight
+
+    out = Path(out)
+    weight_file = out / (cell_name(seed, theta0, noise, snr) + "_weight.json")
+    if weight_file.exists():
+        info = json.loads(weight_file.read_text())
+    else:
+        start = time.perf_counter()
+        data = rect.simulate(h)
+        U, V = rect.noisy_measurements(data, noise, snr, seed)
+        problem = rect.identification_problem(data, U, V)
+        _, info = filter_prior_weight(problem, IdentifierSettings(theta0=theta0, prior=prior))
+        info["seconds"] = time.perf_counter() - start
+        weight_file.write_text(json.dumps(info, indent=2, default=float))
+    records = []
+    for method in methods:
+        path = out / (cell_name(seed, theta0, noise, snr, method) + ".json")
+        if path.exists():
+            records.append(json.loads(path.read_text()))
+            continue
+        record, _ = run_rect(method, noise, snr, seed, h=h, theta0=theta0, prior=prior, prior_weight=info["prior_weight"])
+        record["weight_choice"] = info
+        path.write_text(json.dumps(record, indent=2, default=float))
+        records.append(record)
+    return records
+
+
+def verdict(record: dict) -> tuple[str, float, float]:
+    """("ok" | "MISS" | "FAILED", worst |mean / true - 1|, worst region RMSE kPa)."""
+    regions = record["regions"].values()
+    bias = max(abs(r["mean"] / r["true"] - 1) for r in regions)
+    rmse = max(r["rmse"] for r in regions)
+    if record["failed"]:
+        return "FAILED", bias, rmse
+    ok = bias <= MEAN_TARGET and rmse <= RMSE_TARGET_KPA.get(record["snr_db"], 3.0)
+    return ("ok" if ok else "MISS"), bias, rmse
+
+
+def line(record: dict) -> str:
+    status, bias, rmse = verdict(record)
+    regions = " ".join(f"{name} {r['mean']:6.1f}/{r['rmse']:5.2f}" for name, r in record["regions"].items())
+    warnings = record.get("weight_choice", {}).get("prior_weight_warnings") or []
+    return (f"seed {record['seed']:>2} theta0 {record['theta0']:>4g} {record['noise']:<8} {record['snr_db']:>3g} dB "
+            f"{record['method']:<6} W {record['options']['prior_weight']:>7.3g}  {regions}  bias {100 * bias:4.1f} % "
+            f"{status}" + (f"  [{'; '.join(warnings)}]" if warnings else ""))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10, help="noise draws 0 .. N-1")
+    parser.add_argument("--seed-list", type=int, nargs="+", help="these noise draws instead of --seeds")
+    parser.add_argument("--theta0", type=float, nargs="+", default=[35.0, 75.0, 95.0])
+    parser.add_argument("--noise", nargs="+", default=["gaussian", "poisson"])
+    parser.add_argument("--snr", type=float, nargs="+", default=[20.0, 30.0])
+    parser.add_argument("--methods", nargs="+", default=["npfsi", "ekf"])
+    parser.add_argument("--h", type=float, default=2.0)
+    parser.add_argument("--prior", default="tv", choices=("smooth", "tv"))
+    parser.add_argument("--workers", type=int, default=os.cpu_count())
+    parser.add_argument("--out", default="results/robustness")
+    args = parser.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = args.seed_list if args.seed_list else range(args.seeds)
+    conditions = [(seed, theta0, noise, snr) for snr in args.snr for noise in args.noise
+                  for theta0 in args.theta0 for seed in seeds]
+    print(f"{len(conditions)} conditions x {len(args.methods)} methods at h = {args.h:g}, prior {args.prior}, "
+          f"{args.workers} workers; cells in {out}", flush=True)
+    records = []
+    start = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        futures = [pool.submit(run_condition, *c, tuple(args.methods), args.h, args.prior, str(out)) for c in conditions]
+        for done, future in enumerate(as_completed(futures), start=1):
+            for record in future.result():
+                records.append(record)
+                print(line(record), flush=True)
+            print(f"  [{done}/{len(conditions)} conditions, {time.perf_counter() - start:.0f} s]", flush=True)
+    print("\nworst case per method and SNR (over seeds, starts and noise kinds):")
+    exit_code = 0
+    for method in args.methods:
+        for snr in args.snr:
+            cells = [r for r in records if r["method"] == method and r["snr_db"] == snr]
+            verdicts = [verdict(r) for r in cells]
+            failed = sum(v[0] == "FAILED" for v in verdicts)
+            worst_bias = max(v[1] for v in verdicts)
+            worst_rmse = max(v[2] for v in verdicts)
+            target = RMSE_TARGET_KPA.get(snr, 3.0)
+            met = failed == 0 and worst_bias <= MEAN_TARGET and worst_rmse <= target
+            exit_code |= not met
+            print(f"  {method:<6} {snr:>3g} dB: {len(cells)} cells, {failed} FAILED, worst mean bias {100 * worst_bias:.1f} % "
+                  f"(target 2 %), worst region RMSE {worst_rmse:.2f} kPa (target {target:g}): "
+                  f"{'met' if met else 'NOT met'}")
+    return exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
