@@ -41,8 +41,9 @@ def run_rect(
     """Run one cell; returns (the JSON record of SPEC section 6, the history (iterations, Ne)).
 
     ``prior`` .. ``ls_residual`` are the options beyond the paper (``IdentifierSettings``;
-    ``initial_state`` and ``process_std`` None take the prior's companions or the paper's values). Where the method gives a std (its rms error estimate) the record
-    also holds it per element (``"std"``), its median relative to the truth per region
+    ``initial_state`` and ``process_std`` None take the prior's companions or the paper's values).
+    Where the method gives a std (its rms error estimate) the record also holds it per
+    element (``"std"``), its median relative to the truth per region
     (``"relative_std"``) and the count of elements above RELATIVE_STD_LIMIT (``"poorly_identified"``).
 
     ``npfsi_regressor`` and ``npfsi_path`` are NPFSI's settings (``IdentifierSettings``); the
@@ -80,6 +81,8 @@ def run_rect(
         "diagnostics": {k: v for k, v in result.diagnostics.items() if isinstance(v, (bool, int, float, str, list))},
         "median_relative_error": float(np.median(np.abs(result.E / data.E - 1))),
     }
+    if "level_kpa" in result.diagnostics:
+        record["level_kpa"] = result.diagnostics["level_kpa"]  # the prior's centre: the data's level, not theta0
     if method == "npfsi":
         record["npfsi_regressor"] = npfsi_regressor
     record["options"] = dict(options, process_std=settings.process_std,

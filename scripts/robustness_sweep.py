@@ -4,11 +4,10 @@
                                        [--snr 20 30] [--methods npfsi ekf] [--h 2] [--prior tv]
                                        [--workers 2] [--out results/robustness]
 
-For each noise draw (seed), initial modulus theta0, noise kind and SNR the weight W of the prior is
-chosen once, as ``elastomap bench rect --prior tv`` chooses it (``filter_prior_weight``: the
-evidence along the W path of the output-error LS), and each filter then runs with that W (the same
-deterministic computation the bench command does inside the filter). The prior's companions are
-the defaults (start at rest, process_std 0.01). Each cell is saved as JSON under ``--out`` as it
+For each noise draw (seed), initial modulus theta0, noise kind and SNR the first method runs as
+``elastomap bench rect --prior tv`` runs it (the data's level, the W path of the output-error LS,
+the filter), the others with the W it chose (the same deterministic computation their own runs
+would do). The prior's companions are the defaults (start at rest, process_std 0.01). Each cell is saved as JSON under ``--out`` as it
 finishes, so a rerun resumes. Targets (issue 16), on the worst cell, not the median: never
 FAILED, every region mean within 2 % of the truth, region RMSE <= 3 kPa at 30 dB and <= 5 kPa at 20 dB.
 """
@@ -39,33 +38,20 @@ def cell_name(seed, theta0, noise, snr, method=None) -> str:
 
 def run_condition(seed: int, theta0: float, noise: str, snr: float, methods: tuple, h: float, prior: str,
                   out: str) -> list[dict]:
-    """W for one noise draw and start, then each method with it; returns the method records."""
+    """The first method exactly as ``elastomap bench rect --prior PRIOR`` runs it (level, W path, filter),
+    then the others with its W (what their own runs would choose: the same deterministic computation)."""
     from pipeline.bench import run_rect
-    from stages import rect_benchmark as rect
-    from stages.identify import IdentifierSettings
-    from stages.identify.ls_regularised import filter_prior_weight
 
     out = Path(out)
-    weight_file = out / (cell_name(seed, theta0, noise, snr) + "_weight.json")
-    if weight_file.exists():
-        info = json.loads(weight_file.read_text())
-    else:
-        start = time.perf_counter()
-        data = rect.simulate(h)
-        U, V = rect.noisy_measurements(data, noise, snr, seed)
-        problem = rect.identification_problem(data, U, V)
-        _, info = filter_prior_weight(problem, IdentifierSettings(theta0=theta0, prior=prior))
-        info["seconds"] = time.perf_counter() - start
-        weight_file.write_text(json.dumps(info, indent=2, default=float))
-    records = []
+    records, weight = [], None
     for method in methods:
         path = out / (cell_name(seed, theta0, noise, snr, method) + ".json")
         if path.exists():
-            records.append(json.loads(path.read_text()))
-            continue
-        record, _ = run_rect(method, noise, snr, seed, h=h, theta0=theta0, prior=prior, prior_weight=info["prior_weight"])
-        record["weight_choice"] = info
-        path.write_text(json.dumps(record, indent=2, default=float))
+            record = json.loads(path.read_text())
+        else:
+            record, _ = run_rect(method, noise, snr, seed, h=h, theta0=theta0, prior=prior, prior_weight=weight)
+            path.write_text(json.dumps(record, indent=2, default=float))
+        weight = record["options"]["prior_weight"]
         records.append(record)
     return records
 
@@ -84,7 +70,7 @@ def verdict(record: dict) -> tuple[str, float, float]:
 def line(record: dict) -> str:
     status, bias, rmse = verdict(record)
     regions = " ".join(f"{name} {r['mean']:6.1f}/{r['rmse']:5.2f}" for name, r in record["regions"].items())
-    warnings = record.get("weight_choice", {}).get("prior_weight_warnings") or []
+    warnings = record["diagnostics"].get("prior_weight_warnings") or []
     return (f"seed {record['seed']:>2} theta0 {record['theta0']:>4g} {record['noise']:<8} {record['snr_db']:>3g} dB "
             f"{record['method']:<6} W {record['options']['prior_weight']:>7.3g}  {regions}  bias {100 * bias:4.1f} % "
             f"{status}" + (f"  [{'; '.join(warnings)}]" if warnings else ""))

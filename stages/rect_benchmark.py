@@ -24,6 +24,14 @@ DT, N_FRAMES = 0.2, 200
 REGIONS = ("normal", "hard", "soft")
 REGION_MODULUS = {"normal": 75.0, "hard": 105.0, "soft": 45.0}
 DISKS = {"hard": ((8.0, 20.0), 3.5), "soft": ((8.0, 8.0), 3.5)}
+PAPER_CONDITIONS = [("none", None), ("gaussian", 20.0), ("gaussian", 30.0), ("poisson", 20.0), ("poisson", 30.0)]
+# The paper's Table 1 per method: (normal, hard, soft) (mean, std) in kPa per condition of PAPER_CONDITIONS; None = FAILED.
+PAPER_TABLE1 = {
+    "ls": [((75.0, 0.0), (105.0, 0.0), (45.0, 0.0)), None, ((74.9, 2.9), (106.2, 9.1), (45.3, 3.2)), None, ((75.1, 3.6), (104.8, 7.9), (44.9, 2.8))],
+    "ekf": [((74.9, 1.7), (105.2, 1.0), (46.0, 1.8)), ((76.0, 5.5), (101.8, 10.1), (46.0, 3.8)), ((76.6, 3.0), (104.2, 3.8), (47.1, 3.4)), ((77.1, 6.6), (100.6, 23.0), (50.1, 5.7)), ((75.0, 3.6), (103.8, 9.9), (47.9, 3.8))],
+    "fsdi": [((75.0, 0.0), (105.0, 0.0), (45.0, 0.0)), None, ((74.8, 5.0), (106.4, 9.4), (45.4, 5.7)), None, ((75.1, 3.0), (104.7, 5.8), (44.9, 1.3))],
+    "npfsi": [((74.8, 1.5), (104.1, 1.2), (46.3, 2.1)), ((73.3, 8.4), (100.9, 24.0), (47.0, 5.9)), ((73.8, 3.4), (102.6, 9.1), (44.9, 2.7)), ((74.8, 7.2), (100.1, 15.7), (45.2, 4.6)), ((73.9, 3.1), (102.3, 7.2), (44.8, 2.5))],
+}
 
 
 def rect_mesh(h: float = 2.0) -> Mesh:
@@ -180,3 +188,10 @@ def region_scores(E: np.ndarray, mesh: Mesh) -> tuple[dict, bool]:
         }
         failed |= not (0.5 * true <= mean <= 2.0 * true)
     return regions, bool(failed)
+
+
+def paper_rmse(cell, truth=(75.0, 105.0, 45.0)):
+    """Region RMSE sqrt(bias^2 + std^2) of a paper cell ((mean, std) per region), None if FAILED."""
+    if cell is None:
+        return None
+    return [float((m - t) ** 2 + sd**2) ** 0.5 for (m, sd), t in zip(cell, truth)]

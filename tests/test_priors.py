@@ -279,20 +279,19 @@ def rect_30db_small():
 
 
 @pytest.mark.slow
-def test_the_weight_choice_does_not_depend_on_the_initial_modulus(rect_30db_small):
-    # From 35, 75 and 95 kPa (the starts) the W path reaches the same smoothing and estimate:
-    # each weight's MAP is warm-started from a stronger prior's, never from theta0 alone. W itself is
-    # relative to the prior std prior_std theta0, so the comparable number is the neighbour-difference
-    # std it holds, prior_std theta0 / sqrt(W), in kPa.
-    from stages.identify.ls_regularised import identify_ls_regularised
-
+def test_the_estimate_with_a_prior_does_not_depend_on_the_initial_modulus(rect_30db_small):
+    # From 35, 75 and 95 kPa (the starts) the prior is centred on the same level of the data,
+    # found globally, so the weight and the estimate agree; the level is the best constant field's.
     data, problem = rect_30db_small
-    results = {t: identify_ls_regularised(problem, IdentifierSettings(theta0=t, prior="tv", ls_residual="output"))
+    results = {t: identify("ls", problem, IdentifierSettings(theta0=t, prior="tv", ls_residual="output"))
                for t in (35.0, 75.0, 95.0)}
-    held = np.array([0.5 * t / np.sqrt(r.diagnostics["prior_weight"]) for t, r in results.items()])
-    assert held.max() / held.min() <= 2.0, held
+    levels = np.array([r.diagnostics["level_kpa"] for r in results.values()])
+    assert np.ptp(levels) <= 2e-3 * levels.mean(), levels
+    assert 0.9 * data.E.mean() <= levels.mean() <= 1.1 * data.E.mean()
+    weights = np.array([r.diagnostics["prior_weight"] for r in results.values()])
+    assert np.ptp(np.log10(weights)) <= 0.05, weights
     estimates = np.array([r.E for r in results.values()])
-    assert np.abs(estimates - estimates.mean(axis=0)).max() <= 0.05 * estimates.mean(), "the starts disagree"
+    assert np.abs(estimates - estimates.mean(axis=0)).max() <= 0.01 * estimates.mean(), "the starts disagree"
     for t, result in results.items():
         regions, failed = rect.region_scores(result.E, data.model.mesh)
         assert not failed and not any("largest at the" in w for w in result.diagnostics["prior_weight_warnings"])
@@ -329,3 +328,31 @@ def test_output_error_normal_equations_in_modal_coordinates_equal_the_substep_ta
     assert chi2 == pytest.approx(chi2_ref, rel=1e-12)
     assert np.abs(F - F_ref).max() <= 1e-8 * np.abs(F_ref).max()
     assert np.abs(g - g_ref).max() <= 1e-8 * np.abs(g_ref).max()
+
+
+def test_a_filter_that_diverges_with_the_chosen_weight_is_rerun_with_a_stronger_prior(monkeypatch):
+    import stages.identify as identification
+    from stages.identify.settings import IdentificationResult
+
+    calls = []
+
+    def diverges_below_300(problem, settings, progress=None):
+        # Stands in for a filter: the data-chosen W = 100 diverges, a prior half a decade stronger holds.
+        weight = 100.0 if settings.prior_weight is None else settings.prior_weight
+        calls.append(weight)
+        diverged = weight < 300.0
+        diagnostics = {"diverged": diverged, "reason": "existence condition failed" if diverged else "",
+                       "prior_weight": weight, "prior_weight_warnings": []}
+        return IdentificationResult("ekf", np.ones(3), np.ones((1, 3)), diagnostics, {})
+
+    monkeypatch.setitem(identification._IDENTIFIERS, "ekf", diverges_below_300)
+    monkeypatch.setattr(identification, "data_level", lambda problem, settings: 75.0)
+    result = identification.identify("ekf", None, IdentifierSettings(prior="tv"))
+    assert not result.diagnostics["diverged"]
+    assert calls == pytest.approx([100.0, 316.2278]) and result.diagnostics["prior_weight"] == pytest.approx(316.2278)
+    assert result.diagnostics["prior_retries"][0]["prior_weight"] == 100.0
+    assert any("diverged with W = 100" in w for w in result.diagnostics["prior_weight_warnings"])
+    # A weight the user gave is not changed: the divergence is reported as it is.
+    calls.clear()
+    given = identification.identify("ekf", None, IdentifierSettings(prior="tv", prior_weight=100.0))
+    assert given.diagnostics["diverged"] and calls == [100.0]

@@ -4,16 +4,19 @@
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Callable
 
 from stages.identify.ekf import identify_ekf
 from stages.identify.fsdi import identify_fsdi
 from stages.identify.ls import identify_ls
+from stages.identify.ls_regularised import data_level
 from stages.identify.npfsi import identify_npfsi
 from stages.identify.problem import IdentificationProblem
 from stages.identify.settings import METHODS, IdentificationResult, IdentifierSettings
 
 _IDENTIFIERS = {"ls": identify_ls, "ekf": identify_ekf, "fsdi": identify_fsdi, "npfsi": identify_npfsi}
+PRIOR_RETRIES = 2  # half decades: a stronger prior keeps the filter's linearisation closer to the data's level
 
 Progress = Callable[[int, int], None]
 
@@ -37,7 +40,45 @@ def identify(
     """
     if method not in _IDENTIFIERS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    return _IDENTIFIERS[method](problem, settings or IdentifierSettings(), progress=progress)
+    settings = settings or IdentifierSettings()
+    level = None
+    if settings.prior != "none":
+        # The spatial prior is centred on the data's level, found globally: theta0 is then a start no more.
+        level = data_level(problem, settings)
+        settings = replace(settings, theta0=level)
+    result = _IDENTIFIERS[method](problem, settings, progress=progress)
+    result = retry_stronger_prior(method, problem, settings, result, progress=progress)
+    if level is not None:
+        result.diagnostics["level_kpa"] = level
+    return result
+
+
+def retry_stronger_prior(method: str, problem: IdentificationProblem, settings: IdentifierSettings,
+                         result: IdentificationResult, *, progress: Progress | None = None) -> IdentificationResult:
+    """A filter that diverged with a data-chosen prior weight W is run again with W stronger by a half
+    decade, at most ``PRIOR_RETRIES`` times, rather than reported at once; each try is recorded in
+    ``diagnostics["prior_retries"]``. A given W, or no prior, is the user's choice and is not changed."""
+    weight = result.diagnostics.get("prior_weight")
+    if method not in ("ekf", "npfsi") or settings.prior == "none" or settings.prior_weight is not None or weight is None:
+        return result  # FSDI's divergence is its equation error's, which no prior weight mends
+    first, retries = result, []
+    for _ in range(PRIOR_RETRIES):
+        if not result.diagnostics.get("diverged"):
+            break
+        retries.append({"prior_weight": float(weight), "reason": result.diagnostics.get("reason", "")})
+        weight = float(weight) * 10.0**0.5
+        result = _IDENTIFIERS[method](problem, replace(settings, prior_weight=weight), progress=progress)
+        result.diagnostics["prior_weight_source"] = "evidence, then strengthened after a divergence"
+    if retries:
+        for key in ("prior_weights_tried", "discrepancy_weight", "prior_weight_warnings"):
+            if key in first.diagnostics:
+                result.diagnostics[key] = first.diagnostics[key]
+        result.diagnostics["prior_retries"] = retries
+        result.diagnostics.setdefault("prior_weight_warnings", []).append(
+            f"{method} diverged with W = {retries[0]['prior_weight']:.3g} ({retries[0]['reason']}); "
+            f"rerun with W = {float(result.diagnostics['prior_weight']):.3g}"
+            + (" and still diverged" if result.diagnostics.get("diverged") else ""))
+    return result
 
 
 __all__ = ["METHODS", "IdentificationProblem", "IdentificationResult", "IdentifierSettings", "identify"]

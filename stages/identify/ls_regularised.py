@@ -36,6 +36,8 @@ prior ``none`` the pseudo-inverse of F; inf in directions the data cannot see).
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import scipy.linalg as la
 
@@ -175,6 +177,17 @@ def best_level(normal_equations, settings: IdentifierSettings, n_elements: int) 
     return float(np.exp(0.5 * (a + b)))
 
 
+def data_level(problem: IdentificationProblem, settings: IdentifierSettings) -> float:
+    """The constant modulus (kPa) that fits the data best by the output error (``best_level``).
+
+    With a spatial prior this, not theta0, is the prior's mean: the prior says how the moduli vary
+    around a level, and the level is the data's (type-II maximum likelihood of the prior mean). It
+    is found globally, so the estimate no longer depends on theta0, which only sets the search range.
+    """
+    normal_equations, _ = misfit_of(problem, replace(settings, ls_residual="output"))
+    return best_level(normal_equations, settings, problem.n_elements)
+
+
 def identify_ls_regularised(
     problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
 ) -> IdentificationResult:
@@ -189,13 +202,9 @@ def identify_ls_regularised(
     if regularised and settings.prior_weight is None:
         # The path's intermediate estimates only rank the weights: the evidence of the linearised problem
         # is second order in their error, so they stop at a looser step; the chosen one is then polished.
-        # The path starts from the data's level, not theta0: a far start is a far level, and the misfit
-        # is far from quadratic in it (from 35 kPa, Gauss-Newton had not reached 75 after 40 steps).
-        level = np.full(ne, best_level(normal_equations, settings, ne))
-        diagnostics["level_kpa"] = float(level[0])
-
+        # It starts at theta0, which ``identify`` has set to the data's level (``data_level``).
         def path_solve(weight, start):
-            return solve_map(normal_equations, problem, settings, weight, level if start is None else start.theta,
+            return solve_map(normal_equations, problem, settings, weight, theta0 if start is None else start.theta,
                              max_iterations=PATH_ITERATIONS, step_tolerance=PATH_STEP_TOLERANCE)
         choice = choose_weight(path_solve, n_measurements)
         weight = choice.weight
@@ -245,8 +254,6 @@ def filter_prior_weight(problem: IdentificationProblem, settings: IdentifierSett
     """(W, diagnostics of the choice) for the EKF and NPFSI: None for prior ``none``, the given
     ``prior_weight``, or the evidence choice of the regularised output-error LS on the same data and
     prior (``weight_choice``: the filters' own runs are too costly to search W over)."""
-    from dataclasses import replace
-
     if settings.prior == "none":
         return None, {}
     if settings.prior_weight is not None:
