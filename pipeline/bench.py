@@ -126,7 +126,8 @@ def format_table(record: dict) -> str:
             row += f"{record['crb'][name]:>12.3f}"
         lines.append(row)
     options = record.get("options", {})
-    beyond = [f"prior {options['prior']}" + (f" W={options['prior_weight']:g}" if options.get("prior_weight") is not None else "")
+    beyond = [f"prior {options['prior']}" + (f" W={options['prior_weight']:.3g}" if options.get("prior_weight") is not None else "")
+              + (f" around the data's level {record['level_kpa']:.1f} kPa" if "level_kpa" in record else "")
               ] if options.get("prior", "none") != "none" else []
     beyond += [name for name in ("robust", "log_modulus") if options.get(name)]
     beyond += [f"{key}={options[key]}" for key, default in (("initial_state", "measured"), ("ls_residual", "equation"))

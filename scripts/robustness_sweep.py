@@ -1,13 +1,13 @@
 """The spatial prior's results over noise draws and starts: every cell, and the worst case.
 
-    python scripts/robustness_sweep.py [--seeds 10 | --seed-list 0 7] [--theta0 35 75 95] [--noise gaussian poisson]
+    python scripts/robustness_sweep.py [--seeds 10 | --seed-list 0 7] [--theta0 75 35 95] [--noise gaussian poisson]
                                        [--snr 20 30] [--methods npfsi ekf] [--h 2] [--prior tv]
                                        [--workers 2] [--out results/robustness]
 
-For each noise draw (seed), initial modulus theta0, noise kind and SNR the first method runs as
+For each noise draw (seed), initial modulus theta0, noise kind and SNR each method runs exactly as
 ``elastomap bench rect --prior tv`` runs it (the data's level, the W path of the output-error LS,
-the filter), the others with the W it chose (the same deterministic computation their own runs
-would do). The prior's companions are the defaults (start at rest, process_std 0.01). Each cell is saved as JSON under ``--out`` as it
+the filter with that W and the LS estimate's TV weights). The prior's companions are the defaults
+(start at rest, process_std 0.01). Each cell is saved as JSON under ``--out`` as it
 finishes, so a rerun resumes. Targets (issue 16), on the worst cell, not the median: never
 FAILED, every region mean within 2 % of the truth, region RMSE <= 3 kPa at 30 dB and <= 5 kPa at 20 dB.
 """
@@ -38,20 +38,19 @@ def cell_name(seed, theta0, noise, snr, method=None) -> str:
 
 def run_condition(seed: int, theta0: float, noise: str, snr: float, methods: tuple, h: float, prior: str,
                   out: str) -> list[dict]:
-    """The first method exactly as ``elastomap bench rect --prior PRIOR`` runs it (level, W path, filter),
-    then the others with its W (what their own runs would choose: the same deterministic computation)."""
+    """Each method exactly as ``elastomap bench rect --prior PRIOR`` runs it: the data's level, the W path
+    of the output-error LS and its estimate (the filters' first-pass TV weights), the filter."""
     from pipeline.bench import run_rect
 
     out = Path(out)
-    records, weight = [], None
+    records = []
     for method in methods:
         path = out / (cell_name(seed, theta0, noise, snr, method) + ".json")
         if path.exists():
-            record = json.loads(path.read_text())
-        else:
-            record, _ = run_rect(method, noise, snr, seed, h=h, theta0=theta0, prior=prior, prior_weight=weight)
-            path.write_text(json.dumps(record, indent=2, default=float))
-        weight = record["options"]["prior_weight"]
+            records.append(json.loads(path.read_text()))
+            continue
+        record, _ = run_rect(method, noise, snr, seed, h=h, theta0=theta0, prior=prior)
+        path.write_text(json.dumps(record, indent=2, default=float))
         records.append(record)
     return records
 
@@ -80,7 +79,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10, help="noise draws 0 .. N-1")
     parser.add_argument("--seed-list", type=int, nargs="+", help="these noise draws instead of --seeds")
-    parser.add_argument("--theta0", type=float, nargs="+", default=[35.0, 75.0, 95.0])
+    parser.add_argument("--theta0", type=float, nargs="+", default=[75.0, 35.0, 95.0])
     parser.add_argument("--noise", nargs="+", default=["gaussian", "poisson"])
     parser.add_argument("--snr", type=float, nargs="+", default=[20.0, 30.0])
     parser.add_argument("--methods", nargs="+", default=["npfsi", "ekf"])
@@ -92,8 +91,9 @@ def main() -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = args.seed_list if args.seed_list else range(args.seeds)
-    conditions = [(seed, theta0, noise, snr) for snr in args.snr for noise in args.noise
-                  for theta0 in args.theta0 for seed in seeds]
+    # The start outermost: every noise condition at the first theta0 comes in first.
+    conditions = [(seed, theta0, noise, snr) for theta0 in args.theta0 for snr in args.snr for noise in args.noise
+                  for seed in seeds]
     print(f"{len(conditions)} conditions x {len(args.methods)} methods at h = {args.h:g}, prior {args.prior}, "
           f"{args.workers} workers; cells in {out}", flush=True)
     records = []

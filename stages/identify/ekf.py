@@ -97,7 +97,7 @@ def identify_ekf(
     param = ModulusParametrisation(settings.theta0, settings.log_modulus)
     lo, hi = param.bounds(settings.bounds)
     x0, P0x = initial_state_prior(problem, settings, R)
-    weight, weight_info = filter_prior_weight(problem, settings)
+    weight, weight_info, tv_start = filter_prior_weight(problem, settings)
     tv = settings.prior == "tv"
     theta = np.full(ne, float(settings.theta0))
     history = []
@@ -110,7 +110,7 @@ def identify_ekf(
     for p in range(passes):
         # TV passes are IRLS: restart at the prior mean with weights from the latest estimate.
         start = np.full(ne, float(settings.theta0)) if tv else theta
-        Q0 = param.information(parameter_information(problem.model.mesh, settings, weight, theta if tv and p else None))
+        Q0 = param.information(parameter_information(problem.model.mesh, settings, weight, (theta if p else tv_start) if tv else None))
         z = np.concatenate([x0, param.parameter(start)])
         P = la.block_diag(np.diag(P0x), la.inv(Q0.toarray()))
         for k in range(problem.n_frames - 1):

@@ -76,7 +76,7 @@ def identify_fsdi(
     problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
 ) -> IdentificationResult:
     form = DiscreteForm.build(problem)
-    weight, weight_info = filter_prior_weight(problem, settings)
+    weight, weight_info, tv_start = filter_prior_weight(problem, settings)
     theta = np.full(problem.n_elements, float(settings.theta0))
     history = []
     diagnostics = {"diverged": False, "reason": ""}
@@ -84,7 +84,7 @@ def identify_fsdi(
         diagnostics.update(weight_info)
     passes = settings.passes or DEFAULT_PASSES
     for p in range(passes):
-        Sigma = fsdi_prior_information(problem, settings, weight, theta if settings.prior == "tv" and p else None)
+        Sigma = fsdi_prior_information(problem, settings, weight, (theta if p else tv_start) if settings.prior == "tv" else None)
         for k in range(problem.n_frames - 1):
             if settings.quadrature == "model" and np.any(theta <= 0):
                 diagnostics.update(diverged=True, reason=f"non-positive modulus at frame {k} of pass {p + 1}")

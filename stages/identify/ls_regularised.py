@@ -250,14 +250,19 @@ def damped_step(A: np.ndarray, rhs: np.ndarray, theta: np.ndarray, objective: fl
     return None, damping
 
 
-def filter_prior_weight(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float | None, dict]:
-    """(W, diagnostics of the choice) for the EKF and NPFSI: None for prior ``none``, the given
-    ``prior_weight``, or the evidence choice of the regularised output-error LS on the same data and
-    prior (``weight_choice``: the filters' own runs are too costly to search W over)."""
+def filter_prior_weight(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float | None, dict, np.ndarray | None]:
+    """(W, diagnostics of the choice, the LS estimate (Ne,) or None) for the EKF and NPFSI.
+
+    W is None for prior ``none``, the given ``prior_weight``, or the evidence choice of the
+    regularised output-error LS on the same data and prior (``weight_choice``: the filters' own runs
+    are too costly to search W over). That LS's converged estimate comes back with it: its TV edge
+    weights are the filters' first-pass prior (the flat start of IRLS left the filters, with their
+    few passes, 3 % short on the hard region's contrast at 20 dB where the LS itself was within 1 %).
+    """
     if settings.prior == "none":
-        return None, {}
+        return None, {}, None
     if settings.prior_weight is not None:
-        return float(settings.prior_weight), {"prior_weight": float(settings.prior_weight), "prior_weight_source": "given"}
+        return float(settings.prior_weight), {"prior_weight": float(settings.prior_weight), "prior_weight_source": "given"}, None
     result = identify_ls_regularised(problem, replace(settings, ls_residual="output"))
     keys = ("prior_weight", "prior_weight_source", "prior_weights_tried", "discrepancy_weight", "prior_weight_warnings")
-    return result.diagnostics["prior_weight"], {key: result.diagnostics[key] for key in keys}
+    return result.diagnostics["prior_weight"], {key: result.diagnostics[key] for key in keys}, result.E

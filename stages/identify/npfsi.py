@@ -192,7 +192,7 @@ def identify_npfsi(
     transitions = [form.transition(k) for k in range(problem.n_frames - 1)] if measured else None
     free_inverse = lambda X: inverse_free_transition(X, form.phi_dt, form.decay_dt, nf)  # noqa: E731
     x0, P0x = initial_state_prior(problem, settings, R)
-    weight, weight_info = filter_prior_weight(problem, settings)
+    weight, weight_info, tv_start = filter_prior_weight(problem, settings)
     tv = settings.prior == "tv"
     theta = np.full(ne, float(settings.theta0))
     history = []
@@ -206,7 +206,7 @@ def identify_npfsi(
     for p in range(passes):
         # TV passes are IRLS: restart at the prior mean with weights from the latest estimate.
         start = np.full(ne, float(settings.theta0)) if tv else theta
-        Q0 = param.information(parameter_information(problem.model.mesh, settings, weight, theta if tv and p else None))
+        Q0 = param.information(parameter_information(problem.model.mesh, settings, weight, (theta if p else tv_start) if tv else None))
         z = np.concatenate([x0, param.parameter(start)])
         Sigma = la.block_diag(np.diag(1.0 / P0x), Q0.toarray())
         for k in range(problem.n_frames):

@@ -494,7 +494,7 @@ def identify_npfsi_sparse(
     history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": [sigma_u, sigma_v], "path": "sparse", "negative_updates": 0}
     factor = None
-    weight, weight_info = filter_prior_weight(problem, settings)
+    weight, weight_info, tv_start = filter_prior_weight(problem, settings)
     if weight is not None:
         diagnostics.update(weight_info)
     tv = settings.prior == "tv"
@@ -503,7 +503,7 @@ def identify_npfsi_sparse(
         # As the dense path: TV passes are IRLS, restarting at theta0 with the latest estimate's weights.
         start = np.full(ne, float(settings.theta0)) if tv else theta
         z = np.concatenate([problem.measurement(0), start])
-        Q0 = parameter_information(problem.model.mesh, settings, weight, theta if tv and p else None)
+        Q0 = parameter_information(problem.model.mesh, settings, weight, (theta if p else tv_start) if tv else None)
         info = initial_information(problem, settings, r_inv, pattern, Q0)
         for k in range(problem.n_frames):
             try:
