@@ -287,16 +287,8 @@ def true_ratio(true_modulus_map, infarct_mask, spacing_mm, *, remote_distance_mm
 def true_group_moduli(true_modulus_map, infarct_mask, spacing_mm, *, remote_distance_mm: float = 5.0) -> dict:
     """Median true modulus of the infarct and of the remote wall, the groups of :func:`infarct_metrics`.
 
-    Parameters
-    ----------
-    true_modulus_map : ndarray, shape (H, W)
-        True Young's modulus, kPa, NaN outside its wall.
-    infarct_mask : ndarray, shape (H, W)
-        Nonzero = infarct; may be empty (then the whole wall is remote).
-    spacing_mm : float or (float, float)
-        Pixel spacing ``(row, column)`` in mm.
-    remote_distance_mm : float
-        As in :func:`infarct_metrics`.
+    The parameters are those of :func:`true_ratio`; here ``infarct_mask`` may be empty (a healthy
+    control: then the whole wall is remote).
 
     Returns
     -------
