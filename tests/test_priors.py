@@ -272,8 +272,8 @@ def test_the_prior_brings_its_companions_as_defaults_and_the_paper_keeps_its_own
 
 
 @pytest.fixture(scope="module")
-def rect_30db_small():
-    data = rect.simulate(4.0, n_frames=60)
+def rect_30db_small(small_rect):
+    data = small_rect
     U, V = rect.noisy_measurements(data, "gaussian", 30.0, 3)
     return data, rect.identification_problem(data, U, V)
 

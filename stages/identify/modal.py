@@ -38,8 +38,6 @@ import scipy.linalg as la
 
 from stages.identify.bridge import NewmarkBridge
 
-ELEMENT_CHUNK = 256  # elements per block of the modal force contraction (bounds its memory)
-
 
 def mass_modes(bridge: NewmarkBridge) -> tuple[np.ndarray, np.ndarray]:
     """(lambda (nf,), Phi (nf, nf)) with K_ff Phi = M Phi diag(lambda), Phi^T M Phi = I."""
@@ -77,32 +75,19 @@ def modal_coefficients(lam: np.ndarray, h: float, substeps: int, alpha: float, b
     return {"uu": u[:, 0], "uv": u[:, 1], "vu": v[:, 0], "vv": v[:, 1], "force_u": u[:, 2:], "force_v": v[:, 2:]}
 
 
-def modal_force_contraction(bridge: NewmarkBridge, modes_full: np.ndarray, weighted: np.ndarray) -> np.ndarray:
-    """[phi_i,e^T K'_e W_i,e]_(i, e), (nf, Ne): modes_full, weighted (nf, n_dofs)."""
-    model = bridge.problem.model
-    ne = model.mesh.n_elements
-    out = np.empty((modes_full.shape[0], ne))
-    for start in range(0, ne, ELEMENT_CHUNK):
-        block = slice(start, min(start + ELEMENT_CHUNK, ne))
-        dofs = model.dofs[block]
-        force = np.einsum("eab,ieb->iea", model.unit_stiffness[block], weighted[:, dofs], optimize=True)
-        out[:, block] = np.einsum("iea,iea->ie", modes_full[:, dofs], force)
-    return out
-
-
 def mode_element_stiffness(bridge: NewmarkBridge, modes_full: np.ndarray) -> np.ndarray:
     """[phi_i,e^T K'_e]_(i, e, b), (nf, Ne, nd): the modes' unit-modulus element forces, for a fixed theta.
 
-    With it the contraction of :func:`modal_force_contraction` for any ``weighted`` is one product
-    per element dof (:func:`contract_modal_forces`), nd times cheaper; worth it where one theta
-    serves many frames (the output-error least squares), not in the filters' frame-by-frame modes.
+    Computed once per set of modes; every modal force of the module docstring is then one product
+    per element dof (:func:`contract_modal_forces`).
     """
     model = bridge.problem.model
     return np.einsum("iea,eab->ieb", modes_full[:, model.dofs], model.unit_stiffness, optimize=True)
 
 
 def contract_modal_forces(mode_stiffness: np.ndarray, dofs: np.ndarray, weighted: np.ndarray) -> np.ndarray:
-    """:func:`modal_force_contraction` from :func:`mode_element_stiffness`: (..., nf, Ne) for weighted (..., nf, n_dofs)."""
+    """[phi_i,e^T K'_e W_i,e]_(i, e), (..., nf, Ne), for weighted W (..., nf, n_dofs) and
+    :func:`mode_element_stiffness`."""
     return np.einsum("ieb,...ieb->...ie", mode_stiffness, weighted[..., dofs])
 
 
@@ -125,7 +110,7 @@ def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.nda
     modes_full = np.zeros((nf, problem.model.n_dofs))
     modes_full[:, problem.free] = modes.T
     w = moved.trajectory  # (S+1, n_dofs): u_s + beta v_s
-    Jt = np.empty((2 * nf, problem.n_elements))
-    for rows, key in ((slice(0, nf), "force_u"), (slice(nf, 2 * nf), "force_v")):
-        Jt[rows] = -(modes @ modal_force_contraction(bridge, modes_full, c[key] @ w))
+    forces = contract_modal_forces(mode_element_stiffness(bridge, modes_full), problem.model.dofs,
+                                   np.stack([c["force_u"], c["force_v"]]) @ w)
+    Jt = -np.vstack([modes @ forces[0], modes @ forces[1]])
     return np.concatenate([moved.u_end, moved.v_end]), Jx, Jt
