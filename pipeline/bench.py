@@ -4,21 +4,29 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from pipeline.artifacts import make_folder
 from pipeline.progress import ProgressBar
 from stages import rect_benchmark as rect
-from stages.identify import IdentifierSettings, identify
+from stages.identify import IdentifierSettings, identify, prepare_prior
 from stages.identify.crb import cramer_rao_bound, fisher_information
 from stages.noise import noise_std
 
 RELATIVE_STD_LIMIT = 0.5  # std (rms error estimate) / modulus above which an element counts as poorly identified
 
 
-def run_rect(
-    method: str,
+def run_rect(method: str, noise: str, snr_db: float, seed: int, **options) -> tuple[dict, np.ndarray]:
+    """Run one cell; returns (the JSON record of SPEC section 6, the history (iterations, Ne)).
+
+    The keyword options are ``run_rect_methods``'."""
+    return run_rect_methods((method,), noise, snr_db, seed, **options)[0]
+
+
+def run_rect_methods(
+    methods: Sequence[str],
     noise: str,
     snr_db: float,
     seed: int,
@@ -35,13 +43,19 @@ def run_rect(
     log_modulus: bool = False,
     initial_state: str | None = None,
     process_std: float | None = None,
+    regressor_motion: str | None = None,
     ls_residual: str = "equation",
     show_progress: bool = False,
-) -> tuple[dict, np.ndarray]:
-    """Run one cell; returns (the JSON record of SPEC section 6, the history (iterations, Ne)).
+) -> list[tuple[dict, np.ndarray]]:
+    """Run each method on one data set; returns [(record, history)] in the order of ``methods``.
+
+    The data's level and the prior's weight are computed once and shared (``prepare_prior``): each
+    method's result is the one it gets alone, and its record's ``seconds`` include that shared work
+    (``prior_seconds`` of it), as a run of the method alone would take.
 
     ``prior`` .. ``ls_residual`` are the options beyond the paper (``IdentifierSettings``;
-    ``initial_state`` and ``process_std`` None take the prior's companions or the paper's values).
+    ``initial_state``, ``process_std`` and ``regressor_motion`` None take the prior's companions or the
+    paper's values).
     Where the method gives a std (its rms error estimate) the record also holds it per
     element (``"std"``), its median relative to the truth per region
     (``"relative_std"``) and the count of elements above RELATIVE_STD_LIMIT (``"poorly_identified"``).
@@ -56,15 +70,36 @@ def run_rect(
     U, V = rect.noisy_measurements(data, noise, snr_db, seed)
     problem = rect.identification_problem(data, U, V)
     options = dict(prior=prior, prior_weight=prior_weight, robust=robust, log_modulus=log_modulus,
-                   initial_state=initial_state, ls_residual=ls_residual, process_std=process_std)
+                   initial_state=initial_state, ls_residual=ls_residual, process_std=process_std,
+                   regressor_motion=regressor_motion)
     settings = IdentifierSettings(theta0=theta0, passes=passes, npfsi_regressor=npfsi_regressor, npfsi_path=npfsi_path,
                                   **options)
-    options.update(initial_state=settings.initial_state, process_std=settings.process_std)
-    bar = ProgressBar(f"{method} {noise} {snr_db:g} dB", enabled=show_progress)
+    options.update(initial_state=settings.initial_state, process_std=settings.process_std,
+                   regressor_motion=settings.regressor_motion)
     start = time.perf_counter()
-    result = identify(method, problem, settings, progress=bar)
-    seconds = time.perf_counter() - start
-    bar.close()
+    prepared = prepare_prior(problem, settings, for_filters=any(m != "ls" for m in methods))
+    prior_seconds = time.perf_counter() - start
+    runs = []
+    for method in methods:
+        bar = ProgressBar(f"{method} {noise} {snr_db:g} dB", enabled=show_progress)
+        start = time.perf_counter()
+        result = identify(method, problem, settings, progress=bar, prepared=prepared)
+        seconds = time.perf_counter() - start + prior_seconds
+        bar.close()
+        record = cell_record(method, data, result, seconds, noise=noise, snr_db=snr_db, seed=seed, h=h, theta0=theta0,
+                             options=options, prior_weight=prior_weight)
+        record["prior_seconds"] = prior_seconds
+        if method == "npfsi":
+            record["npfsi_regressor"] = npfsi_regressor
+        if crb:
+            record["crb"] = crb_by_region(data, noise, snr_db)
+        runs.append((record, result.history))
+    return runs
+
+
+def cell_record(method: str, data: rect.RectData, result, seconds: float, *, noise: str, snr_db: float, seed: int,
+                h: float, theta0: float, options: dict, prior_weight: float | None) -> dict:
+    """The JSON record of one cell (SPEC section 6) from an ``IdentificationResult``."""
     regions, failed = rect.region_scores(result.E, data.model.mesh)
     failed |= bool(result.diagnostics.get("diverged"))
     record = {
@@ -83,10 +118,7 @@ def run_rect(
     }
     if "level_kpa" in result.diagnostics:
         record["level_kpa"] = result.diagnostics["level_kpa"]  # the prior's centre: the data's level, not theta0
-    if method == "npfsi":
-        record["npfsi_regressor"] = npfsi_regressor
-    record["options"] = dict(options, process_std=settings.process_std,
-                             prior_weight=result.diagnostics.get("prior_weight", prior_weight))
+    record["options"] = dict(options, prior_weight=result.diagnostics.get("prior_weight", prior_weight))
     if result.std is not None:
         relative = result.std / data.E
         record["std"] = result.std.tolist()
@@ -94,9 +126,7 @@ def run_rect(
             name: float(np.median(relative[data.model.mesh.regions == i])) for i, name in enumerate(rect.REGIONS)
         }
         record["poorly_identified"] = int(np.count_nonzero(relative > RELATIVE_STD_LIMIT))
-    if crb:
-        record["crb"] = crb_by_region(data, noise, snr_db)
-    return record, result.history
+    return record
 
 
 def crb_by_region(data: rect.RectData, noise: str, snr_db: float) -> dict:
@@ -130,7 +160,8 @@ def format_table(record: dict) -> str:
               + (f" around the data's level {record['level_kpa']:.1f} kPa" if "level_kpa" in record else "")
               ] if options.get("prior", "none") != "none" else []
     beyond += [name for name in ("robust", "log_modulus") if options.get(name)]
-    beyond += [f"{key}={options[key]}" for key, default in (("initial_state", "measured"), ("ls_residual", "equation"))
+    beyond += [f"{key}={options[key]}" for key, default in (("initial_state", "measured"), ("ls_residual", "equation"),
+                                                            ("regressor_motion", "filtered"))
                if options.get(key, default) != default]
     if beyond:
         lines.append("options: " + ", ".join(beyond))

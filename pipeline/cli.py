@@ -121,6 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
     rect.add_argument("--process-std", type=float, metavar="REL",
                       help="state process noise of EKF and NPFSI relative to the measurement noise (default: 0.01 "
                       "with --prior or --ls-residual output, else 0.1)")
+    rect.add_argument("--regressor-motion", choices=("filtered", "model"), default=None,
+                      help="the motion EKF and NPFSI take the moduli derivative on: their own state (the paper's) or "
+                      "the model's noise-free motion at the previous pass's estimate (default: model with --prior or "
+                      "--ls-residual output, else filtered)")
     rect.add_argument("--ls-residual", choices=("equation", "output"), default="equation",
                       help="what LS fits: the paper's equation error or the measurements against the model's motion")
     rect.add_argument("--json", metavar="FILE", help="write the result as JSON (and the history beside it)")
@@ -305,6 +309,7 @@ def bench_rect(args) -> int:
         log_modulus=args.log_modulus,
         initial_state=args.initial_state,
         process_std=args.process_std,
+        regressor_motion=args.regressor_motion,
         ls_residual=args.ls_residual,
         show_progress=not args.quiet and sys.stderr.isatty(),
     )

@@ -7,8 +7,11 @@
 For each noise draw (seed), initial modulus theta0, noise kind and SNR each method runs exactly as
 ``elastomap bench rect --prior tv`` runs it (the data's level, the W path of the output-error LS,
 the filter with that W and the LS estimate's TV weights). The prior's companions are the defaults
-(start at rest, process_std 0.01). Each cell is saved as JSON under ``--out`` as it
-finishes, so a rerun resumes. Targets (issue 16), on the worst cell, not the median: never
+(start at rest, process_std 0.01). The level and W are computed once per condition for all methods.
+From the other starts the level is computed and, where it is bit-identical to the first start's (it
+is whenever the bounds around both starts hold it: its grid is fixed in kPa), the first start's
+cells are reused, since all after the level is a function of the data and the level. Each cell is
+saved as JSON under ``--out`` as it finishes, so a rerun resumes. Targets (issue 16), on the worst cell, not the median: never
 FAILED, every region mean within 2 % of the truth, region RMSE <= 3 kPa at 30 dB and <= 5 kPa at 20 dB.
 """
 from __future__ import annotations
@@ -37,22 +40,50 @@ def cell_name(seed, theta0, noise, snr, method=None) -> str:
 
 
 def run_condition(seed: int, theta0: float, noise: str, snr: float, methods: tuple, h: float, prior: str,
-                  out: str) -> list[dict]:
+                  out: str, reference_theta0: float) -> list[dict]:
     """Each method exactly as ``elastomap bench rect --prior PRIOR`` runs it: the data's level, the W path
-    of the output-error LS and its estimate (the filters' first-pass TV weights), the filter."""
-    from pipeline.bench import run_rect
+    of the output-error LS and its estimate (the filters' first-pass TV weights), the filter; the level
+    and W computed once for all methods (``run_rect_methods``: the same numbers as alone).
+
+    From another theta0 than ``reference_theta0`` only the level is computed first: everything after it is
+    a function of the data and the level (the prior is centred there, its range and scale are relative
+    to it), so where the level equals the reference cell's to the last bit that cell's result is this
+    one's, and it is reused (marked ``same_as``); otherwise the methods run."""
+    from pipeline.bench import run_rect_methods
 
     out = Path(out)
-    records = []
-    for method in methods:
-        path = out / (cell_name(seed, theta0, noise, snr, method) + ".json")
-        if path.exists():
-            records.append(json.loads(path.read_text()))
-            continue
-        record, _ = run_rect(method, noise, snr, seed, h=h, theta0=theta0, prior=prior)
+    paths = {method: out / (cell_name(seed, theta0, noise, snr, method) + ".json") for method in methods}
+    if all(path.exists() for path in paths.values()):
+        return [json.loads(path.read_text()) for path in paths.values()]
+    records = None
+    if theta0 != reference_theta0:
+        records = reuse_reference(seed, theta0, noise, snr, methods, h, prior, out, reference_theta0)
+    if records is None:
+        records = [record for record, _ in run_rect_methods(methods, noise, snr, seed, h=h, theta0=theta0, prior=prior)]
+    for record, path in zip(records, paths.values()):
         path.write_text(json.dumps(record, indent=2, default=float))
-        records.append(record)
     return records
+
+
+def reuse_reference(seed, theta0, noise, snr, methods, h, prior, out: Path, reference_theta0) -> list[dict] | None:
+    """The reference start's records with theta0 replaced, if the data's level from theta0 is bit-identical
+    to theirs; None otherwise (or while the reference cells are missing)."""
+    from stages import rect_benchmark as rect
+    from stages.identify import IdentifierSettings
+    from stages.identify.ls_regularised import data_level
+
+    references = [out / (cell_name(seed, reference_theta0, noise, snr, method) + ".json") for method in methods]
+    if not all(path.exists() for path in references):
+        return None
+    records = [json.loads(path.read_text()) for path in references]
+    data = rect.simulate(h)
+    problem = rect.identification_problem(data, *rect.noisy_measurements(data, noise, snr, seed))
+    start = time.perf_counter()
+    level = data_level(problem, IdentifierSettings(theta0=theta0, prior=prior))
+    if any(record.get("level_kpa") != level for record in records):
+        return None
+    return [dict(record, theta0=theta0, same_as=cell_name(seed, reference_theta0, noise, snr, record["method"]),
+                 level_seconds=time.perf_counter() - start) for record in records]
 
 
 def verdict(record: dict) -> tuple[str, float, float]:
@@ -72,7 +103,8 @@ def line(record: dict) -> str:
     warnings = record["diagnostics"].get("prior_weight_warnings") or []
     return (f"seed {record['seed']:>2} theta0 {record['theta0']:>4g} {record['noise']:<8} {record['snr_db']:>3g} dB "
             f"{record['method']:<6} W {record['options']['prior_weight']:>7.3g}  {regions}  bias {100 * bias:4.1f} % "
-            f"{status}" + (f"  [{'; '.join(warnings)}]" if warnings else ""))
+            f"{status}" + (f"  [{'; '.join(warnings)}]" if warnings else "")
+            + (f"  (level bit-identical to {record['same_as']}'s)" if "same_as" in record else ""))
 
 
 def main() -> int:
@@ -91,7 +123,7 @@ def main() -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = args.seed_list if args.seed_list else range(args.seeds)
-    # The start outermost: every noise condition at the first theta0 comes in first.
+    # The start outermost: every noise condition at the first theta0, the reference of the others, comes first.
     conditions = [(seed, theta0, noise, snr) for theta0 in args.theta0 for snr in args.snr for noise in args.noise
                   for seed in seeds]
     print(f"{len(conditions)} conditions x {len(args.methods)} methods at h = {args.h:g}, prior {args.prior}, "
@@ -99,7 +131,8 @@ def main() -> int:
     records = []
     start = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        futures = [pool.submit(run_condition, *c, tuple(args.methods), args.h, args.prior, str(out)) for c in conditions]
+        futures = [pool.submit(run_condition, *c, tuple(args.methods), args.h, args.prior, str(out), args.theta0[0])
+                   for c in conditions]
         for done, future in enumerate(as_completed(futures), start=1):
             for record in future.result():
                 records.append(record)

@@ -1,5 +1,6 @@
 """Spatial priors, the evidence choice of their weight, Huber updates and the log-modulus form."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -285,13 +286,15 @@ def test_the_estimate_with_a_prior_does_not_depend_on_the_initial_modulus(rect_3
     data, problem = rect_30db_small
     results = {t: identify("ls", problem, IdentifierSettings(theta0=t, prior="tv", ls_residual="output"))
                for t in (35.0, 75.0, 95.0)}
+    # The level's grid is fixed in kPa, so every start brackets the same minimum the same way: the
+    # level, and all that is computed from it, agree to the last bit.
     levels = np.array([r.diagnostics["level_kpa"] for r in results.values()])
-    assert np.ptp(levels) <= 2e-3 * levels.mean(), levels
+    assert np.ptp(levels) == 0.0, levels
     assert 0.9 * data.E.mean() <= levels.mean() <= 1.1 * data.E.mean()
     weights = np.array([r.diagnostics["prior_weight"] for r in results.values()])
-    assert np.ptp(np.log10(weights)) <= 0.05, weights
+    assert np.ptp(weights) == 0.0, weights
     estimates = np.array([r.E for r in results.values()])
-    assert np.abs(estimates - estimates.mean(axis=0)).max() <= 0.01 * estimates.mean(), "the starts disagree"
+    assert np.array_equal(estimates[0], estimates[1]) and np.array_equal(estimates[0], estimates[2]), "the starts disagree"
     for t, result in results.items():
         regions, failed = rect.region_scores(result.E, data.model.mesh)
         assert not failed and not any("largest at the" in w for w in result.diagnostics["prior_weight_warnings"])
@@ -332,13 +335,18 @@ def test_output_error_normal_equations_in_modal_coordinates_equal_the_substep_ta
 
 def test_a_filter_that_diverges_with_the_chosen_weight_is_rerun_with_a_stronger_prior(monkeypatch):
     import stages.identify as identification
-    from stages.identify.settings import IdentificationResult
+    from stages.identify.settings import IdentificationResult, PriorChoice
 
     calls = []
 
-    def diverges_below_300(problem, settings, progress=None):
-        # Stands in for a filter: the data-chosen W = 100 diverges, a prior half a decade stronger holds.
+    def chosen(problem, settings):
         weight = 100.0 if settings.prior_weight is None else settings.prior_weight
+        return PriorChoice(weight, {"prior_weight": weight, "prior_weight_warnings": []}, np.full(3, 75.0))
+
+    def diverges_below_300(problem, settings, progress=None, prior=None):
+        # Stands in for a filter: the data-chosen W = 100 diverges, a prior half a decade stronger holds.
+        weight = prior.weight
+        assert prior.estimate is not None  # the retries keep the LS estimate's TV weights
         calls.append(weight)
         diverged = weight < 300.0
         diagnostics = {"diverged": diverged, "reason": "existence condition failed" if diverged else "",
@@ -347,6 +355,7 @@ def test_a_filter_that_diverges_with_the_chosen_weight_is_rerun_with_a_stronger_
 
     monkeypatch.setitem(identification._IDENTIFIERS, "ekf", diverges_below_300)
     monkeypatch.setattr(identification, "data_level", lambda problem, settings: 75.0)
+    monkeypatch.setattr(identification, "choose_prior", chosen)
     result = identification.identify("ekf", None, IdentifierSettings(prior="tv"))
     assert not result.diagnostics["diverged"]
     assert calls == pytest.approx([100.0, 316.2278]) and result.diagnostics["prior_weight"] == pytest.approx(316.2278)
@@ -356,3 +365,52 @@ def test_a_filter_that_diverges_with_the_chosen_weight_is_rerun_with_a_stronger_
     calls.clear()
     given = identification.identify("ekf", None, IdentifierSettings(prior="tv", prior_weight=100.0))
     assert given.diagnostics["diverged"] and calls == [100.0]
+
+
+def test_methods_sharing_the_prepared_prior_get_what_each_gets_alone(rect_30db_small):
+    from stages.identify import prepare_prior
+
+    _, problem = rect_30db_small
+    settings = IdentifierSettings(theta0=35.0, prior="tv", prior_weight=100.0)
+    prepared = prepare_prior(problem, settings)
+    assert prepared.settings.theta0 == prepared.level != 35.0
+    for method in ("ekf", "npfsi"):
+        shared = identify(method, problem, settings, prepared=prepared)
+        alone = identify(method, problem, settings)
+        assert np.array_equal(shared.E, alone.E) and shared.diagnostics["level_kpa"] == alone.diagnostics["level_kpa"]
+
+
+def test_the_transition_takes_its_moduli_derivative_on_the_regressor_motion(rect_30db_small):
+    from stages.identify.bridge import NewmarkBridge
+    from stages.identify.modal import modal_transition
+
+    data, problem = rect_30db_small
+    f, k = problem.free, 20
+    bridge = NewmarkBridge(problem, data.E, 4)
+    state = (problem.U[k, f], problem.V[k, f])
+    clean = (data.U[k, f], data.V[k, f])
+    mean, Jx, Jt = modal_transition(bridge, k, *state, regressor=clean)
+    own_mean, own_Jx, _ = modal_transition(bridge, k, *state)
+    _, _, clean_Jt = modal_transition(bridge, k, *clean)
+    assert np.array_equal(mean, own_mean) and np.array_equal(Jx, own_Jx)
+    assert np.allclose(Jt, clean_Jt, rtol=0, atol=1e-12 * np.abs(clean_Jt).max())
+
+
+def test_the_models_motion_as_regressor_undoes_the_dilution_of_the_contrast_by_noise(small_rect):
+    # Noise in the regressor biases the moduli towards the prior's level (regression dilution); the
+    # model's noise-free motion is an instrument free of it. 20 dB on the coarse mesh, W from the data
+    # (the same W and level for both).
+    from stages.identify import PreparedPrior, prepare_prior
+
+    data = small_rect
+    problem = rect.identification_problem(data, *rect.noisy_measurements(data, "poisson", 20.0, 1))
+    prepared = prepare_prior(problem, IdentifierSettings(prior="tv"))
+    assert prepared.settings.regressor_motion == "model"  # the prior's companion
+    rmse = {}
+    for motion in ("filtered", "model"):
+        settings = replace(prepared.settings, regressor_motion=motion)
+        E = identify("ekf", problem, settings, prepared=PreparedPrior(settings, prepared.level, prepared.choice)).E
+        regions, failed = rect.region_scores(E, data.model.mesh)
+        assert not failed
+        rmse[motion] = float(np.sqrt(np.mean((E - data.E) ** 2)))
+    assert rmse["model"] < 0.8 * rmse["filtered"], rmse

@@ -4,18 +4,19 @@
 """
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Callable
 
 from stages.identify.ekf import identify_ekf
 from stages.identify.fsdi import identify_fsdi
 from stages.identify.ls import identify_ls
-from stages.identify.ls_regularised import data_level
+from stages.identify.ls_regularised import choose_prior, data_level
 from stages.identify.npfsi import identify_npfsi
 from stages.identify.problem import IdentificationProblem
-from stages.identify.settings import METHODS, IdentificationResult, IdentifierSettings
+from stages.identify.settings import METHODS, IdentificationResult, IdentifierSettings, PriorChoice
 
 _IDENTIFIERS = {"ls": identify_ls, "ekf": identify_ekf, "fsdi": identify_fsdi, "npfsi": identify_npfsi}
+_FILTERS = ("ekf", "fsdi", "npfsi")
 PRIOR_RETRIES = 2  # half decades: a stronger prior keeps the filter's linearisation closer to the data's level
 
 Progress = Callable[[int, int], None]
@@ -27,6 +28,7 @@ def identify(
     settings: IdentifierSettings | None = None,
     *,
     progress: Progress | None = None,
+    prepared: PreparedPrior | None = None,
 ) -> IdentificationResult:
     """Run one identifier.
 
@@ -37,27 +39,56 @@ def identify(
     settings : IdentifierSettings, optional
     progress : callable, optional
         ``progress(done, total)`` after each frame update.
+    prepared : PreparedPrior, optional
+        ``prepare_prior(problem, settings)`` of the same problem and settings, so that several
+        methods on one data set share the level and the weight choice (the same numbers each
+        would compute alone).
     """
     if method not in _IDENTIFIERS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     settings = settings or IdentifierSettings()
-    level = None
-    if settings.prior != "none":
-        # The spatial prior is centred on the data's level, found globally: theta0 is then a start no more.
-        level = data_level(problem, settings)
-        settings = replace(settings, theta0=level)
-    result = _IDENTIFIERS[method](problem, settings, progress=progress)
-    result = retry_stronger_prior(method, problem, settings, result, progress=progress)
-    if level is not None:
-        result.diagnostics["level_kpa"] = level
+    if prepared is not None and replace(settings, theta0=prepared.settings.theta0) != prepared.settings:
+        raise ValueError("prepared was made for other settings: pass prepare_prior(problem, settings) of these")
+    prepared = prepared or prepare_prior(problem, settings, for_filters=method in _FILTERS)
+    settings = prepared.settings
+    if method in _FILTERS:
+        result = _IDENTIFIERS[method](problem, settings, progress=progress, prior=prepared.choice)
+    else:
+        result = _IDENTIFIERS[method](problem, settings, progress=progress)
+    result = retry_stronger_prior(method, problem, settings, result, prepared.choice, progress=progress)
+    if prepared.level is not None:
+        result.diagnostics["level_kpa"] = prepared.level
     return result
 
 
+@dataclass(frozen=True)
+class PreparedPrior:
+    """What every method on one problem shares: the settings with theta0 set to the data's level
+    (``level``, kPa; None without a spatial prior) and the filters' ``PriorChoice`` (None until a
+    filter needs it)."""
+
+    settings: IdentifierSettings
+    level: float | None = None
+    choice: PriorChoice | None = None
+
+
+def prepare_prior(problem: IdentificationProblem, settings: IdentifierSettings, *, for_filters: bool = True) -> PreparedPrior:
+    """The spatial prior's centre and, for the filters, its weight (``PreparedPrior``)."""
+    if settings.prior == "none":
+        return PreparedPrior(settings, None, PriorChoice(None))
+    # The spatial prior is centred on the data's level, found globally: theta0 is then a start no more.
+    level = data_level(problem, settings)
+    settings = replace(settings, theta0=level)
+    return PreparedPrior(settings, level, choose_prior(problem, settings) if for_filters else None)
+
+
 def retry_stronger_prior(method: str, problem: IdentificationProblem, settings: IdentifierSettings,
-                         result: IdentificationResult, *, progress: Progress | None = None) -> IdentificationResult:
+                         result: IdentificationResult, choice: PriorChoice | None = None, *,
+                         progress: Progress | None = None) -> IdentificationResult:
     """A filter that diverged with a data-chosen prior weight W is run again with W stronger by a half
     decade, at most ``PRIOR_RETRIES`` times, rather than reported at once; each try is recorded in
-    ``diagnostics["prior_retries"]``. A given W, or no prior, is the user's choice and is not changed."""
+    ``diagnostics["prior_retries"]``. A given W, or no prior, is the user's choice and is not changed.
+    The retries keep ``choice``'s LS estimate as the first pass's TV weights."""
     weight = result.diagnostics.get("prior_weight")
     if method not in ("ekf", "npfsi") or settings.prior == "none" or settings.prior_weight is not None or weight is None:
         return result  # FSDI's divergence is its equation error's, which no prior weight mends
@@ -67,7 +98,8 @@ def retry_stronger_prior(method: str, problem: IdentificationProblem, settings: 
             break
         retries.append({"prior_weight": float(weight), "reason": result.diagnostics.get("reason", "")})
         weight = float(weight) * 10.0**0.5
-        result = _IDENTIFIERS[method](problem, replace(settings, prior_weight=weight), progress=progress)
+        stronger = PriorChoice(weight, {"prior_weight": weight}, None if choice is None else choice.estimate)
+        result = _IDENTIFIERS[method](problem, settings, progress=progress, prior=stronger)
         result.diagnostics["prior_weight_source"] = "evidence, then strengthened after a divergence"
     if retries:
         for key in ("prior_weights_tried", "discrepancy_weight", "prior_weight_warnings"):
@@ -81,4 +113,5 @@ def retry_stronger_prior(method: str, problem: IdentificationProblem, settings: 
     return result
 
 
-__all__ = ["METHODS", "IdentificationProblem", "IdentificationResult", "IdentifierSettings", "identify"]
+__all__ = ["METHODS", "IdentificationProblem", "IdentificationResult", "IdentifierSettings", "PreparedPrior", "identify",
+           "prepare_prior"]

@@ -31,14 +31,14 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from stages.identify.bridge import NewmarkBridge
-from stages.identify.ls_regularised import filter_prior_weight
+from stages.identify.bridge import NewmarkBridge, model_motion
+from stages.identify.ls_regularised import choose_prior
 from stages.identify.modal import modal_transition
 from stages.identify.parametrisation import ModulusParametrisation
 from stages.identify.priors import error_std, initial_state_prior, parameter_information
 from stages.identify.problem import IdentificationProblem
 from stages.identify.robust import huber_weights
-from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
+from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
 
 DEFAULT_PASSES = 1
 TV_PASSES = 3  # IRLS passes of the TV prior (measured: the third pass still halves the region RMSE)
@@ -79,15 +79,25 @@ def ekf_update(z: np.ndarray, P: np.ndarray, y: np.ndarray, R: np.ndarray):
     return z, P.T
 
 
-def transition(problem: IdentificationProblem, k: int, z: np.ndarray, substeps: int):
+def transition(problem: IdentificationProblem, k: int, z: np.ndarray, substeps: int, motion=None):
     """Mean and Jacobian blocks of the Newmark prediction from frame k: (x^-, Jx, Jt), in the
-    model's modal coordinates (``modal``; the plain tangent sweep is ``dense_reference.ekf_transition``)."""
+    model's modal coordinates (``modal``; the plain tangent sweep is ``dense_reference.ekf_transition``).
+    ``motion`` (U, V) (n_frames, nf): Jt on its frame k instead of the state's (``regressor_motion``)."""
     nf = problem.n_free
-    return modal_transition(NewmarkBridge(problem, z[2 * nf :], substeps), k, z[:nf], z[nf : 2 * nf])
+    regressor = None if motion is None else (motion[0][k], motion[1][k])
+    return modal_transition(NewmarkBridge(problem, z[2 * nf :], substeps), k, z[:nf], z[nf : 2 * nf], regressor)
+
+
+def regressor_motion(problem: IdentificationProblem, settings, x0: np.ndarray, reference: np.ndarray):
+    """The motion the filters' Jt is evaluated on (``IdentifierSettings.regressor_motion``): None for
+    the filter's own state, else the model's noise-free motion at ``reference`` (Ne,) kPa from x0."""
+    if settings.regressor_motion != "model":
+        return None
+    return model_motion(problem, reference, x0, settings.substeps)
 
 
 def identify_ekf(
-    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
+    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None, prior: PriorChoice | None = None
 ) -> IdentificationResult:
     nf, ne = problem.n_free, problem.n_elements
     nx = 2 * nf
@@ -97,7 +107,8 @@ def identify_ekf(
     param = ModulusParametrisation(settings.theta0, settings.log_modulus)
     lo, hi = param.bounds(settings.bounds)
     x0, P0x = initial_state_prior(problem, settings, R)
-    weight, weight_info, tv_start = filter_prior_weight(problem, settings)
+    prior = prior or choose_prior(problem, settings)
+    weight, weight_info, tv_start = prior.weight, prior.diagnostics, prior.estimate
     tv = settings.prior == "tv"
     theta = np.full(ne, float(settings.theta0))
     history = []
@@ -113,8 +124,10 @@ def identify_ekf(
         Q0 = param.information(parameter_information(problem.model.mesh, settings, weight, (theta if p else tv_start) if tv else None))
         z = np.concatenate([x0, param.parameter(start)])
         P = la.block_diag(np.diag(P0x), la.inv(Q0.toarray()))
+        motion = regressor_motion(problem, settings, x0, tv_start if p == 0 and tv_start is not None else theta)
         for k in range(problem.n_frames - 1):
-            x_pred, Jx, Jt = transition(problem, k, np.concatenate([z[:nx], param.modulus(z[nx:])]), settings.substeps)
+            x_pred, Jx, Jt = transition(problem, k, np.concatenate([z[:nx], param.modulus(z[nx:])]), settings.substeps,
+                                        motion)
             z = np.concatenate([x_pred, z[nx:]])
             P = ekf_predict(P, Jx, Jt * param.slope(z[nx:]), Qx)
             y = problem.measurement(k + 1)

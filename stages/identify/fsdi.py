@@ -21,7 +21,7 @@ with sigma_b = sqrt(2) sigma_V the noise std of b_k: a Gaussian prior of relativ
 prior_std in the rows' units. Each pass restarts Sigma at Q0 around the latest estimate, so
 passes converge like Gauss-Newton iterations. With a spatial prior (``priors``) Q0 is
 sigma_b^2 times its information, W given or chosen as for the filters
-(``ls_regularised.filter_prior_weight``), the TV weights refreshed at each pass.
+(``ls_regularised.choose_prior``), the TV weights refreshed at each pass.
 """
 from __future__ import annotations
 
@@ -30,10 +30,10 @@ import scipy.linalg as la
 import scipy.sparse as sp
 
 from stages.identify.bridge import NewmarkBridge
-from stages.identify.ls_regularised import filter_prior_weight
+from stages.identify.ls_regularised import choose_prior
 from stages.identify.priors import parameter_information
 from stages.identify.problem import DiscreteForm, IdentificationProblem
-from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
+from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
 
 DEFAULT_PASSES = 4
 
@@ -73,10 +73,11 @@ def linearised_rows(form: DiscreteForm, k: int, theta: np.ndarray, settings: Ide
 
 
 def identify_fsdi(
-    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
+    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None, prior: PriorChoice | None = None
 ) -> IdentificationResult:
     form = DiscreteForm.build(problem)
-    weight, weight_info, tv_start = filter_prior_weight(problem, settings)
+    prior = prior or choose_prior(problem, settings)
+    weight, weight_info, tv_start = prior.weight, prior.diagnostics, prior.estimate
     theta = np.full(problem.n_elements, float(settings.theta0))
     history = []
     diagnostics = {"diverged": False, "reason": ""}

@@ -45,7 +45,7 @@ from stages.identify.ls import pseudo_inverse
 from stages.identify.output_error import output_error_normal_equations
 from stages.identify.priors import error_std, initial_state_prior, parameter_information
 from stages.identify.problem import DiscreteForm, IdentificationProblem
-from stages.identify.settings import IdentificationResult, IdentifierSettings, measurement_noise
+from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, measurement_noise
 from stages.identify.weight_choice import MapFit, choose_weight, evidence_of
 
 MAX_REJECTIONS = 12
@@ -149,8 +149,8 @@ def solve_map(normal_equations, problem: IdentificationProblem, settings: Identi
 def best_level(normal_equations, settings: IdentifierSettings, n_elements: int) -> float:
     """The constant modulus (kPa) of least misfit within ``settings.bounds`` around theta0.
 
-    A log grid of ``LEVEL_POINTS_PER_DECADE`` per decade brackets the minimum, a golden-section
-    search refines it. One number, by misfit evaluations only (no tangents): the global start of the
+    A log grid of ``LEVEL_POINTS_PER_DECADE`` per decade, at fixed kPa, brackets the minimum, a
+    golden-section search refines it. One number, by misfit evaluations only (no tangents): the global start of the
     W path, which no local method can give from a far theta0.
     """
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
@@ -158,7 +158,10 @@ def best_level(normal_equations, settings: IdentifierSettings, n_elements: int) 
     def misfit(log_level: float) -> float:
         return normal_equations(np.full(n_elements, np.exp(log_level)), sensitivities=False)[2]
 
-    grid = np.linspace(np.log(lo), np.log(hi), int(np.ceil(np.log10(hi / lo) * LEVEL_POINTS_PER_DECADE)) + 1)
+    # The grid's points are fixed in kPa (10^(j / n)), not placed relative to theta0: every start whose
+    # range holds the minimum brackets it identically, so the level, and all that follows, is the same.
+    steps = np.arange(np.ceil(np.log10(lo) * LEVEL_POINTS_PER_DECADE), np.floor(np.log10(hi) * LEVEL_POINTS_PER_DECADE) + 1)
+    grid = steps / LEVEL_POINTS_PER_DECADE * np.log(10.0)
     values = [misfit(x) for x in grid]
     i = int(np.argmin(values))
     a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
@@ -250,19 +253,20 @@ def damped_step(A: np.ndarray, rhs: np.ndarray, theta: np.ndarray, objective: fl
     return None, damping
 
 
-def filter_prior_weight(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float | None, dict, np.ndarray | None]:
-    """(W, diagnostics of the choice, the LS estimate (Ne,) or None) for the EKF and NPFSI.
+def choose_prior(problem: IdentificationProblem, settings: IdentifierSettings) -> PriorChoice:
+    """The spatial prior of the EKF, FSDI and NPFSI (``PriorChoice``).
 
     W is None for prior ``none``, the given ``prior_weight``, or the evidence choice of the
     regularised output-error LS on the same data and prior (``weight_choice``: the filters' own runs
-    are too costly to search W over). That LS's converged estimate comes back with it: its TV edge
+    are too costly to search W over). That LS's converged estimate comes with it: its TV edge
     weights are the filters' first-pass prior (the flat start of IRLS left the filters, with their
     few passes, 3 % short on the hard region's contrast at 20 dB where the LS itself was within 1 %).
     """
     if settings.prior == "none":
-        return None, {}, None
+        return PriorChoice(None)
     if settings.prior_weight is not None:
-        return float(settings.prior_weight), {"prior_weight": float(settings.prior_weight), "prior_weight_source": "given"}, None
+        weight = float(settings.prior_weight)
+        return PriorChoice(weight, {"prior_weight": weight, "prior_weight_source": "given"})
     result = identify_ls_regularised(problem, replace(settings, ls_residual="output"))
     keys = ("prior_weight", "prior_weight_source", "prior_weights_tried", "discrepancy_weight", "prior_weight_warnings")
-    return result.diagnostics["prior_weight"], {key: result.diagnostics[key] for key in keys}, result.E
+    return PriorChoice(result.diagnostics["prior_weight"], {key: result.diagnostics[key] for key in keys}, result.E)

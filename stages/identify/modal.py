@@ -91,14 +91,19 @@ def contract_modal_forces(mode_stiffness: np.ndarray, dofs: np.ndarray, weighted
     return np.einsum("ieb,...ieb->...ie", mode_stiffness, weighted[..., dofs])
 
 
-def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.ndarray):
+def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.ndarray,
+                     regressor: tuple[np.ndarray, np.ndarray] | None = None):
     """Mean and Jacobian of ``bridge.advance`` from frame k: (x^- (2nf,), Jx (2nf, 2nf), Jt (2nf, Ne)).
 
     Equal to the tangent sweep of ``advance(..., sensitivities=True, state_tangent=True)``
-    to round-off (tested), at a fraction of its cost (module docstring).
+    to round-off (tested), at a fraction of its cost (module docstring). With ``regressor``
+    (u, v) (nf,) each, Jt is evaluated on that motion from frame k instead of (u_f, v_f): Jt is
+    linear in the motion, and the filters give it the model's noise-free motion (``settings``'
+    ``regressor_motion``).
     """
     problem = bridge.problem
     moved = bridge.advance(k, u_f, v_f, trajectory=True)
+    w = moved.trajectory if regressor is None else bridge.advance(k, *regressor, trajectory=True).trajectory
     lam, modes = mass_modes(bridge)
     c = modal_coefficients(lam, bridge.h, bridge.substeps, problem.alpha, problem.beta)
     mass_modes_t = modes.T * bridge.m[None, :]  # Phi^T M, (nf, nf)
@@ -109,7 +114,7 @@ def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.nda
         Jx[rows, nf:] = modes @ (c[second][:, None] * mass_modes_t)
     modes_full = np.zeros((nf, problem.model.n_dofs))
     modes_full[:, problem.free] = modes.T
-    w = moved.trajectory  # (S+1, n_dofs): u_s + beta v_s
+    # w (S+1, n_dofs): u_s + beta v_s
     forces = contract_modal_forces(mode_element_stiffness(bridge, modes_full), problem.model.dofs,
                                    np.stack([c["force_u"], c["force_v"]]) @ w)
     Jt = -np.vstack([modes @ forces[0], modes @ forces[1]])

@@ -71,14 +71,14 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from stages.identify.ekf import TV_PASSES
+from stages.identify.ekf import TV_PASSES, regressor_motion
 from stages.identify.ekf import transition as model_transition
-from stages.identify.ls_regularised import filter_prior_weight
+from stages.identify.ls_regularised import choose_prior
 from stages.identify.parametrisation import ModulusParametrisation
 from stages.identify.priors import error_std, initial_state_prior, parameter_information
 from stages.identify.problem import DiscreteForm, IdentificationProblem
 from stages.identify.robust import huber_weights
-from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
+from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
 
 
 class ExistenceError(RuntimeError):
@@ -168,12 +168,12 @@ def npfsi_predict(Sigma, Gamma, W_inv, inverse_state_transition):
 
 
 def identify_npfsi(
-    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
+    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None, prior: PriorChoice | None = None
 ) -> IdentificationResult:
     from stages.identify.npfsi_sparse import choose_path, identify_npfsi_sparse
 
     if choose_path(settings, 2 * problem.n_free + problem.n_elements) == "sparse":
-        return identify_npfsi_sparse(problem, settings, progress=progress)
+        return identify_npfsi_sparse(problem, settings, progress=progress, prior=prior)
     form = DiscreteForm.build(problem)
     nf, ne = problem.n_free, problem.n_elements
     nx = 2 * nf
@@ -192,7 +192,8 @@ def identify_npfsi(
     transitions = [form.transition(k) for k in range(problem.n_frames - 1)] if measured else None
     free_inverse = lambda X: inverse_free_transition(X, form.phi_dt, form.decay_dt, nf)  # noqa: E731
     x0, P0x = initial_state_prior(problem, settings, R)
-    weight, weight_info, tv_start = filter_prior_weight(problem, settings)
+    prior = prior or choose_prior(problem, settings)
+    weight, weight_info, tv_start = prior.weight, prior.diagnostics, prior.estimate
     tv = settings.prior == "tv"
     theta = np.full(ne, float(settings.theta0))
     history = []
@@ -209,6 +210,7 @@ def identify_npfsi(
         Q0 = param.information(parameter_information(problem.model.mesh, settings, weight, (theta if p else tv_start) if tv else None))
         z = np.concatenate([x0, param.parameter(start)])
         Sigma = la.block_diag(np.diag(1.0 / P0x), Q0.toarray())
+        motion = regressor_motion(problem, settings, x0, tv_start if p == 0 and tv_start is not None else theta)
         for k in range(problem.n_frames):
             y = problem.measurement(k)
             R_inv_k = R_inv
@@ -239,7 +241,8 @@ def identify_npfsi(
                 z = np.concatenate([form.propagate_free(z[:nx]) + Gamma @ modulus + u, z[nx:]])
                 Sigma = npfsi_predict(Sigma_post, Gamma * param.slope(z[nx:]), W_inv, free_inverse)
             else:
-                x_pred, Jx, Gamma = model_transition(problem, k, np.concatenate([z[:nx], modulus]), settings.substeps)
+                x_pred, Jx, Gamma = model_transition(problem, k, np.concatenate([z[:nx], modulus]), settings.substeps,
+                                                     motion)
                 z = np.concatenate([x_pred, z[nx:]])
                 lu = la.lu_factor(Jx)
                 Sigma = npfsi_predict(Sigma_post, Gamma * param.slope(z[nx:]), W_inv,

@@ -99,11 +99,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from stages.identify.ekf import TV_PASSES
-from stages.identify.ls_regularised import filter_prior_weight
+from stages.identify.ls_regularised import choose_prior
 from stages.identify.npfsi import DEFAULT_PASSES, ExistenceError, existence_failure
 from stages.identify.priors import parameter_information
 from stages.identify.problem import DiscreteForm, IdentificationProblem
-from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate, measurement_noise
+from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
 
 ORDERING = "MMD_AT_PLUS_A"
 
@@ -472,7 +472,7 @@ def initial_information(
 
 
 def identify_npfsi_sparse(
-    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
+    problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None, prior: PriorChoice | None = None
 ) -> IdentificationResult:
     """NPFSI with the measured regressor in sparse information form (same result as the dense path)."""
     if structure_breaker(settings):
@@ -494,7 +494,8 @@ def identify_npfsi_sparse(
     history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": [sigma_u, sigma_v], "path": "sparse", "negative_updates": 0}
     factor = None
-    weight, weight_info, tv_start = filter_prior_weight(problem, settings)
+    prior = prior or choose_prior(problem, settings)
+    weight, weight_info, tv_start = prior.weight, prior.diagnostics, prior.estimate
     if weight is not None:
         diagnostics.update(weight_info)
     tv = settings.prior == "tv"

@@ -14,8 +14,11 @@ from stages.names import METHODS  # noqa: F401  (re-exported: the identifiers' n
 # rest: ``priors``), and the filters with the prior then want a small state noise (the TV weights
 # and the prior carry what process noise otherwise absorbs). Measured on the rect benchmark (h = 2,
 # 30 dB): ``--prior tv`` without these gave region RMSE 24-67 kPa, with them 1.2-2.1 (issue 16).
-PRIOR_COMPANIONS = {"initial_state": "rest", "process_std": 0.01}
-PAPER_DEFAULTS = {"initial_state": "measured", "process_std": 0.1}
+# The filters' regressor then takes the model's noise-free motion (``regressor_motion``): the
+# filtered state's noise in the regressor diluted the hard region's contrast (20 dB Poisson, seed 7:
+# EKF hard mean 101.0 kPa, 102.8 on the model's motion, 102.8 on the true motion).
+PRIOR_COMPANIONS = {"initial_state": "rest", "process_std": 0.01, "regressor_motion": "model"}
+PAPER_DEFAULTS = {"initial_state": "measured", "process_std": 0.1, "regressor_motion": "filtered"}
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,17 @@ class IdentifierSettings:
     ls_residual : {"equation", "output"}
         What LS fits when ``prior`` is set or this is ``"output"``: the paper's equation
         error or the measurements against the model's motion (``ls_regularised``).
+    regressor_motion : {"filtered", "model"} or None
+        The motion on which the EKF and NPFSI (``npfsi_regressor="estimate"``) evaluate the
+        transition's derivative with respect to the moduli: the filter's own state (the paper's),
+        or the model's noise-free motion from the initial state at the previous pass's estimate
+        (the first pass: the output-error LS estimate that chose W). The filtered state carries
+        measurement noise, and noise in a regressor biases its coefficients towards the prior
+        (regression dilution, growing with the noise variance); the model's motion is an
+        instrument free of it (the bootstrap instrumental variable: Young 1976,
+        doi:10.1080/00207177608922186; Soderstrom and Stoica 1983). None: ``"model"`` with a
+        spatial prior or the output-error LS (``PRIOR_COMPANIONS``) where NPFSI's regressor is
+        its estimate, else ``"filtered"``.
     """
 
     theta0: float = 75.0
@@ -123,12 +137,19 @@ class IdentifierSettings:
     log_modulus: bool = False
     initial_state: str | None = None
     ls_residual: str = "equation"
+    regressor_motion: str | None = None
 
     def __post_init__(self):
         beyond = self.prior != "none" or self.ls_residual == "output"
+        if self.regressor_motion == "model" and self.npfsi_regressor == "measured":
+            raise ValueError("regressor_motion 'model' needs npfsi_regressor 'estimate' (the measured regressor "
+                             "takes the measurements, not a motion)")
         for name, value in PRIOR_COMPANIONS.items():
             if getattr(self, name) is None:
-                object.__setattr__(self, name, value if beyond else PAPER_DEFAULTS[name])
+                companion = beyond and not (name == "regressor_motion" and self.npfsi_regressor == "measured")
+                object.__setattr__(self, name, value if companion else PAPER_DEFAULTS[name])
+        if self.regressor_motion not in ("filtered", "model"):
+            raise ValueError(f"regressor_motion must be 'filtered' or 'model', got {self.regressor_motion!r}")
         if not np.isfinite(self.theta0) or self.theta0 <= 0:
             raise ValueError(f"theta0 must be a positive modulus in kPa, got {self.theta0}")
         if not self.gamma > 1:
@@ -210,6 +231,27 @@ class IdentificationResult:
     settings: dict = field(default_factory=dict)
     std: np.ndarray | None = None
     posterior_std: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class PriorChoice:
+    """The spatial prior a filter runs with, chosen once per problem (``ls_regularised.choose_prior``).
+
+    Attributes
+    ----------
+    weight : float or None
+        W, dimensionless (``priors``); None without a spatial prior.
+    diagnostics : dict
+        How W was chosen (``prior_weight``, ``prior_weight_source``, and from the evidence
+        ``prior_weights_tried``, ``discrepancy_weight``, ``prior_weight_warnings``).
+    estimate : ndarray, shape (Ne,), optional
+        The output-error LS estimate at that W, kPa, whose TV edge weights the filters' first
+        pass takes; None where W was given.
+    """
+
+    weight: float | None
+    diagnostics: dict = field(default_factory=dict)
+    estimate: np.ndarray | None = None
 
 
 def measurement_noise(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float, float]:
