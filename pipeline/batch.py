@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.artifacts import make_folder
-from pipeline.config import RUN_DEFAULTS, merge_settings
+from elastomap.pipeline.artifacts import make_folder
+from elastomap.pipeline.config import RUN_DEFAULTS, merge_settings
 
 # Read once, when a thread pool starts: they must be set before numpy (OpenBLAS, MKL) or cv2 is imported.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
@@ -58,7 +58,7 @@ def count_slices(study, *, series: str | None = None) -> int:
     sorted stack (``pipeline.scanner.count_slices``, of the magnitude ``series``). A study that cannot
     be read counts as one slice, so that its task fails with the loader's message and the rest run.
     """
-    from pipeline.scanner import count_slices as stack_slices
+    from elastomap.pipeline.scanner import count_slices as stack_slices
 
     try:
         return stack_slices(study, series=series)
@@ -102,7 +102,7 @@ def plan_tasks(studies, root, *, all_slices: bool = False, series: str | None = 
 
 def run_task(task: Task, settings: dict) -> dict:
     """Run the pipeline for one task (on a worker) and return its cohort row; never raises."""
-    from pipeline.run import run_pipeline
+    from elastomap.pipeline.run import run_pipeline
 
     if task.slice is not None:
         settings = {**settings, "slice": task.slice}

@@ -8,12 +8,12 @@ from typing import Sequence
 
 import numpy as np
 
-from pipeline.artifacts import make_folder
-from pipeline.progress import ProgressBar
-from stages import rect_benchmark as rect
-from stages.identify import IdentifierSettings, identify, prepare_prior
-from stages.identify.crb import cramer_rao_bound, fisher_information
-from stages.noise import noise_std
+from elastomap.pipeline.artifacts import make_folder
+from elastomap.pipeline.progress import ProgressBar
+from elastomap.stages import rect_benchmark as rect
+from elastomap.stages.identify import IdentifierSettings, identify, prepare_prior
+from elastomap.stages.identify.crb import cramer_rao_bound, fisher_information
+from elastomap.stages.noise import noise_std
 
 RELATIVE_STD_LIMIT = 0.5  # std (rms error estimate) / modulus above which an element counts as poorly identified
 

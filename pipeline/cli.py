@@ -5,9 +5,9 @@ import argparse
 import contextlib
 import sys
 
-from pipeline.config import RUN_DEFAULTS, STAGE_NAMES, load_config, merge_settings
-from stages.names import METHODS, NOISE_KINDS
-from stages.phantom.anatomy import ANGLE_CONVENTION, ENDO_RADIUS_MM, EPI_RADIUS_MM
+from elastomap.pipeline.config import RUN_DEFAULTS, STAGE_NAMES, load_config, merge_settings
+from elastomap.stages.names import METHODS, NOISE_KINDS
+from elastomap.stages.phantom.anatomy import ANGLE_CONVENTION, ENDO_RADIUS_MM, EPI_RADIUS_MM
 
 
 def _row_col(text: str) -> list[float]:
@@ -253,29 +253,29 @@ def dispatch(args) -> int:
     if args.command == "phantom":
         return phantom(args)
     if args.command == "run":
-        from pipeline.run import run_pipeline
+        from elastomap.pipeline.run import run_pipeline
 
         run_pipeline(args.study, args.out, log=None if args.quiet else print, verbose=args.verbose,
                      show_progress=not args.quiet and sys.stderr.isatty(), **run_settings(args))
         return 0
     if args.command == "stage":
-        from pipeline.run import run_stage
+        from elastomap.pipeline.run import run_stage
 
         run_stage(args.name, args.source, args.out, log=None if args.quiet else print, verbose=args.verbose,
                   show_progress=not args.quiet and sys.stderr.isatty(), **run_settings(args))
         return 0
     if args.command == "inspect":
-        from pipeline.inspect import inspect_run
+        from elastomap.pipeline.inspect import inspect_run
 
         print(inspect_run(args.out))
         return 0
     if args.command == "inspect-study":
-        from pipeline.scanner import inspect_study
+        from elastomap.pipeline.scanner import inspect_study
 
         print(inspect_study(args.path, venc=args.venc))
         return 0
     if args.command == "batch":
-        from pipeline.batch import run_batch
+        from elastomap.pipeline.batch import run_batch
 
         rows = run_batch(args.studies, args.out, workers=args.workers, scheduler=args.scheduler,
                          all_slices=args.all_slices, settings=run_settings(args),
@@ -287,8 +287,8 @@ def dispatch(args) -> int:
 def bench_rect(args) -> int:
     from pathlib import Path
 
-    from pipeline.artifacts import make_folder
-    from pipeline.bench import format_table, run_rect, write_json
+    from elastomap.pipeline.artifacts import make_folder
+    from elastomap.pipeline.bench import format_table, run_rect, write_json
 
     if args.json:
         make_folder(Path(args.json).parent, "folder of --json")  # before minutes of identification, not after
@@ -320,8 +320,8 @@ def bench_rect(args) -> int:
 
 
 def phantom(args) -> int:
-    from pipeline.phantom import make_phantom
-    from pipeline.progress import ProgressBar
+    from elastomap.pipeline.phantom import make_phantom
+    from elastomap.pipeline.progress import ProgressBar
 
     bar = ProgressBar("writing frames", enabled=sys.stderr.isatty())
     times = make_phantom(

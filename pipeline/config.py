@@ -21,7 +21,7 @@ import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 
-from stages.names import METHODS
+from elastomap.stages.names import METHODS
 
 STAGE_NAMES = ("load", "segment", "track", "mesh", "sample", "identify", "report")
 # "auto": velocity when the study has phase-contrast velocity, else flow (magnitude-only input).
@@ -48,7 +48,7 @@ RUN_DEFAULTS: dict = {
     "until": "report",
     "from_stage": None,
     "force": False,
-    # Load settings (pipeline.study.LOAD_OPTIONS): what to read from DICOM or NIfTI input; None = not given.
+    # Load settings (pipeline.load.LOAD_OPTIONS): what to read from DICOM or NIfTI input; None = not given.
     "slice": None,
     "slice_location_mm": None,
     "venc": None,

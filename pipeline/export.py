@@ -6,7 +6,7 @@ from pathlib import Path
 import meshio
 import numpy as np
 
-from stages.fem.mesh import Mesh
+from elastomap.stages.fem.mesh import Mesh
 
 
 def write_vtu(path: str | Path, mesh: Mesh, cell_data: dict[str, np.ndarray] | None = None) -> None:

@@ -18,7 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator, PercentFormatter
 from skimage import measure
 
-from stages.report import POORLY_IDENTIFIED, infarct_in_wall
+from elastomap.stages.report import POORLY_IDENTIFIED, infarct_in_wall
 
 OVERLAY_FIGSIZE = (7.0, 5.6)  # inches; at OVERLAY_DPI: 700 x 560 px
 UNCERTAINTY_FIGSIZE = (12.0, 5.6)  # inches, two panels; at OVERLAY_DPI: 1200 x 560 px

@@ -12,8 +12,8 @@ import math
 import textwrap
 from pathlib import Path
 
-from pipeline.config import RUN_DEFAULTS, STAGE_NAMES
-from pipeline.figures import stiffness_label
+from elastomap.pipeline.config import RUN_DEFAULTS, STAGE_NAMES
+from elastomap.pipeline.figures import stiffness_label
 
 SETTINGS_WIDTH = 60  # the settings column wraps onto continuation lines beyond this
 

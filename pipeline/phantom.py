@@ -10,8 +10,8 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-from pipeline.artifacts import make_folder
-from stages.phantom.physics import (
+from elastomap.pipeline.artifacts import make_folder
+from elastomap.stages.phantom.physics import (
     DENSITY_KG_MM3,
     ENDO_RADIUS_MM,
     EPI_RADIUS_MM,
@@ -20,8 +20,8 @@ from stages.phantom.physics import (
     PhantomGeometry,
     simulate_filling,
 )
-from stages.phantom.render import RenderSettings, render_frames
-from stages.velocity_encoding import encode_velocity_png
+from elastomap.stages.phantom.render import RenderSettings, render_frames
+from elastomap.stages.velocity_encoding import encode_velocity_png
 
 MAGNITUDE_FULL_SCALE = 1.5  # magnitude value stored as 65535 in the 16-bit PNGs
 DESCRIPTION = "elastomap synthetic short-axis phantom"
@@ -196,7 +196,7 @@ def write_preview(path: Path, study, infarct: np.ndarray, spacing: float) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.figures import STIFFNESS_CMAP
+    from elastomap.pipeline.figures import STIFFNESS_CMAP
 
     T = len(study.magnitude)
     frames = [0, T // 2, T - 1]

@@ -8,14 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.artifacts import ArtifactStore, fingerprint
-from pipeline.config import RUN_DEFAULTS, dump_toml, merge_settings
-from pipeline.progress import ProgressBar
-from pipeline.study import LOAD_OPTIONS, load_study
-from stages.fem.mesh import Mesh
-from stages.mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
-from stages.segment import SegmentSettings, segment
-from stages.track import TrackSettings, track_flow, track_velocity, unwrap_velocity
+from elastomap.pipeline.artifacts import ArtifactStore, fingerprint
+from elastomap.pipeline.config import RUN_DEFAULTS, dump_toml, merge_settings
+from elastomap.pipeline.load import LOAD_OPTIONS, load_study
+from elastomap.pipeline.progress import ProgressBar
+from elastomap.stages.fem.mesh import Mesh
+from elastomap.stages.mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
+from elastomap.stages.segment import SegmentSettings, segment
+from elastomap.stages.track import TrackSettings, track_flow, track_velocity, unwrap_velocity
 
 STAGES = ("load", "segment", "track", "mesh", "sample", "identify", "report")
 IDENTIFY_KEYS = ("method", "reference_kpa", "poisson", "prior_std", "gamma", "process_std", "passes", "bounds",
@@ -116,7 +116,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
                     "source": sequence.source, "slice": sequence.slice_info, "frames": len(sequence.times),
                     "velocity": sequence.velocity is not None, "warnings": list(sequence.warnings)}
             (folder / "study.json").write_text(json.dumps(info, indent=2))
-            from pipeline.stage_figures import debug_load  # matplotlib: only when a stage is computed
+            from elastomap.pipeline.stage_figures import debug_load  # matplotlib: only when a stage is computed
 
             debug_load(folder / "load.png", sequence)
             folder.summary = {"frames": len(sequence.times), "pressure": sequence.pressure_kpa is not None}
@@ -157,7 +157,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
             (folder / "contours.json").write_text(json.dumps({
                 "endo_mm": contours.endo.tolist(), "epi_mm": contours.epi.tolist(),
                 "endo_px": px(contours.endo), "epi_px": px(contours.epi)}))
-            from pipeline.stage_figures import debug_segment  # matplotlib: only when a stage is computed
+            from elastomap.pipeline.stage_figures import debug_segment  # matplotlib: only when a stage is computed
 
             debug_segment(folder / "segment.png", sequence, masks, contours)
             folder.summary = {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled),
@@ -181,7 +181,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
             bar.close()
             np.save(folder / "displacement.npy", tracked.displacement)
             np.save(folder / "velocity.npy", tracked.velocity)
-            from pipeline.stage_figures import debug_track  # matplotlib: only when a stage is computed
+            from elastomap.pipeline.stage_figures import debug_track  # matplotlib: only when a stage is computed
 
             debug_track(folder / "track.png", sequence, masks, tracked.displacement)
             folder.summary = {"peak_mm": float(np.hypot(*tracked.displacement[:, :, masks[0]].transpose(1, 0, 2)).max())}
@@ -202,10 +202,10 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
                 mesh = label_regions(mesh, sequence.infarct_mask, sequence.spacing_mm)
             np.savez(folder / "mesh.npz", nodes=mesh.nodes, triangles=mesh.elements, endo=mesh.boundary["endo"],
                      epi=mesh.boundary["epi"], regions=mesh.regions)
-            from pipeline.export import write_vtu  # meshio: only when a mesh is written
+            from elastomap.pipeline.export import write_vtu  # meshio: only when a mesh is written
 
             write_vtu(folder / "mesh.vtu", mesh)
-            from pipeline.stage_figures import debug_mesh  # matplotlib: only when a stage is computed
+            from elastomap.pipeline.stage_figures import debug_mesh  # matplotlib: only when a stage is computed
 
             debug_mesh(folder / "mesh.png", sequence, mesh)
             folder.summary = {"nodes": mesh.n_nodes, "elements": mesh.n_elements,
@@ -219,7 +219,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
     key_sample = fingerprint("sample", key_track, key_mesh, truth_motion)
     if runner.needs("sample", key_sample):
         with store.stage("sample", key_sample, {"truth_motion": truth_motion}) as folder:
-            from stages.sample import sample_kinematics
+            from elastomap.stages.sample import sample_kinematics
 
             if truth_motion:
                 # Debug path: the phantom's true Lagrangian motion in place of the tracked one.
@@ -231,7 +231,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
                 velocity = np.load(store.root / "track" / "velocity.npy")
                 U, Udot = sample_kinematics(mesh.nodes, displacement, velocity, masks[0], sequence.spacing_mm)
             np.savez(folder / "kinematics.npz", U=U, Udot=Udot)
-            from pipeline.stage_figures import debug_sample  # matplotlib: only when a stage is computed
+            from elastomap.pipeline.stage_figures import debug_sample  # matplotlib: only when a stage is computed
 
             debug_sample(folder / "sample.png", sequence, mesh.nodes, mesh.elements, U)
             folder.summary = {"peak_nodal_mm": float(np.abs(U).max())}
@@ -245,7 +245,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
     key_identify = fingerprint("identify", key_sample, key_mesh, identify_settings)
     if runner.needs("identify", key_identify):
         with store.stage("identify", key_identify, identify_settings) as folder:
-            from stages.identify.wall import data_warnings, identify_wall  # scipy.linalg: only when identifying
+            from elastomap.stages.identify.wall import data_warnings, identify_wall  # scipy.linalg: only when identifying
 
             bar = ProgressBar(f"identify ({settings['method']})", enabled=show_progress)
             outcome = identify_wall(mesh, U, sequence.pressure_kpa, identify_settings, progress=bar)
@@ -261,7 +261,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
                       "scale": outcome.scale, "warning": outcome.warning, "scale_factor": outcome.scale_factor,
                       "data_warnings": data_warnings(U, min(sequence.spacing_mm))}
             (folder / "identify.json").write_text(json.dumps(record, indent=2, default=float))
-            from pipeline.stage_figures import debug_identify  # matplotlib: only when a stage is computed
+            from elastomap.pipeline.stage_figures import debug_identify  # matplotlib: only when a stage is computed
 
             debug_identify(folder / "identify.png", mesh, outcome)
             folder.summary = {"median_kpa": float(np.median(outcome.E)), "scale": outcome.scale,
@@ -286,7 +286,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
         with store.stage("report", key_report, {}) as folder:
             report = build_report(store, sequence, study_path, mesh, E, record, folder)
             folder.summary = {k: report["infarct"][k] for k in ("auc", "dice", "ratio")} if report.get("infarct") else {}
-        from pipeline.export import write_vtu
+        from elastomap.pipeline.export import write_vtu
 
         # The mesh stage's export gains the modulus; replaced atomically, its fingerprint stays valid.
         write_vtu(store.root / "mesh" / "mesh.vtu", mesh, cell_data={"youngs_modulus_kpa": E})
@@ -336,7 +336,7 @@ def track_sequence(sequence, masks, track_settings, *, progress=None):
                          "(velocity_x/, velocity_y/); use --tracker flow for magnitude-only studies")
     if track_settings.tracker == "velocity":
         return track_velocity(velocity, masks, dt, sequence.spacing_mm, track_settings, progress=progress)
-    from stages.track_fused import track_fused
+    from elastomap.stages.track_fused import track_fused
 
     return track_fused(sequence.magnitude, velocity, masks, dt, sequence.spacing_mm)
 
@@ -360,8 +360,8 @@ def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
     has no ``infarct`` entry and ``scores_skipped`` says why.
     """
     # matplotlib and scipy.stats: imported only when a report is drawn, so that a cached rerun stays quick.
-    from pipeline.figures import write_overlay, write_summary, write_uncertainty
-    from stages.report import (
+    from elastomap.pipeline.figures import write_overlay, write_summary, write_uncertainty
+    from elastomap.stages.report import (
         infarct_metrics,
         modulus_summary,
         rasterize_elements,

@@ -1,7 +1,7 @@
-"""Scanner output as an :class:`~pipeline.study.ImageSequence`: DICOM cine folders and NIfTI cine files.
+"""Scanner output as an :class:`~pipeline.sequence.ImageSequence`: DICOM cine folders and NIfTI cine files.
 
-``load_study`` (pipeline/study.py) sends here every input that is not a study folder (no meta.json).
-Every way such input can be wrong is a :class:`~pipeline.study.StudyError` naming the file and the
+``load_study`` (pipeline/load.py) sends here every input that is not a study folder (no meta.json).
+Every way such input can be wrong is a :class:`~pipeline.sequence.StudyError` naming the file and the
 tag; nothing is written anywhere.
 
 DICOM
@@ -107,7 +107,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.study import ImageSequence, StudyError, check_velocity_not_wrapped
+from elastomap.pipeline.sequence import ImageSequence, StudyError, check_velocity_not_wrapped
 
 NIFTI_SUFFIXES = (".nii", ".nii.gz")
 DICOM_SUFFIXES = (".dcm", ".dicom", ".ima")
@@ -1076,7 +1076,7 @@ def no_study_error(path: Path) -> StudyError:
 
 
 def load_scanner_study(path: Path, kind: str, options: dict) -> ImageSequence:
-    """Read scanner output of ``kind`` with the load settings ``options`` (pipeline.study.LOAD_OPTIONS)."""
+    """Read scanner output of ``kind`` with the load settings ``options`` (pipeline.load.LOAD_OPTIONS)."""
     if options.get("slice") is not None and options.get("slice_location_mm") is not None:
         raise ValueError("give --slice or --slice-location, not both")
     arguments = dict(slice_index=options.get("slice"), slice_location_mm=options.get("slice_location_mm"),
@@ -1166,13 +1166,13 @@ def series_table(sets: list[ImageSet], venc: float | None = None) -> str:
 
 def inspect_study(path, *, venc: float | None = None) -> str:
     """What a study folder, DICOM folder or NIfTI file holds and what ``elastomap run`` would read from it."""
-    from pipeline.study import load_study
+    from elastomap.pipeline.study import read_study_folder
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist")
     if path.is_dir() and (path / "meta.json").exists():
-        seq = load_study(path)
+        seq = read_study_folder(path)
         T = len(seq.times)
         lines = [f"study folder {path}: {T} frames of {seq.magnitude.shape[1]} x {seq.magnitude.shape[2]} px, "
                  f"spacing {seq.spacing_mm[0]:g} x {seq.spacing_mm[1]:g} mm, frame interval {seq.times[1]:g} s",

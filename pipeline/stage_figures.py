@@ -10,7 +10,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from pipeline.figures import (
+from elastomap.pipeline.figures import (
     CONTOUR_HALO,
     STIFFNESS_CMAP,
     arrow_caption,
@@ -18,7 +18,7 @@ from pipeline.figures import (
     draw_displacement_arrows,
     stiffness_label,
 )
-from stages.fem.mesh import Mesh
+from elastomap.stages.fem.mesh import Mesh
 
 DEBUG_DPI = 80
 PANEL_INCHES = 5.0

@@ -17,10 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from pipeline.batch import run_batch  # noqa: E402
-from pipeline.phantom import make_phantom  # noqa: E402
+from elastomap.pipeline.batch import run_batch  # noqa: E402
+from elastomap.pipeline.phantom import make_phantom  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_data" / "phantom_default"
-ELASTOMAP = [sys.executable, "-m", "pipeline"]
+ELASTOMAP = [sys.executable, "-m", "elastomap.pipeline"]
 
 
 def machine() -> str:

@@ -14,21 +14,19 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from stages import rect_benchmark as rect  # noqa: E402
-from stages.identify import dense_reference as ref  # noqa: E402
-from stages.identify.ekf import ekf_predict, ekf_update, transition  # noqa: E402
-from stages.identify.fsdi import fsdi_step, linearised_rows  # noqa: E402
-from stages.identify.npfsi import npfsi_predict, npfsi_update  # noqa: E402
-from stages.identify.problem import DiscreteForm  # noqa: E402
-from stages.identify.settings import IdentifierSettings  # noqa: E402
+from elastomap.stages import rect_benchmark as rect  # noqa: E402
+from elastomap.stages.identify import dense_reference as ref  # noqa: E402
+from elastomap.stages.identify.ekf import ekf_predict, ekf_update  # noqa: E402
+from elastomap.stages.identify.equation_error import linearised_rows  # noqa: E402
+from elastomap.stages.identify.filtering import transition  # noqa: E402
+from elastomap.stages.identify.fsdi import fsdi_step  # noqa: E402
+from elastomap.stages.identify.npfsi import npfsi_predict, npfsi_update  # noqa: E402
+from elastomap.stages.identify.problem import DiscreteForm  # noqa: E402
+from elastomap.stages.identify.settings import IdentifierSettings  # noqa: E402
 
 
 def timed(fn, *args):

@@ -29,20 +29,16 @@ import argparse
 import dataclasses
 import os
 import resource
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from stages import rect_benchmark as rect  # noqa: E402
-from stages.identify.ekf import identify_ekf  # noqa: E402
-from stages.identify.ls import identify_ls  # noqa: E402
-from stages.identify.npfsi import identify_npfsi  # noqa: E402
-from stages.identify.problem import IdentificationProblem  # noqa: E402
-from stages.identify.settings import IdentifierSettings, measurement_noise  # noqa: E402
+from elastomap.stages import rect_benchmark as rect  # noqa: E402
+from elastomap.stages.identify.ekf import identify_ekf  # noqa: E402
+from elastomap.stages.identify.ls import identify_ls  # noqa: E402
+from elastomap.stages.identify.npfsi import identify_npfsi  # noqa: E402
+from elastomap.stages.identify.problem import IdentificationProblem  # noqa: E402
+from elastomap.stages.identify.settings import IdentifierSettings, measurement_noise  # noqa: E402
 
 SPARSE = IdentifierSettings(npfsi_regressor="measured", npfsi_path="sparse")
 

@@ -17,9 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from pipeline.run import run_pipeline  # noqa: E402
+from elastomap.pipeline.run import run_pipeline  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -16,12 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def run_seed(args):
@@ -29,8 +26,8 @@ def run_seed(args):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import numpy as np
 
-    from pipeline.bench import run_rect
-    from stages import rect_benchmark as rect
+    from elastomap.pipeline.bench import run_rect
+    from elastomap.stages import rect_benchmark as rect
 
     truth = rect.true_modulus(rect.rect_mesh(h))
     out = {}

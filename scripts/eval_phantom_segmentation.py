@@ -17,11 +17,9 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from pipeline.phantom import make_phantom  # noqa: E402
-from stages.report import dice  # noqa: E402
-from stages.segment import segment  # noqa: E402
+from elastomap.pipeline.phantom import make_phantom  # noqa: E402
+from elastomap.stages.report import dice  # noqa: E402
+from elastomap.stages.segment import segment  # noqa: E402
 
 CASES = [
     dict(seed=21),

@@ -23,11 +23,9 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from pipeline.phantom import make_phantom  # noqa: E402
-from pipeline.run import run_pipeline  # noqa: E402
-from stages.phantom.anatomy import wall_region  # noqa: E402
+from elastomap.pipeline.phantom import make_phantom  # noqa: E402
+from elastomap.pipeline.run import run_pipeline  # noqa: E402
+from elastomap.stages.phantom.anatomy import wall_region  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # Named by the infarct's wall region in the radiological convention (stages.phantom.anatomy: 0 lateral,

@@ -28,11 +28,9 @@ import pydicom
 from scipy import ndimage
 from skimage.draw import polygon2mask
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from stages.report import dice  # noqa: E402
-from stages.segment import segment  # noqa: E402
-from stages.track import track_flow  # noqa: E402
+from elastomap.stages.report import dice  # noqa: E402
+from elastomap.stages.segment import segment  # noqa: E402
+from elastomap.stages.track import track_flow  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sunnybrook_SC-HF-I-1"
 

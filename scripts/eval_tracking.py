@@ -12,11 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from pipeline.study import load_study  # noqa: E402
-from stages.segment import segment  # noqa: E402
-from stages.track import TRACKERS, TrackSettings, track_flow, track_velocity  # noqa: E402
+from elastomap.pipeline.load import load_study  # noqa: E402
+from elastomap.stages.segment import segment  # noqa: E402
+from elastomap.stages.track import TRACKERS, TrackSettings, track_flow, track_velocity  # noqa: E402
 
 
 def evaluate(study: Path) -> None:
@@ -34,7 +32,7 @@ def evaluate(study: Path) -> None:
             elif tracker == "flow":
                 out = track_flow(mag, masks, dt, spacing)
             else:
-                from stages.track_fused import track_fused
+                from elastomap.stages.track_fused import track_fused
 
                 out = track_fused(mag, v, masks, dt, spacing)
             both = truth_masks[0] & masks[0]

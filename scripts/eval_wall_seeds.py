@@ -17,11 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from pipeline.phantom import make_phantom  # noqa: E402
-from pipeline.run import run_pipeline  # noqa: E402
-from stages.phantom.anatomy import wall_region  # noqa: E402
+from elastomap.pipeline.phantom import make_phantom  # noqa: E402
+from elastomap.pipeline.run import run_pipeline  # noqa: E402
+from elastomap.stages.phantom.anatomy import wall_region  # noqa: E402
 
 
 def main() -> int:

@@ -22,16 +22,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from stages.rect_benchmark import PAPER_CONDITIONS as CONDITIONS  # noqa: E402
-from stages.rect_benchmark import PAPER_TABLE1 as PAPER  # noqa: E402
-from stages.rect_benchmark import paper_rmse  # noqa: E402
+from elastomap.stages.rect_benchmark import PAPER_CONDITIONS as CONDITIONS  # noqa: E402
+from elastomap.stages.rect_benchmark import PAPER_TABLE1 as PAPER  # noqa: E402
+from elastomap.stages.rect_benchmark import paper_rmse  # noqa: E402
 
 METHODS = ["ls", "ekf", "fsdi", "npfsi"]
 THETA0_SWEEP = [35.0, 65.0, 95.0]
@@ -41,7 +38,7 @@ THETA0_SWEEP = [35.0, 65.0, 95.0]
 def run_cell(args):
     method, noise, snr, seed, h, theta0, options = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from pipeline.bench import run_rect
+    from elastomap.pipeline.bench import run_rect
 
     record, history = run_rect(method, noise, snr if snr is not None else float("inf"), seed, h=h, theta0=theta0,
                                **options)
@@ -102,8 +99,8 @@ def checks(records):
 
 def run_crb(args):
     noise, snr, h = args
-    from pipeline.bench import crb_by_region
-    from stages import rect_benchmark as rect
+    from elastomap.pipeline.bench import crb_by_region
+    from elastomap.stages import rect_benchmark as rect
 
     return crb_by_region(rect.simulate(h), noise, snr)
 
@@ -112,9 +109,9 @@ def run_element_crb(h):
     """Per-element CRB std / E at 30 dB (the bound without a prior, for the identifiability figure)."""
     import numpy as np
 
-    from stages import rect_benchmark as rect
-    from stages.identify.crb import cramer_rao_bound, fisher_information
-    from stages.noise import noise_std
+    from elastomap.stages import rect_benchmark as rect
+    from elastomap.stages.identify.crb import cramer_rao_bound, fisher_information
+    from elastomap.stages.noise import noise_std
 
     data = rect.simulate(h)
     free = np.setdiff1d(np.arange(data.model.n_dofs), data.prescribed)
@@ -244,7 +241,7 @@ def figures(records, histories, out, crb_relative):
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from stages import rect_benchmark as rect
+    from elastomap.stages import rect_benchmark as rect
 
     def finish(fig, axes, ylabel, title, path):
         for ax in axes:
@@ -299,8 +296,8 @@ def identifiability_figure(records, mesh, crb_relative, path, plt):
     (the region disks drawn)."""
     import numpy as np
 
-    from pipeline.bench import RELATIVE_STD_LIMIT
-    from stages import rect_benchmark as rect
+    from elastomap.pipeline.bench import RELATIVE_STD_LIMIT
+    from elastomap.stages import rect_benchmark as rect
 
     truth = rect.true_modulus(mesh)
     panels = [("CRB, no prior", np.asarray(crb_relative))]

@@ -29,8 +29,6 @@ import time  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 RMSE_TARGET_KPA = {20.0: 5.0, 30.0: 3.0}
 MEAN_TARGET = 0.02
 
@@ -49,7 +47,7 @@ def run_condition(seed: int, theta0: float, noise: str, snr: float, methods: tup
     a function of the data and the level (the prior is centred there, its range and scale are relative
     to it), so where the level equals the reference cell's to the last bit that cell's result is this
     one's, and it is reused (marked ``same_as``); otherwise the methods run."""
-    from pipeline.bench import run_rect_methods
+    from elastomap.pipeline.bench import run_rect_methods
 
     out = Path(out)
     paths = {method: out / (cell_name(seed, theta0, noise, snr, method) + ".json") for method in methods}
@@ -68,9 +66,9 @@ def run_condition(seed: int, theta0: float, noise: str, snr: float, methods: tup
 def reuse_reference(seed, theta0, noise, snr, methods, h, prior, out: Path, reference_theta0) -> list[dict] | None:
     """The reference start's records with theta0 replaced, if the data's level from theta0 is bit-identical
     to theirs; None otherwise (or while the reference cells are missing)."""
-    from stages import rect_benchmark as rect
-    from stages.identify import IdentifierSettings
-    from stages.identify.ls_regularised import data_level
+    from elastomap.stages import rect_benchmark as rect
+    from elastomap.stages.identify import IdentifierSettings
+    from elastomap.stages.identify.ls_regularised import data_level
 
     references = [out / (cell_name(seed, reference_theta0, noise, snr, method) + ".json") for method in methods]
     if not all(path.exists() for path in references):

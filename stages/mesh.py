@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from skimage import measure
 
-from stages.fem.mesh import Mesh, to_quadratic
+from elastomap.stages.fem.mesh import Mesh, to_quadratic
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.names import NOISE_KINDS
+from elastomap.stages.names import NOISE_KINDS
 
 
 def noise_std(signal: np.ndarray, snr_db: float) -> float:

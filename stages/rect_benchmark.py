@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.fem.assembly import ElasticModel, rayleigh_damping
-from stages.fem.mesh import Mesh, rectangle_mesh
-from stages.fem.solvers import newmark_average_acceleration
+from elastomap.stages.fem.assembly import ElasticModel, rayleigh_damping
+from elastomap.stages.fem.mesh import Mesh, rectangle_mesh
+from elastomap.stages.fem.solvers import newmark_average_acceleration
 
 WIDTH, HEIGHT = 16.0, 28.0
 NU, DENSITY = 0.49, 1.0
@@ -140,8 +140,8 @@ def noisy_measurements(data: RectData, noise: str, snr_db: float, seed: int) -> 
     """(U, V) with noise on the free dofs at the SNR (SPEC section 8); the prescribed dofs
     keep their exact boundary values (they are the benchmark's known boundary condition).
     The displacement noise is drawn first, then the velocity noise, from one generator."""
-    from stages.fem.solvers import free_dofs
-    from stages.noise import add_noise
+    from elastomap.stages.fem.solvers import free_dofs
+    from elastomap.stages.noise import add_noise
 
     rng = np.random.default_rng(seed)
     free = free_dofs(data.model.n_dofs, data.prescribed)
@@ -153,8 +153,8 @@ def noisy_measurements(data: RectData, noise: str, snr_db: float, seed: int) -> 
 
 def identification_problem(data: RectData, U: np.ndarray, V: np.ndarray):
     """The IdentificationProblem of the benchmark for measured U, V."""
-    from stages.fem.solvers import free_dofs
-    from stages.identify.problem import IdentificationProblem
+    from elastomap.stages.fem.solvers import free_dofs
+    from elastomap.stages.identify.problem import IdentificationProblem
 
     return IdentificationProblem(
         data.model,

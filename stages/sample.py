@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from stages.masked_fields import extend_beyond_mask
+from elastomap.stages.masked_fields import extend_beyond_mask
 
 
 def sample_kinematics(

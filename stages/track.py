@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from stages.masked_fields import extend_beyond_mask, local_linear_fit
+from elastomap.stages.masked_fields import extend_beyond_mask, local_linear_fit
 
 TRACKERS = ("velocity", "flow", "fused")
 

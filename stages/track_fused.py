@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.track import Tracking, TrackSettings, masked_smooth, track_velocity, trusted_interior
+from elastomap.stages.track import Tracking, TrackSettings, masked_smooth, track_velocity, trusted_interior
 
 
 def track_fused(

@@ -8,7 +8,7 @@ for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPE
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from stages import rect_benchmark as rect  # noqa: E402
+from elastomap.stages import rect_benchmark as rect  # noqa: E402
 
 
 @pytest.fixture(scope="session")

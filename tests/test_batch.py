@@ -9,10 +9,10 @@ import imageio.v3 as iio
 import pytest
 from distributed import Client
 
-from pipeline.batch import Task, count_slices, local_cluster, run_batch, run_task, worker_thread_environment
-from pipeline.cli import main
-from pipeline.phantom import make_phantom
-from pipeline.run import STAGES
+from elastomap.pipeline.batch import Task, count_slices, local_cluster, run_batch, run_task, worker_thread_environment
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.phantom import make_phantom
+from elastomap.pipeline.run import STAGES
 
 SEEDS = (1, 2, 3)
 BROKEN = "study-2"
@@ -125,7 +125,7 @@ def test_an_unexpected_error_fails_its_task_with_the_error_type(studies, tmp_pat
     def broken_pipeline(*args, **kwargs):
         raise ZeroDivisionError("division by zero in a stage")
 
-    monkeypatch.setattr("pipeline.run.run_pipeline", broken_pipeline)
+    monkeypatch.setattr("elastomap.pipeline.run.run_pipeline", broken_pipeline)
     row = run_task(Task(str(studies[0]), "study-1", None, str(tmp_path / "out")), {"method": "ekf", "until": "report"})
     assert row["status"] == "failed" and row["error"] == "ZeroDivisionError: division by zero in a stage"
     assert row["method"] == "ekf" and row["auc"] is None and row["seconds"] >= 0

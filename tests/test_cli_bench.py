@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from pipeline.cli import main
+from elastomap.pipeline.cli import main
 
 
 def test_bench_rect_json_has_the_spec_fields_and_recovers_noise_free(tmp_path, capsys):
@@ -50,7 +50,7 @@ def test_bench_rejects_noise_without_a_finite_snr(capsys):
 
 
 def test_python_dash_m_pipeline_runs_the_same_cli():
-    done = subprocess.run([sys.executable, "-m", "pipeline", "bench", "rect", "--help"], capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", "elastomap.pipeline", "bench", "rect", "--help"], capture_output=True, text=True)
     assert done.returncode == 0
     assert "--method" in done.stdout and "--crb" in done.stdout
 

@@ -5,8 +5,8 @@ import tomllib
 
 import pytest
 
-from pipeline.config import RUN_DEFAULTS, dump_toml, load_config, merge_settings
-from pipeline.inspect import inspect_records, inspect_run
+from elastomap.pipeline.config import RUN_DEFAULTS, dump_toml, load_config, merge_settings
+from elastomap.pipeline.inspect import inspect_records, inspect_run
 
 
 def write(tmp_path, text, name="run.toml"):

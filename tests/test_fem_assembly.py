@@ -13,11 +13,11 @@ from skfem.helpers import dot
 from skfem.models.elasticity import lame_parameters as skfem_lame
 from skfem.models.elasticity import linear_elasticity
 
-from stages.conventions import element_dofs
-from stages.fem.assembly import ElasticModel, assemble, pressure_load
-from stages.fem.elasticity import plane_strain_matrix, strain_displacement
-from stages.fem.elements import physical_gradients, triangle_quadrature
-from stages.fem.mesh import (
+from elastomap.stages.conventions import element_dofs
+from elastomap.stages.fem.assembly import ElasticModel, assemble, pressure_load
+from elastomap.stages.fem.elasticity import plane_strain_matrix, strain_displacement
+from elastomap.stages.fem.elements import physical_gradients, triangle_quadrature
+from elastomap.stages.fem.mesh import (
     Mesh,
     annulus_mesh,
     boundary_edges,
@@ -26,7 +26,7 @@ from stages.fem.mesh import (
     rectangle_mesh,
     to_quadratic,
 )
-from stages.fem.solvers import solve_static
+from elastomap.stages.fem.solvers import solve_static
 
 
 def irregular_rectangle(w=3.0, h=2.0, step=0.5, seed=0, amplitude=0.25):

@@ -9,8 +9,8 @@ from math import factorial
 import numpy as np
 import pytest
 
-from stages.fem.elements import physical_gradients, shape_functions, triangle_quadrature
-from stages.fem.mesh import (
+from elastomap.stages.fem.elements import physical_gradients, shape_functions, triangle_quadrature
+from elastomap.stages.fem.mesh import (
     Mesh,
     annulus_mesh,
     boundary_edges,

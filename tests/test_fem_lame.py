@@ -21,9 +21,9 @@ ring with every quadrilateral cut along the same diagonal, (4, 32), rigid motion
 import numpy as np
 import pytest
 
-from stages.fem.assembly import ElasticModel, pressure_load
-from stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, circle_projection, edges_within, to_quadratic
-from stages.fem.solvers import solve_static
+from elastomap.stages.fem.assembly import ElasticModel, pressure_load
+from elastomap.stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, circle_projection, edges_within, to_quadratic
+from elastomap.stages.fem.solvers import solve_static
 
 A_IN, B_OUT, P, E = 1.0, 2.0, 1.0, 1.0
 

@@ -11,9 +11,9 @@ import pytest
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from stages.fem.assembly import ElasticModel, pressure_load, rayleigh_damping
-from stages.fem.mesh import boundary_edges, edges_within, rectangle_mesh, to_quadratic
-from stages.fem.solvers import free_dofs, newmark_average_acceleration, solve_static
+from elastomap.stages.fem.assembly import ElasticModel, pressure_load, rayleigh_damping
+from elastomap.stages.fem.mesh import boundary_edges, edges_within, rectangle_mesh, to_quadratic
+from elastomap.stages.fem.solvers import free_dofs, newmark_average_acceleration, solve_static
 
 
 def one_dof(value):

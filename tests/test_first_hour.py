@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.cli import main
-from pipeline.phantom import STUDY_ENTRIES, make_phantom
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.phantom import STUDY_ENTRIES, make_phantom
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(size=72, spacing=1.4, frames=10, seed=5)
@@ -84,7 +84,7 @@ def test_an_output_inside_the_study_is_refused_before_anything_is_written(study,
 
 def test_ctrl_c_during_identify_exits_130_naming_the_stage_and_the_next_run_resumes(study, tmp_path, capsys,
                                                                                   monkeypatch):
-    import stages.identify.wall as wall
+    import elastomap.stages.identify.wall as wall
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
@@ -106,11 +106,11 @@ def test_ctrl_c_during_identify_exits_130_naming_the_stage_and_the_next_run_resu
 def test_ctrl_c_while_the_pipeline_is_being_imported_exits_130(study, tmp_path, capsys, monkeypatch):
     class Interrupt(importlib.abc.MetaPathFinder):
         def find_spec(self, name, path=None, target=None):
-            if name == "pipeline.run":
+            if name == "elastomap.pipeline.run":
                 raise KeyboardInterrupt
             return None
 
-    monkeypatch.delitem(sys.modules, "pipeline.run", raising=False)
+    monkeypatch.delitem(sys.modules, "elastomap.pipeline.run", raising=False)
     monkeypatch.setattr(sys, "meta_path", [Interrupt(), *sys.meta_path])
     assert main(["run", str(study), "--out", str(tmp_path / "out")]) == 130
     assert capsys.readouterr().err.strip() == "elastomap: interrupted"
@@ -120,7 +120,7 @@ def test_an_unexpected_error_is_one_line_exit_1_and_debug_shows_the_traceback(st
     def broken(*args, **kwargs):
         raise ZeroDivisionError("a bug")
 
-    monkeypatch.setattr("stages.identify.wall.identify_wall", broken)
+    monkeypatch.setattr("elastomap.stages.identify.wall.identify_wall", broken)
     assert main(["run", str(study), "--out", str(tmp_path / "out"), "-q"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("elastomap: internal error (ZeroDivisionError: a bug)") and "--debug" in err
@@ -178,13 +178,13 @@ def test_python_warnings_reach_the_user_as_one_clean_line(capsys, monkeypatch):
         warnings.warn("something the user can act on", UserWarning, stacklevel=2)
         return 0
 
-    monkeypatch.setattr("pipeline.cli.dispatch", warn_like_a_stage)
+    monkeypatch.setattr("elastomap.pipeline.cli.dispatch", warn_like_a_stage)
     assert main(["inspect", "anything"]) == 0
     assert capsys.readouterr().err == "warning: something the user can act on\n"
 
 
 def test_phantom_help_gives_every_default_and_the_angle_convention():
-    done = subprocess.run([sys.executable, "-m", "pipeline", "phantom", "--help"], capture_output=True, text=True,
+    done = subprocess.run([sys.executable, "-m", "elastomap.pipeline", "phantom", "--help"], capture_output=True, text=True,
                           cwd=ROOT)
     text = " ".join(done.stdout.split())
     for option in ("--frames", "--snr-db", "--seed", "--infarct-center-deg", "--infarct-width-deg"):
@@ -197,13 +197,13 @@ def test_phantom_help_gives_every_default_and_the_angle_convention():
                                            (160, "inferoseptal"), (200, "anteroseptal"), (270, "anterior"),
                                            (-20, "anterolateral"), (330, "anterolateral")])
 def test_wall_region_names_the_direction_in_the_radiological_convention(angle, region):
-    from stages.phantom.anatomy import wall_region
+    from elastomap.stages.phantom.anatomy import wall_region
 
     assert wall_region(angle) == region
 
 
 def test_the_command_line_imports_nothing_heavy_for_help():
-    code = ("import sys; from pipeline.cli import build_parser; build_parser(); "
+    code = ("import sys; from elastomap.pipeline.cli import build_parser; build_parser(); "
             "print(sorted(m for m in ('numpy', 'scipy', 'matplotlib', 'dask', 'cv2', 'skimage') if m in sys.modules))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert done.stdout.strip() == "[]", done.stdout + done.stderr
@@ -212,7 +212,7 @@ def test_the_command_line_imports_nothing_heavy_for_help():
 def test_an_identical_rerun_imports_neither_matplotlib_nor_dask_nor_scipy_stats(study, tmp_path):
     out = tmp_path / "out"
     assert main(["run", str(study), "--out", str(out), "-q"]) == 0
-    code = (f"import sys; from pipeline.cli import main; assert main(['run', {str(study)!r}, '--out', {str(out)!r}, "
+    code = (f"import sys; from elastomap.pipeline.cli import main; assert main(['run', {str(study)!r}, '--out', {str(out)!r}, "
             "'-q']) == 0; print(sorted(m for m in ('matplotlib', 'dask', 'scipy.stats', 'meshio') if m in sys.modules))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert done.stdout.strip() == "[]", done.stdout + done.stderr

@@ -6,9 +6,9 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from pipeline.batch import Task, report_row, run_task
-from pipeline.cli import main
-from pipeline.config import RUN_DEFAULTS
+from elastomap.pipeline.batch import Task, report_row, run_task
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.config import RUN_DEFAULTS
 
 REASON = "infarct mask is empty (a healthy control)"
 

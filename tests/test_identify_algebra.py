@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
-from stages.identify import dense_reference as ref
-from stages.identify.ekf import ekf_predict, ekf_update
-from stages.identify.npfsi import ExistenceError, npfsi_predict, npfsi_update
+from elastomap.stages.identify import dense_reference as ref
+from elastomap.stages.identify.ekf import ekf_predict, ekf_update
+from elastomap.stages.identify.linalg import ExistenceError
+from elastomap.stages.identify.npfsi import npfsi_predict, npfsi_update
 
 
 def random_system(rng, nx=6, ne=3):
@@ -92,7 +93,7 @@ def test_npfsi_tends_to_the_kalman_filter_as_gamma_grows():
 
 
 def test_fsdi_step_equals_dense_reference():
-    from stages.identify.fsdi import fsdi_step
+    from elastomap.stages.identify.fsdi import fsdi_step
 
     rng = np.random.default_rng(4)
     ne = 4

@@ -4,15 +4,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from stages import rect_benchmark as rect
-from stages.fem.assembly import ElasticModel
-from stages.fem.mesh import Mesh
-from stages.identify import IdentificationProblem, IdentifierSettings, identify
-from stages.identify import dense_reference as ref
-from stages.identify.bridge import NewmarkBridge
-from stages.identify.crb import cramer_rao_bound, fisher_information
-from stages.identify.modal import modal_transition
-from stages.identify.problem import DiscreteForm
+from elastomap.stages import rect_benchmark as rect
+from elastomap.stages.fem.assembly import ElasticModel
+from elastomap.stages.fem.mesh import Mesh
+from elastomap.stages.identify import IdentificationProblem, IdentifierSettings, identify
+from elastomap.stages.identify import dense_reference as ref
+from elastomap.stages.identify.bridge import NewmarkBridge
+from elastomap.stages.identify.crb import cramer_rao_bound, fisher_information
+from elastomap.stages.identify.modal import modal_transition
+from elastomap.stages.identify.problem import DiscreteForm
 
 
 def test_bridge_reproduces_newmark_data_between_frames(small_rect, small_problem):
@@ -162,9 +162,9 @@ def test_npfsi_with_a_fixed_weight_too_large_stops_and_reports_the_frame(small_p
 def test_continuous_identification_form_reproduces_the_newmark_acceleration(small_rect, small_problem):
     # Newmark enforces M a + C v + K u = R at every step, so x' = (V, A) of the data must
     # equal F x + A_c(x) theta + B_c w with the true moduli (paper eq. (8)).
-    from stages.fem.assembly import rayleigh_damping
-    from stages.fem.solvers import newmark_average_acceleration
-    from stages.identify.problem import continuous_form
+    from elastomap.stages.fem.assembly import rayleigh_damping
+    from elastomap.stages.fem.solvers import newmark_average_acceleration
+    from elastomap.stages.identify.problem import continuous_form
 
     model, E = small_rect.model, small_rect.E
     M = model.mass(lumped=True)

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from stages import rect_benchmark as rect
-from stages.identify import IdentifierSettings, identify
+from elastomap.stages import rect_benchmark as rect
+from elastomap.stages.identify import IdentifierSettings, identify
 from tests.conftest import relative_error
 
 

@@ -7,13 +7,13 @@ rigid-mode-constrained solve.
 import numpy as np
 import pytest
 
-from stages.fem.assembly import ElasticModel, pressure_load
-from stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, circle_projection, edges_within, to_quadratic
-from stages.fem.solvers import solve_static
-from stages.identify.settings import IdentifierSettings
-from stages.identify.static import StaticModel, identify_static, pressure_problem, rigid_modes
-from stages.identify.wall import identify_wall
-from stages.phantom.physics import remove_rigid_motion
+from elastomap.stages.fem.assembly import ElasticModel, pressure_load
+from elastomap.stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, circle_projection, edges_within, to_quadratic
+from elastomap.stages.fem.solvers import solve_static
+from elastomap.stages.identify.settings import IdentifierSettings
+from elastomap.stages.identify.static import StaticModel, identify_static, pressure_problem, rigid_modes
+from elastomap.stages.identify.wall import identify_wall
+from elastomap.stages.phantom.physics import remove_rigid_motion
 
 PRESSURE = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
 

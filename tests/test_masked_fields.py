@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from stages.masked_fields import extend_beyond_mask, local_linear_fit
+from elastomap.stages.masked_fields import extend_beyond_mask, local_linear_fit
 
 
 def ring(size=96, inner=20.0, outer=32.0):

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from skimage.draw import disk
 
-from pipeline.export import write_vtu
-from stages.mesh import (
+from elastomap.pipeline.export import write_vtu
+from elastomap.stages.mesh import (
     MeshSettings,
     contours_from_mask,
     distance_to_polygon,
@@ -16,7 +16,7 @@ from stages.mesh import (
     label_regions,
     mesh_wall,
 )
-from stages.phantom.physics import PhantomGeometry, ring_mesh
+from elastomap.stages.phantom.physics import PhantomGeometry, ring_mesh
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "phantom_default"
 

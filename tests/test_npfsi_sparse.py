@@ -6,19 +6,19 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from stages import rect_benchmark as rect
-from stages.identify import IdentifierSettings, identify
-from stages.identify.npfsi import ExistenceError, identify_npfsi
-from stages.identify.npfsi_sparse import (
+from elastomap.stages import rect_benchmark as rect
+from elastomap.stages.identify import IdentifierSettings, identify
+from elastomap.stages.identify.linalg import ExistenceError, factor_positive_definite
+from elastomap.stages.identify.npfsi import identify_npfsi
+from elastomap.stages.identify.npfsi_sparse import (
     DENSE_WARNING_STATE,
     DensePathWarning,
     IncidencePattern,
     choose_path,
-    factor_positive_definite,
     identify_npfsi_sparse,
     inverse_diagonal,
 )
-from stages.identify.problem import DiscreteForm
+from elastomap.stages.identify.problem import DiscreteForm
 
 MEASURED = IdentifierSettings(npfsi_regressor="measured")
 
@@ -164,8 +164,8 @@ def test_rect_benchmark_meshes_at_half_and_quarter_spacing():
 
 @pytest.mark.parametrize("h", [2.0, 1.0])
 def test_sparse_hermite_least_squares_equals_the_dense_pseudo_inverse_solution(h):
-    from stages.identify.ls import hermite_least_squares
-    from stages.identify.ls_sparse import sparse_hermite_least_squares
+    from elastomap.stages.identify.ls import hermite_least_squares
+    from elastomap.stages.identify.ls_sparse import sparse_hermite_least_squares
 
     data = rect.simulate(h)
     U, V = rect.noisy_measurements(data, "gaussian", 30.0, 0)

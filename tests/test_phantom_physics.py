@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from stages.phantom.physics import (
+from elastomap.stages.phantom.physics import (
     ENDO_RADIUS_MM,
     EPI_RADIUS_MM,
     NORMAL_KPA,
@@ -105,7 +105,7 @@ def test_too_few_frames_raise_a_clear_error():
 
 
 def test_wall_motion_has_no_net_translation_or_rotation():
-    from stages.fem.assembly import ElasticModel
+    from elastomap.stages.fem.assembly import ElasticModel
 
     motion = simulate_filling(PhantomGeometry(infarct_ratio=3.0), frames=6)
     mass = ElasticModel.build(motion.mesh, nu=POISSON, density=1.0).mass(lumped=True).diagonal()[0::2]

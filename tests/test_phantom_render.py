@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from stages.fem.mesh import annulus_mesh, circle_projection, signed_areas, to_quadratic
-from stages.phantom.render import (
+from elastomap.stages.fem.mesh import annulus_mesh, circle_projection, signed_areas, to_quadratic
+from elastomap.stages.phantom.render import (
     RenderSettings,
     default_venc,
     render_frames,
@@ -20,7 +20,7 @@ from stages.phantom.render import (
     split_quadratic,
     wrap_phase,
 )
-from stages.velocity_encoding import decode_velocity_png, encode_velocity_png
+from elastomap.stages.velocity_encoding import decode_velocity_png, encode_velocity_png
 
 CENTER = (56.0, 56.0)
 R_ENDO, R_EPI = 25.0, 35.0

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from pipeline.cli import main
-from pipeline.phantom import make_phantom
-from stages.phantom.physics import ENDO_RADIUS_MM, EPI_RADIUS_MM, NORMAL_KPA, POISSON
-from stages.velocity_encoding import decode_velocity_png
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.phantom import make_phantom
+from elastomap.stages.phantom.physics import ENDO_RADIUS_MM, EPI_RADIUS_MM, NORMAL_KPA, POISSON
+from elastomap.stages.velocity_encoding import decode_velocity_png
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "phantom_default"
 

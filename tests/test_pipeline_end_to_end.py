@@ -13,9 +13,9 @@ import meshio
 import numpy as np
 import pytest
 
-from pipeline.cli import main
-from pipeline.phantom import make_phantom
-from pipeline.run import run_pipeline
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.phantom import make_phantom
+from elastomap.pipeline.run import run_pipeline
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -95,7 +95,7 @@ def test_inspect_lists_every_stage_with_its_figures(finished, capsys):
 def test_an_interrupted_identification_leaves_earlier_stages_valid_and_the_next_run_resumes(study, tmp_path):
     out = tmp_path / "out"
     # Many passes keep the identification busy long enough to be killed in the middle of it.
-    command = [sys.executable, "-m", "pipeline", "run", str(study), "--out", str(out), "--passes", "40", "-q"]
+    command = [sys.executable, "-m", "elastomap.pipeline", "run", str(study), "--out", str(out), "--passes", "40", "-q"]
     process = subprocess.Popen(command, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
     deadline = time.time() + 120
     while not (out / ".identify.partial").exists() and time.time() < deadline and process.poll() is None:
@@ -163,7 +163,7 @@ def test_a_frame_without_a_ring_takes_its_neighbours_contours_and_the_run_says_s
 
 @pytest.mark.slow
 def test_a_thick_walled_phantom_runs_end_to_end_and_the_run_says_how_it_read_the_wall(tmp_path):
-    from pipeline.phantom import make_phantom
+    from elastomap.pipeline.phantom import make_phantom
 
     make_phantom(tmp_path / "thick", frames=10, seed=4, endo_radius_mm=15.0, epi_radius_mm=33.0)
     lines = []

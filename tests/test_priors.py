@@ -6,19 +6,19 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from stages import rect_benchmark as rect
-from stages.identify import IdentifierSettings, identify
-from stages.identify.ekf import ekf_update
-from stages.identify.priors import (
+from elastomap.stages import rect_benchmark as rect
+from elastomap.stages.identify import IdentifierSettings, identify
+from elastomap.stages.identify.ekf import ekf_update
+from elastomap.stages.identify.priors import (
     graph_laplacian,
     initial_state_prior,
     neighbour_pairs,
     prior_information,
     tv_weights,
 )
-from stages.identify.problem import IdentificationProblem
-from stages.identify.robust import HUBER_K, huber_weights
-from stages.identify.weight_choice import choose_weight, discrepancy_weight
+from elastomap.stages.identify.problem import IdentificationProblem
+from elastomap.stages.identify.robust import HUBER_K, huber_weights
+from elastomap.stages.identify.weight_choice import choose_weight, discrepancy_weight
 from tests.conftest import relative_error
 
 
@@ -71,7 +71,7 @@ def test_prior_information_scaling_keeps_the_paper_prior_on_the_mean(mesh):
 
 def linear_gaussian_map(mesh, J, y, q0):
     """solve_map for y = J theta + e (unit noise, theta0 = 0): the exact MAP and its evidence."""
-    from stages.identify.weight_choice import MapFit, evidence_of
+    from elastomap.stages.identify.weight_choice import MapFit, evidence_of
 
     def solve(weight, start):
         Q = prior_information(mesh, "smooth", weight, q0).toarray()
@@ -125,7 +125,7 @@ def test_a_diverging_solve_on_the_path_is_left_out_and_the_path_recovers(mesh):
 
 
 def test_a_best_weight_at_the_end_of_the_path_is_reported():
-    from stages.identify.weight_choice import MapFit
+    from elastomap.stages.identify.weight_choice import MapFit
 
     flat = lambda weight, start: MapFit(weight, np.zeros(3), 10.0, np.log10(weight), True)  # noqa: E731
     choice = choose_weight(flat, n_measurements=10)
@@ -228,7 +228,7 @@ def test_robust_filter_equals_the_plain_one_when_no_innovation_is_large(small_pr
 
 
 def test_bench_rect_takes_the_prior_options_and_records_them(tmp_path, capsys):
-    from pipeline.cli import main
+    from elastomap.pipeline.cli import main
 
     out = tmp_path / "ls.json"
     argv = ["bench", "rect", "--method", "ls", "--noise", "gaussian", "--snr", "30", "--h", "4", "--prior", "smooth",
@@ -243,7 +243,7 @@ def test_bench_rect_takes_the_prior_options_and_records_them(tmp_path, capsys):
 
 def test_error_std_is_the_rms_error_of_a_regularised_linear_estimate_over_noise():
     """Monte Carlo on a linear Gaussian problem: theta^ = (F + Q0)^-1 (J^T y + Q0 theta0)."""
-    from stages.identify.priors import error_std
+    from elastomap.stages.identify.priors import error_std
 
     rng = np.random.default_rng(7)
     n_obs, ne = 40, 12
@@ -306,9 +306,9 @@ def test_the_estimate_with_a_prior_does_not_depend_on_the_initial_modulus(rect_3
 def test_output_error_normal_equations_in_modal_coordinates_equal_the_substep_tangent_sweep(rect_30db_small,
                                                                                          initial_state):
     # The reference: the tangents pushed through every Newmark substep (bridge.advance), by hand.
-    from stages.identify.bridge import NewmarkBridge
-    from stages.identify.output_error import output_error_normal_equations
-    from stages.identify.settings import measurement_noise
+    from elastomap.stages.identify.bridge import NewmarkBridge
+    from elastomap.stages.identify.output_error import output_error_normal_equations
+    from elastomap.stages.identify.settings import measurement_noise
 
     data, problem = rect_30db_small
     settings = IdentifierSettings(prior="tv", initial_state=initial_state)
@@ -334,8 +334,8 @@ def test_output_error_normal_equations_in_modal_coordinates_equal_the_substep_ta
 
 
 def test_a_filter_that_diverges_with_the_chosen_weight_is_rerun_with_a_stronger_prior(monkeypatch):
-    import stages.identify as identification
-    from stages.identify.settings import IdentificationResult, PriorChoice
+    import elastomap.stages.identify as identification
+    from elastomap.stages.identify.settings import IdentificationResult, PriorChoice
 
     calls = []
 
@@ -368,7 +368,7 @@ def test_a_filter_that_diverges_with_the_chosen_weight_is_rerun_with_a_stronger_
 
 
 def test_methods_sharing_the_prepared_prior_get_what_each_gets_alone(rect_30db_small):
-    from stages.identify import prepare_prior
+    from elastomap.stages.identify import prepare_prior
 
     _, problem = rect_30db_small
     settings = IdentifierSettings(theta0=35.0, prior="tv", prior_weight=100.0)
@@ -381,8 +381,8 @@ def test_methods_sharing_the_prepared_prior_get_what_each_gets_alone(rect_30db_s
 
 
 def test_the_transition_takes_its_moduli_derivative_on_the_regressor_motion(rect_30db_small):
-    from stages.identify.bridge import NewmarkBridge
-    from stages.identify.modal import modal_transition
+    from elastomap.stages.identify.bridge import NewmarkBridge
+    from elastomap.stages.identify.modal import modal_transition
 
     data, problem = rect_30db_small
     f, k = problem.free, 20
@@ -400,7 +400,7 @@ def test_the_models_motion_as_regressor_undoes_the_dilution_of_the_contrast_by_n
     # Noise in the regressor biases the moduli towards the prior's level (regression dilution); the
     # model's noise-free motion is an instrument free of it. 20 dB on the coarse mesh, W from the data
     # (the same W and level for both).
-    from stages.identify import PreparedPrior, prepare_prior
+    from elastomap.stages.identify import PreparedPrior, prepare_prior
 
     data = small_rect
     problem = rect.identification_problem(data, *rect.noisy_measurements(data, "poisson", 20.0, 1))

@@ -11,9 +11,9 @@ import pytest
 from scipy import ndimage
 from skimage.draw import polygon2mask
 
-from pipeline.study import load_study
-from stages.segment import segment
-from stages.track import track_flow
+from elastomap.pipeline.load import load_study
+from elastomap.stages.segment import segment
+from elastomap.stages.track import track_flow
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "sunnybrook_SC-HF-I-1"
 pytestmark = pytest.mark.skipif(not (DATA / "dicom").is_dir(), reason=f"real patient data not found at {DATA}")
@@ -112,7 +112,7 @@ def test_the_left_ventricle_is_located_at_a_coarser_resolution_too():
     # outflow tract and the location fails at this resolution: 8 of the 9 slices.
     from skimage.transform import rescale
 
-    from stages.segment import SegmentSettings, _prepare, locate_lv
+    from elastomap.stages.segment import SegmentSettings, _prepare, locate_lv
 
     found = []
     for numbers, frames, spacing in contoured_slices():

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from matplotlib.tri import Triangulation
 
-from pipeline import figures
-from stages import report
+from elastomap.pipeline import figures
+from elastomap.stages import report
 from tests.conftest import grid_wall_mesh
 
 NAN = np.nan

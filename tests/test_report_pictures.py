@@ -11,10 +11,10 @@ import pytest
 from matplotlib import colors
 from matplotlib.quiver import Quiver
 
-from pipeline import figures, stage_figures
-from pipeline.study import ImageSequence
-from stages.fem.mesh import Mesh
-from stages.report import infarct_metrics, rasterize_elements
+from elastomap.pipeline import figures, stage_figures
+from elastomap.pipeline.sequence import ImageSequence
+from elastomap.stages.fem.mesh import Mesh
+from elastomap.stages.report import infarct_metrics, rasterize_elements
 from tests.conftest import grid_wall_mesh
 
 SPACING = (0.8, 1.0)  # (row, column) mm
@@ -253,7 +253,7 @@ def test_segment_picture_draws_both_contours_thick_and_bright(tmp_path, case, sa
 def test_phantom_preview_outlines_the_infarct_in_the_colour_its_title_names(tmp_path, case, monkeypatch):
     from matplotlib.figure import Figure
 
-    from pipeline.phantom import write_preview
+    from elastomap.pipeline.phantom import write_preview
 
     caught = []
     monkeypatch.setattr(Figure, "savefig", lambda fig, *args, **kwargs: caught.append(fig))

@@ -8,8 +8,8 @@ import meshio
 import numpy as np
 import pytest
 
-from pipeline.cli import main
-from pipeline.run import run_pipeline
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.run import run_pipeline
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "phantom_default"
 pytestmark = pytest.mark.skipif(not SAMPLE.exists(), reason="sample_data/phantom_default is not in this checkout")
@@ -96,7 +96,7 @@ def test_use_mask_takes_the_study_mask_as_the_reference_wall(tmp_path):
 
 
 def test_wrapped_velocity_is_unwrapped_before_tracking(tmp_path):
-    from pipeline.phantom import make_phantom
+    from elastomap.pipeline.phantom import make_phantom
 
     study = tmp_path / "wrapped"
     make_phantom(study, frames=10, venc_mm_s=4.0, seed=2)  # peak tissue speed about 8 mm/s

@@ -14,9 +14,10 @@ from pydicom.dataset import Dataset, FileDataset, FileMetaDataset
 from pydicom.sequence import Sequence
 from pydicom.uid import ExplicitVRLittleEndian, JPEGLSLossless, MRImageStorage, generate_uid
 
-from pipeline.cli import main
-from pipeline.scanner import count_slices, inspect_study
-from pipeline.study import StudyError, load_study
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.load import load_study
+from elastomap.pipeline.scanner import count_slices, inspect_study
+from elastomap.pipeline.sequence import StudyError
 
 N = 32
 PHASES = 6

@@ -12,9 +12,10 @@ import pydicom
 import pytest
 from pydicom.uid import generate_uid
 
-from pipeline.cli import main
-from pipeline.scanner import NIFTI_BASIS, NORMAL_BASIS, TAG_BASIS, inspect_study
-from pipeline.study import StudyError, load_study
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.load import load_study
+from elastomap.pipeline.scanner import NIFTI_BASIS, NORMAL_BASIS, TAG_BASIS, inspect_study
+from elastomap.pipeline.sequence import StudyError
 from tests.test_scanner import PHASES, nifti_cine, pattern, save_nifti, write_cine, write_dicom
 
 NORMAL_MM = (-10.0, 0.0, 10.0)  # z of ImagePositionPatient, the normal being +z: 10 mm apart

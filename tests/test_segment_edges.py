@@ -9,8 +9,8 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from pipeline.phantom import make_phantom
-from stages.segment import SegmentSettings, segment, tag_peak
+from elastomap.pipeline.phantom import make_phantom
+from elastomap.stages.segment import SegmentSettings, segment, tag_peak
 
 CENTRE = 64
 
@@ -114,7 +114,7 @@ def test_tagged_sequences_are_told_from_untagged_ones(tmp_path, tags):
 def test_ray_levels_equal_numpys_nanpercentile():
     import warnings
 
-    from stages.segment import ray_level
+    from elastomap.stages.segment import ray_level
 
     rng = np.random.default_rng(0)
     profiles, radii = rng.random((180, 300)), np.arange(300) * 0.25

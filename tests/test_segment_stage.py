@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from skimage.draw import disk
 
-from pipeline.phantom import make_phantom
-from stages.segment import segment
+from elastomap.pipeline.phantom import make_phantom
+from elastomap.stages.segment import segment
 
 
 def dice(a, b):
@@ -77,7 +77,7 @@ def leaking_sequence():
 
 
 def test_a_pool_leaking_into_a_neighbour_in_one_frame_is_bounded_by_the_cycle():
-    from stages.segment import SegmentSettings
+    from elastomap.stages.segment import SegmentSettings
 
     frames, radii = leaking_sequence()
     result = segment(frames, lv_center=(48, 40))
@@ -101,7 +101,7 @@ def test_a_bright_blob_that_vanishes_in_some_frames_is_not_taken_for_a_contracti
     """A round ventricle that contracts by a fifth in area, beside a rounder bright disc that drops
     below the threshold in half the frames (a flow void, an artefact): frames where nothing grew
     once counted as full contraction, and the disc won."""
-    from stages.segment import SegmentSettings, _prepare, locate_lv
+    from elastomap.stages.segment import SegmentSettings, _prepare, locate_lv
 
     yy, xx = np.mgrid[:128, :128]
     frames = np.full((8, 128, 128), 0.1)

@@ -7,17 +7,12 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from pipeline.cli import main
-from pipeline.phantom import make_phantom
-from pipeline.study import (
-    WRAP_FRACTION_LIMIT,
-    StudyError,
-    check_velocity_not_wrapped,
-    load_study,
-    wrap_fraction,
-)
-from stages.phantom.render import wrap_phase
-from stages.velocity_encoding import encode_velocity_png
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.load import load_study
+from elastomap.pipeline.phantom import make_phantom
+from elastomap.pipeline.sequence import WRAP_FRACTION_LIMIT, StudyError, check_velocity_not_wrapped, wrap_fraction
+from elastomap.stages.phantom.render import wrap_phase
+from elastomap.stages.velocity_encoding import encode_velocity_png
 
 T, N = 4, 16
 VENC = 10.0

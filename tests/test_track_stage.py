@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from skimage.draw import disk
 
-from pipeline.study import load_study
-from stages.segment import segment
-from stages.track import TrackSettings, track_velocity
+from elastomap.pipeline.load import load_study
+from elastomap.stages.segment import segment
+from elastomap.stages.track import TrackSettings, track_velocity
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "phantom_default"
 
@@ -66,7 +66,7 @@ def test_velocity_tracking_on_the_default_phantom_meets_the_endpoint_error_targe
 def test_flow_tracker_recovers_a_known_translation_of_a_textured_image():
     from scipy import ndimage
 
-    from stages.track import track_flow
+    from elastomap.stages.track import track_flow
 
     rng = np.random.default_rng(0)
     base = ndimage.gaussian_filter(rng.random((96, 96)), 2.0)
@@ -83,7 +83,7 @@ def test_flow_tracker_recovers_a_known_translation_of_a_textured_image():
 
 @pytest.mark.skipif(not SAMPLE.exists(), reason="sample_data/phantom_default is not in this checkout")
 def test_pipeline_runs_the_flow_tracker_on_magnitude_alone(tmp_path):
-    from pipeline.run import run_pipeline
+    from elastomap.pipeline.run import run_pipeline
 
     status = run_pipeline(SAMPLE, tmp_path / "out", until="track", tracker="flow", log=None)
     assert status["track"] == "ran"
@@ -92,7 +92,7 @@ def test_pipeline_runs_the_flow_tracker_on_magnitude_alone(tmp_path):
 @pytest.mark.skipif(not SAMPLE.exists(), reason="sample_data/phantom_default is not in this checkout")
 def test_fused_registration_is_no_worse_than_the_velocity_tracker_on_the_phantom():
     pytest.importorskip("kornia")
-    from stages.track_fused import track_fused
+    from elastomap.stages.track_fused import track_fused
 
     study = load_study(SAMPLE)
     v, mag, dt = study.velocity, study.magnitude, float(study.times[1])

@@ -5,7 +5,7 @@ quadrature), ``elasticity`` (constitutive law and element matrices), ``assembly`
 (sparse global matrices, the G-matrix of the identification form, loads),
 ``solvers`` (static and Newmark dynamic solutions with prescribed displacements).
 """
-from stages.fem.assembly import ElasticModel
-from stages.fem.mesh import Mesh
+from elastomap.stages.fem.assembly import ElasticModel
+from elastomap.stages.fem.mesh import Mesh
 
 __all__ = ["ElasticModel", "Mesh"]

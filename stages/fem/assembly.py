@@ -9,9 +9,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from stages.conventions import element_dofs
-from stages.fem.elasticity import element_mass, unit_element_stiffness
-from stages.fem.mesh import Mesh
+from elastomap.stages.conventions import element_dofs
+from elastomap.stages.fem.elasticity import element_mass, unit_element_stiffness
+from elastomap.stages.fem.mesh import Mesh
 
 
 def assemble(element_matrices: np.ndarray, dofs: np.ndarray, n_dofs: int, weights=None) -> sp.csr_matrix:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.fem.elements import physical_gradients, shape_functions, triangle_quadrature
+from elastomap.stages.fem.elements import physical_gradients, shape_functions, triangle_quadrature
 
 
 def lame_parameters(E, nu):

@@ -7,13 +7,13 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Callable
 
-from stages.identify.ekf import identify_ekf
-from stages.identify.fsdi import identify_fsdi
-from stages.identify.ls import identify_ls
-from stages.identify.ls_regularised import choose_prior, data_level
-from stages.identify.npfsi import identify_npfsi
-from stages.identify.problem import IdentificationProblem
-from stages.identify.settings import METHODS, IdentificationResult, IdentifierSettings, PriorChoice
+from elastomap.stages.identify.ekf import identify_ekf
+from elastomap.stages.identify.fsdi import identify_fsdi
+from elastomap.stages.identify.ls import identify_ls
+from elastomap.stages.identify.ls_regularised import choose_prior, data_level
+from elastomap.stages.identify.npfsi import identify_npfsi
+from elastomap.stages.identify.problem import IdentificationProblem
+from elastomap.stages.identify.settings import METHODS, IdentificationResult, IdentifierSettings, PriorChoice
 
 _IDENTIFIERS = {"ls": identify_ls, "ekf": identify_ekf, "fsdi": identify_fsdi, "npfsi": identify_npfsi}
 _FILTERS = ("ekf", "fsdi", "npfsi")

@@ -24,7 +24,7 @@ import scipy.linalg as la
 import scipy.sparse.linalg as spla
 from scipy.sparse import diags as sp_diags
 
-from stages.identify.problem import IdentificationProblem
+from elastomap.stages.identify.problem import IdentificationProblem
 
 DENSE_LIMIT = 1500  # free dofs up to which the substep matrix is factorised densely
 

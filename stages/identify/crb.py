@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as la
 
-from stages.identify.output_error import output_error_normal_equations
-from stages.identify.problem import IdentificationProblem
+from elastomap.stages.identify.output_error import output_error_normal_equations
+from elastomap.stages.identify.problem import IdentificationProblem
 
 
 @dataclass(frozen=True)

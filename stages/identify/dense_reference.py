@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.identify.bridge import NewmarkBridge
+from elastomap.stages.identify.bridge import NewmarkBridge
 
 
 def ekf_transition(problem, k, z, substeps):

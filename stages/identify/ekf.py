@@ -31,17 +31,13 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from stages.identify.bridge import NewmarkBridge, model_motion
-from stages.identify.ls_regularised import choose_prior
-from stages.identify.modal import modal_transition
-from stages.identify.parametrisation import ModulusParametrisation
-from stages.identify.priors import error_std, initial_state_prior, parameter_information
-from stages.identify.problem import IdentificationProblem
-from stages.identify.robust import huber_weights
-from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
-
-DEFAULT_PASSES = 1
-TV_PASSES = 3  # IRLS passes of the TV prior (measured: the third pass still halves the region RMSE)
+from elastomap.stages.identify.filtering import DEFAULT_PASSES, TV_PASSES, regressor_motion, transition
+from elastomap.stages.identify.ls_regularised import choose_prior
+from elastomap.stages.identify.parametrisation import ModulusParametrisation
+from elastomap.stages.identify.priors import error_std, initial_state_prior, parameter_information
+from elastomap.stages.identify.problem import IdentificationProblem
+from elastomap.stages.identify.robust import huber_weights
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
 
 
 def ekf_predict(P: np.ndarray, Jx: np.ndarray, Jt: np.ndarray, Qx: np.ndarray) -> np.ndarray:
@@ -77,23 +73,6 @@ def ekf_update(z: np.ndarray, P: np.ndarray, y: np.ndarray, R: np.ndarray):
     lower = np.tril_indices(len(P), -1)
     P[lower] = P.T[lower]
     return z, P.T
-
-
-def transition(problem: IdentificationProblem, k: int, z: np.ndarray, substeps: int, motion=None):
-    """Mean and Jacobian blocks of the Newmark prediction from frame k: (x^-, Jx, Jt), in the
-    model's modal coordinates (``modal``; the plain tangent sweep is ``dense_reference.ekf_transition``).
-    ``motion`` (U, V) (n_frames, nf): Jt on its frame k instead of the state's (``regressor_motion``)."""
-    nf = problem.n_free
-    regressor = None if motion is None else (motion[0][k], motion[1][k])
-    return modal_transition(NewmarkBridge(problem, z[2 * nf :], substeps), k, z[:nf], z[nf : 2 * nf], regressor)
-
-
-def regressor_motion(problem: IdentificationProblem, settings, x0: np.ndarray, reference: np.ndarray):
-    """The motion the filters' Jt is evaluated on (``IdentifierSettings.regressor_motion``): None for
-    the filter's own state, else the model's noise-free motion at ``reference`` (Ne,) kPa from x0."""
-    if settings.regressor_motion != "model":
-        return None
-    return model_motion(problem, reference, x0, settings.substeps)
 
 
 def identify_ekf(

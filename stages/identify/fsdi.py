@@ -27,13 +27,12 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as la
-import scipy.sparse as sp
 
-from stages.identify.bridge import NewmarkBridge
-from stages.identify.ls_regularised import choose_prior
-from stages.identify.priors import parameter_information
-from stages.identify.problem import DiscreteForm, IdentificationProblem
-from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
+from elastomap.stages.identify.equation_error import linearised_rows
+from elastomap.stages.identify.ls_regularised import choose_prior
+from elastomap.stages.identify.priors import parameter_information
+from elastomap.stages.identify.problem import DiscreteForm, IdentificationProblem
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
 
 DEFAULT_PASSES = 4
 
@@ -56,20 +55,6 @@ def fsdi_prior_information(
     estimate for the TV weights."""
     _, sigma_v = measurement_noise(problem, settings)
     return 2.0 * sigma_v**2 * parameter_information(problem.model.mesh, settings, weight, theta).toarray()
-
-
-def linearised_rows(form: DiscreteForm, k: int, theta: np.ndarray, settings: IdentifierSettings):
-    """(J_k dense (nf, Ne), r_k (nf,)) at theta for the step k -> k+1."""
-    P, f = form.problem, form.problem.free
-    if settings.quadrature == "hermite":
-        A, b = form.regression(k)
-        return A.toarray(), A @ theta - b
-    bridge = NewmarkBridge(P, np.maximum(theta, 1e-12 * settings.theta0), settings.substeps)
-    moved = bridge.advance(k, P.U[k, f], P.V[k, f], sensitivities=True)
-    A, b = form.regression(k, moved.sum_u, moved.sum_v)
-    scaled_K = sp.diags(form.inv_mass) @ bridge.K_ff
-    J = A.toarray() + scaled_K @ (moved.dsum_u + P.beta * moved.dsum_v) + P.alpha * moved.dsum_v
-    return J, A @ theta - b
 
 
 def identify_fsdi(

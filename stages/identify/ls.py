@@ -29,41 +29,13 @@ tangent dT_k/dtheta of the model's motion is a dense (nf, Ne) matrix).
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg as la
 import scipy.sparse as sp
 
-from stages.identify.bridge import NewmarkBridge
-from stages.identify.problem import DiscreteForm, IdentificationProblem
-from stages.identify.settings import IdentificationResult, IdentifierSettings
-
-
-def pseudo_inverse(N: np.ndarray, rtol: float = 1e-10):
-    """(solve, n_null): x -> N^+ x on the spectrum above rtol * max, and the null count."""
-    w, V = la.eigh(N)
-    keep = w > rtol * max(w[-1], np.finfo(float).tiny)
-    inv_w = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
-    return (lambda x: V @ (inv_w * (V.T @ x))), int(np.count_nonzero(~keep))
-
-
-def hermite_normal_equations(form: DiscreteForm):
-    """(N, c, rows) of the stacked Hermite regression rows: N = sum_k A_k^T A_k (sparse, (Ne, Ne)),
-    c = sum_k A_k^T b_k (Ne,) and the rows [(A_k, b_k)]."""
-    ne = form.problem.n_elements
-    N = sp.csr_matrix((ne, ne))
-    c = np.zeros(ne)
-    rows = []
-    for k in range(form.problem.n_frames - 1):
-        A, b = form.regression(k)
-        N = N + (A.T @ A)
-        c += A.T @ b
-        rows.append((A, b))
-    return N, c, rows
-
-
-def refined_solution(solve, N, c: np.ndarray, rows: list, theta0: np.ndarray) -> np.ndarray:
-    """theta0 + N^+ (c - N theta0) with ``solve`` = N^+, then one refinement step on the stacked residual."""
-    theta = theta0 + solve(c - N @ theta0)
-    return theta + solve(sum(A.T @ (b - A @ theta) for A, b in rows))
+from elastomap.stages.identify.bridge import NewmarkBridge
+from elastomap.stages.identify.equation_error import hermite_normal_equations, refined_solution
+from elastomap.stages.identify.linalg import pseudo_inverse
+from elastomap.stages.identify.problem import DiscreteForm, IdentificationProblem
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings
 
 
 def hermite_least_squares(form: DiscreteForm, theta0: np.ndarray):
@@ -100,13 +72,13 @@ def identify_ls(
     problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None
 ) -> IdentificationResult:
     if settings.prior != "none" or settings.ls_residual == "output":
-        from stages.identify.ls_regularised import identify_ls_regularised
+        from elastomap.stages.identify.ls_regularised import identify_ls_regularised
 
         return identify_ls_regularised(problem, settings, progress=progress)
     form = DiscreteForm.build(problem)
     diagnostics = {"diverged": False, "reason": "", "iterations": 1}
     theta0 = np.full(problem.n_elements, float(settings.theta0))
-    from stages.identify.ls_sparse import SPARSE_ELEMENTS, sparse_hermite_least_squares
+    from elastomap.stages.identify.ls_sparse import SPARSE_ELEMENTS, sparse_hermite_least_squares
 
     hermite = sparse_hermite_least_squares if problem.n_elements > SPARSE_ELEMENTS else hermite_least_squares
     theta, n_null = hermite(form, theta0)

@@ -41,12 +41,12 @@ from dataclasses import replace
 import numpy as np
 import scipy.linalg as la
 
-from stages.identify.ls import pseudo_inverse
-from stages.identify.output_error import output_error_normal_equations
-from stages.identify.priors import error_std, initial_state_prior, parameter_information
-from stages.identify.problem import DiscreteForm, IdentificationProblem
-from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, measurement_noise
-from stages.identify.weight_choice import MapFit, choose_weight, evidence_of
+from elastomap.stages.identify.linalg import pseudo_inverse
+from elastomap.stages.identify.output_error import output_error_normal_equations
+from elastomap.stages.identify.priors import error_std, initial_state_prior, parameter_information
+from elastomap.stages.identify.problem import DiscreteForm, IdentificationProblem
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, measurement_noise
+from elastomap.stages.identify.weight_choice import MapFit, choose_weight, evidence_of
 
 MAX_REJECTIONS = 12
 DAMPING_START, DAMPING_FLOOR = 1e-3, 1e-9
@@ -62,7 +62,7 @@ def equation_error_normal_equations(
     form: DiscreteForm, theta: np.ndarray, sigma_b: float, settings: IdentifierSettings, *, sensitivities: bool = True
 ):
     """(F, g, chi2) of the rows of ``ls`` at theta, each row of noise std sigma_b."""
-    from stages.identify.fsdi import linearised_rows
+    from elastomap.stages.identify.equation_error import linearised_rows
 
     P = form.problem
     F = np.zeros((P.n_elements,) * 2) if sensitivities else None

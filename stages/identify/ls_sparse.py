@@ -25,11 +25,11 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from stages.identify.ls import hermite_normal_equations, refined_solution
-from stages.identify.npfsi_sparse import factor_positive_definite
-from stages.identify.problem import DiscreteForm
+from elastomap.stages.identify.equation_error import hermite_normal_equations, refined_solution
+from elastomap.stages.identify.linalg import factor_positive_definite
+from elastomap.stages.identify.problem import DiscreteForm
 
-RTOL = 1e-10  # the cut of ls.pseudo_inverse
+RTOL = 1e-10  # the cut of linalg.pseudo_inverse
 SPARSE_ELEMENTS = 1000  # ls takes this path above this many elements (its dense eigh took 1 s at 896, 36 s at 3584)
 REFINEMENT_STEPS = 3
 
@@ -50,7 +50,7 @@ def null_directions(N: sp.spmatrix, factor, cut: float, *, seed: int = 0) -> np.
 
 
 def sparse_pseudo_inverse(N: sp.spmatrix, rtol: float = RTOL):
-    """(solve, n_null): x -> N^+ x on the spectrum above rtol * lambda_max, as ``ls.pseudo_inverse``."""
+    """(solve, n_null): x -> N^+ x on the spectrum above rtol * lambda_max, as ``linalg.pseudo_inverse``."""
     n = N.shape[0]
     if n < 20:
         raise ValueError(f"the sparse pseudo-inverse is for large systems, got {n} unknowns")

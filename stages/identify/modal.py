@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from stages.identify.bridge import NewmarkBridge
+from elastomap.stages.identify.bridge import NewmarkBridge
 
 
 def mass_modes(bridge: NewmarkBridge) -> tuple[np.ndarray, np.ndarray]:

@@ -71,27 +71,15 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from stages.identify.ekf import TV_PASSES, regressor_motion
-from stages.identify.ekf import transition as model_transition
-from stages.identify.ls_regularised import choose_prior
-from stages.identify.parametrisation import ModulusParametrisation
-from stages.identify.priors import error_std, initial_state_prior, parameter_information
-from stages.identify.problem import DiscreteForm, IdentificationProblem
-from stages.identify.robust import huber_weights
-from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
-
-
-class ExistenceError(RuntimeError):
-    """The H-infinity existence condition Sigma > 0 failed."""
-
-
-def existence_failure(frame: int, pass_index: int) -> str:
-    """The diagnostics' reason when the existence condition fails at ``frame`` of pass ``pass_index`` (from 0)."""
-    return (f"H-infinity existence condition Sigma > 0 failed at frame {frame} of pass {pass_index + 1}: "
-            "raise gamma or lower error_weight")
-
-
-DEFAULT_PASSES = 1
+from elastomap.stages.identify.filtering import DEFAULT_PASSES, TV_PASSES, existence_failure, regressor_motion
+from elastomap.stages.identify.filtering import transition as model_transition
+from elastomap.stages.identify.linalg import ExistenceError
+from elastomap.stages.identify.ls_regularised import choose_prior
+from elastomap.stages.identify.parametrisation import ModulusParametrisation
+from elastomap.stages.identify.priors import error_std, initial_state_prior, parameter_information
+from elastomap.stages.identify.problem import DiscreteForm, IdentificationProblem
+from elastomap.stages.identify.robust import huber_weights
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
 
 
 def marginal_information_gain(Sigma: np.ndarray, R_inv: np.ndarray) -> np.ndarray:
@@ -170,7 +158,7 @@ def npfsi_predict(Sigma, Gamma, W_inv, inverse_state_transition):
 def identify_npfsi(
     problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None, prior: PriorChoice | None = None
 ) -> IdentificationResult:
-    from stages.identify.npfsi_sparse import choose_path, identify_npfsi_sparse
+    from elastomap.stages.identify.npfsi_sparse import choose_path, identify_npfsi_sparse
 
     if choose_path(settings, 2 * problem.n_free + problem.n_elements) == "sparse":
         return identify_npfsi_sparse(problem, settings, progress=progress, prior=prior)

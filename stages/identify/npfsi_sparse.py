@@ -98,15 +98,12 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from stages.identify.ekf import TV_PASSES
-from stages.identify.ls_regularised import choose_prior
-from stages.identify.npfsi import DEFAULT_PASSES, ExistenceError, existence_failure
-from stages.identify.priors import parameter_information
-from stages.identify.problem import DiscreteForm, IdentificationProblem
-from stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
-
-ORDERING = "MMD_AT_PLUS_A"
-
+from elastomap.stages.identify.filtering import DEFAULT_PASSES, TV_PASSES, existence_failure
+from elastomap.stages.identify.linalg import ExistenceError, factor_positive_definite
+from elastomap.stages.identify.ls_regularised import choose_prior
+from elastomap.stages.identify.priors import parameter_information
+from elastomap.stages.identify.problem import DiscreteForm, IdentificationProblem
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
 
 # A dense update costs O(n^3): at n = 2000 about 10^10 flops, seconds per frame on one core. Below
 # it (the benchmark's h = 2 mesh: n = 710) the dense path is simply the right one and says nothing;
@@ -291,26 +288,6 @@ class SparseInformation:
 
 def symmetric_part(A: sp.spmatrix) -> sp.csr_matrix:
     return (0.5 * (A + A.T)).tocsr()
-
-
-def factor_positive_definite(S: sp.spmatrix) -> spla.SuperLU:
-    """Sparse LU of the symmetric S with a symmetric ordering and diagonal pivots only.
-
-    Raises ``ExistenceError`` unless S > 0 (every pivot positive, rows and columns permuted
-    alike: see the module docstring).
-    """
-    try:
-        lu = spla.splu(
-            sp.csc_matrix(S), permc_spec=ORDERING, diag_pivot_thresh=0.0, options={"SymmetricMode": True}
-        )
-    except RuntimeError as error:
-        raise ExistenceError(f"the theta Schur complement is singular ({error})") from None
-    if not np.array_equal(lu.perm_r, lu.perm_c):
-        raise ExistenceError("the theta Schur complement needed an off-diagonal pivot: it is not positive definite")
-    pivots = lu.U.diagonal()
-    if not np.all(pivots > 0):
-        raise ExistenceError(f"the theta Schur complement has {np.count_nonzero(pivots <= 0)} non-positive pivots")
-    return lu
 
 
 def sparse_npfsi_update(z, info: SparseInformation, y, r_inv, error_weight, pattern: IncidencePattern, *, q_form="information"):

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.identify.bridge import NewmarkBridge
-from stages.identify.modal import contract_modal_forces, mass_modes, modal_coefficients, mode_element_stiffness
-from stages.identify.problem import IdentificationProblem
+from elastomap.stages.identify.bridge import NewmarkBridge
+from elastomap.stages.identify.modal import contract_modal_forces, mass_modes, modal_coefficients, mode_element_stiffness
+from elastomap.stages.identify.problem import IdentificationProblem
 
 
 def output_error_normal_equations(

@@ -54,7 +54,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from stages.fem.mesh import Mesh, unique_edges
+from elastomap.stages.fem.mesh import Mesh, unique_edges
 
 PRIORS = ("none", "smooth", "tv")
 INITIAL_STATES = ("measured", "rest")

@@ -38,7 +38,7 @@ from typing import Callable
 import numpy as np
 import scipy.sparse as sp
 
-from stages.fem.assembly import ElasticModel
+from elastomap.stages.fem.assembly import ElasticModel
 
 GAUSS_POINTS = 8
 

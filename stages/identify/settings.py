@@ -5,8 +5,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from stages.identify.problem import IdentificationProblem, estimate_noise_std
-from stages.names import METHODS  # noqa: F401  (re-exported: the identifiers' names)
+from elastomap.stages.identify.problem import IdentificationProblem, estimate_noise_std
+from elastomap.stages.names import METHODS  # noqa: F401  (re-exported: the identifiers' names)
 
 # What the output-error fit and the spatial prior need to work, made their defaults: the model's
 # motion started from the first frame's noisy displacement strains it with noise that nu = 0.49

@@ -53,13 +53,13 @@ import numpy as np
 import scipy.linalg as la
 import scipy.sparse.linalg as spla
 
-from stages.fem.assembly import ElasticModel, pressure_load
-from stages.fem.mesh import boundary_edges, edges_within
-from stages.identify.ls import pseudo_inverse
-from stages.identify.ls_regularised import DAMPING_START, STEP_TOLERANCE, damped_step
-from stages.identify.priors import error_std
-from stages.identify.problem import estimate_noise_std
-from stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate
+from elastomap.stages.fem.assembly import ElasticModel, pressure_load
+from elastomap.stages.fem.mesh import boundary_edges, edges_within
+from elastomap.stages.identify.linalg import pseudo_inverse
+from elastomap.stages.identify.ls_regularised import DAMPING_START, STEP_TOLERANCE, damped_step
+from elastomap.stages.identify.priors import error_std
+from elastomap.stages.identify.problem import estimate_noise_std
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate
 
 MODES = ("pressure", "boundary")
 
@@ -391,7 +391,8 @@ def gram(H: np.ndarray) -> np.ndarray:
 
 def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, progress) -> IdentificationResult:
     """EKF and NPFSI in information form (see the module docstring)."""
-    from stages.identify.npfsi import ExistenceError, existence_failure
+    from elastomap.stages.identify.filtering import existence_failure
+    from elastomap.stages.identify.linalg import ExistenceError
 
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)

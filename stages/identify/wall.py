@@ -10,10 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.fem.assembly import ElasticModel
-from stages.fem.mesh import Mesh
-from stages.identify.settings import IdentificationResult, IdentifierSettings
-from stages.identify.static import identify_static, pressure_problem
+from elastomap.stages.fem.assembly import ElasticModel
+from elastomap.stages.fem.mesh import Mesh
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings
+from elastomap.stages.identify.static import identify_static, pressure_problem
 
 MYOCARDIUM_DENSITY_KG_MM3 = 1.05e-6
 # The measurement noise is estimated from 4th temporal differences (problem.estimate_noise_std): 6 frames at least.

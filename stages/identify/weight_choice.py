@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages.identify.priors import log_evidence
+from elastomap.stages.identify.priors import log_evidence
 
 # W scales the prior so that a neighbour difference is held to prior_std theta0 / sqrt(W) (``priors``):
 # at theta0 = 75 kPa, prior_std 0.5, W = 10^4 holds it to 0.4 kPa (the moduli nearly one level),

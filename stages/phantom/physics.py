@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.fem.assembly import ElasticModel, pressure_load, rayleigh_damping
-from stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, circle_projection, edges_within, to_quadratic
-from stages.fem.solvers import newmark_average_acceleration
-from stages.phantom.anatomy import ENDO_RADIUS_MM, EPI_RADIUS_MM  # noqa: F401  (re-exported)
+from elastomap.stages.fem.assembly import ElasticModel, pressure_load, rayleigh_damping
+from elastomap.stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, circle_projection, edges_within, to_quadratic
+from elastomap.stages.fem.solvers import newmark_average_acceleration
+from elastomap.stages.phantom.anatomy import ENDO_RADIUS_MM, EPI_RADIUS_MM  # noqa: F401  (re-exported)
 
 NORMAL_KPA = 75.0
 POISSON = 0.47

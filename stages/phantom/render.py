@@ -22,7 +22,7 @@ from matplotlib.path import Path
 from matplotlib.tri import Triangulation
 from scipy import ndimage
 
-from stages.conventions import nodal_to_xy
+from elastomap.stages.conventions import nodal_to_xy
 
 # Sub-triangles of a 6-node triangle [v0, v1, v2, m01, m12, m20]: the three corner triangles
 # and the middle one, each counter-clockwise when the parent is.
