@@ -18,6 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator, PercentFormatter
 from skimage import measure
 
+from elastomap.stages.conventions import pixel_spacing
 from elastomap.stages.report import POORLY_IDENTIFIED, infarct_in_wall
 
 OVERLAY_FIGSIZE = (7.0, 5.6)  # inches; at OVERLAY_DPI: 700 x 560 px
@@ -60,13 +61,6 @@ def scores_text(scores: dict | None, skipped: str | None = None) -> str:
     if scores.get("ratio_true") is not None:
         text += f" (true {scores['ratio_true']:.2f})"
     return text
-
-
-def _spacing(spacing_mm) -> tuple[float, float]:
-    spacing = np.broadcast_to(np.asarray(spacing_mm, dtype=np.float64), (2,))
-    if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
-        raise ValueError(f"spacing_mm must be two positive lengths (row, column) in mm, got {spacing_mm!r}")
-    return float(spacing[0]), float(spacing[1])
 
 
 def _image(name: str, array, shape=None) -> np.ndarray:
@@ -212,7 +206,7 @@ def write_overlay(path, magnitude, spacing_mm, stiffness_map, *, infarct_mask=No
     -------
     path : Path
     """
-    spacing = _spacing(spacing_mm)
+    spacing = pixel_spacing(spacing_mm)
     magnitude = _image("magnitude", magnitude)
     stiffness_map = _image("stiffness_map", stiffness_map, magnitude.shape).astype(np.float64)
     label = stiffness_label(scale, reference_kpa)
@@ -268,7 +262,7 @@ def draw_displacement_arrows(ax, displacement, wall, spacing_mm) -> float:
     magnification : float
         Arrow length / displacement.
     """
-    sy, sx = _spacing(spacing_mm)
+    sy, sx = pixel_spacing(spacing_mm)
     wall = np.asarray(wall, dtype=bool)
     displacement = np.asarray(displacement, dtype=np.float64)
     if displacement.shape != (2, *wall.shape):
@@ -391,7 +385,7 @@ def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement,
     -------
     path : Path
     """
-    spacing = _spacing(spacing_mm)
+    spacing = pixel_spacing(spacing_mm)
     magnitude = _image("magnitude", magnitude)
     shape = magnitude.shape
     wall = _image("wall", wall, shape).astype(bool)
@@ -495,7 +489,7 @@ def write_uncertainty(path, magnitude, spacing_mm, stiffness_map, std_map, *, su
     -------
     path : Path
     """
-    spacing = _spacing(spacing_mm)
+    spacing = pixel_spacing(spacing_mm)
     magnitude = _image("magnitude", magnitude)
     stiffness_map = _image("stiffness_map", stiffness_map, magnitude.shape).astype(np.float64)
     std_map = _image("std_map", std_map, magnitude.shape).astype(np.float64)

@@ -9,15 +9,14 @@ from pathlib import Path
 import numpy as np
 
 from elastomap.pipeline.artifacts import ArtifactStore, fingerprint
-from elastomap.pipeline.config import RUN_DEFAULTS, dump_toml, merge_settings
+from elastomap.pipeline.config import RUN_DEFAULTS, STAGE_NAMES, dump_toml, merge_settings
 from elastomap.pipeline.load import LOAD_OPTIONS, load_study
 from elastomap.pipeline.progress import ProgressBar
 from elastomap.stages.fem.mesh import Mesh
-from elastomap.stages.mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
 from elastomap.stages.segment import SegmentSettings, segment
 from elastomap.stages.track import TrackSettings, track_flow, track_velocity, unwrap_velocity
+from elastomap.stages.wall_mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
 
-STAGES = ("load", "segment", "track", "mesh", "sample", "identify", "report")
 IDENTIFY_KEYS = ("method", "reference_kpa", "poisson", "prior_std", "gamma", "process_std", "passes", "bounds",
                  "prior_length_mm", "model_error", "ls_residual")
 
@@ -37,10 +36,10 @@ class Runner:
         self.status: dict = {}
         self.current = "load"
         start = settings.get("from_stage")
-        self.first_forced = STAGES.index(start) if start else (0 if settings["force"] else len(STAGES))
+        self.first_forced = STAGE_NAMES.index(start) if start else (0 if settings["force"] else len(STAGE_NAMES))
 
     def needs(self, name: str, key: str) -> bool:
-        forced = STAGES.index(name) >= self.first_forced
+        forced = STAGE_NAMES.index(name) >= self.first_forced
         run = forced or not self.store.is_current(name, key)
         if run and not forced and self.settings.get("from_stage") and self.log is not None:
             # `--from` / `stage` promise to reuse what comes before: say when that cannot be kept.
@@ -68,7 +67,7 @@ def run_pipeline(study_path, out, *, log=print, verbose=False, show_progress=Fal
     """
     settings = merge_settings(RUN_DEFAULTS, None, settings)
     until = settings["until"]
-    if settings["from_stage"] and STAGES.index(settings["from_stage"]) > STAGES.index(until):
+    if settings["from_stage"] and STAGE_NAMES.index(settings["from_stage"]) > STAGE_NAMES.index(until):
         raise ValueError(f"--from {settings['from_stage']} comes after --until {until}")
     study_path = Path(study_path)
     check_output_outside(study_path, Path(out))
@@ -100,7 +99,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
                show_progress: bool) -> dict:
     """The stages load .. ``until`` on a loaded study, each reused when current; {stage: 'ran'|'reused'}."""
     store, until = runner.store, settings["until"]
-    stop = STAGES.index(until)
+    stop = STAGE_NAMES.index(until)
     status = runner.status
 
     # Each key folds in the upstream keys, so a stage is current exactly when everything it
@@ -305,14 +304,14 @@ def run_stage(name: str, source, out, *, log=print, verbose=False, show_progress
     """
     source, out = Path(source), Path(out)
     study_json = source / "load" / "study.json"
-    missing = [stage for stage in STAGES[: STAGES.index(name)] if not (source / stage / "stage.json").exists()]
+    missing = [stage for stage in STAGE_NAMES[: STAGE_NAMES.index(name)] if not (source / stage / "stage.json").exists()]
     if missing or not study_json.exists():
-        before = STAGES[STAGES.index(name) - 1] if name != "load" else "load"
+        before = STAGE_NAMES[STAGE_NAMES.index(name) - 1] if name != "load" else "load"
         raise FileNotFoundError(f"{source} lacks the stage(s) {', '.join(missing or ['load'])} that {name} needs: "
                                 f"run `elastomap run STUDY --out {source} --until {before}` first")
     if source.resolve() != out.resolve():
         out.mkdir(parents=True, exist_ok=True)
-        for stage in STAGES[: STAGES.index(name)]:
+        for stage in STAGE_NAMES[: STAGE_NAMES.index(name)]:
             if (source / stage / "stage.json").exists():
                 shutil.copytree(source / stage, out / stage, dirs_exist_ok=True)
     study = json.loads(study_json.read_text())["source"]
@@ -379,7 +378,7 @@ def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
     labels = {"scale": record["scale"], "reference_kpa": reference_kpa}
     report = {"method": record["method"], "n_nodes": mesh.n_nodes, "n_elements": mesh.n_elements,
               "E_kpa": modulus_summary(E), "scale": record["scale"],
-              "stages": {name: store.seconds(name) for name in STAGES[:-1]},
+              "stages": {name: store.seconds(name) for name in STAGE_NAMES[:-1]},
               "diverged": record["diagnostics"]["diverged"], "reason": record["diagnostics"]["reason"],
               "warnings": list(record.get("data_warnings", []))}
     truth_path = study_path / "truth" / "youngs_modulus.npy"

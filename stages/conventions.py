@@ -17,6 +17,14 @@ import numpy as np
 DOFS_PER_NODE = 2
 
 
+def pixel_spacing(spacing_mm) -> tuple[float, float]:
+    """(row, column) pixel spacing in mm from one number or two; ValueError unless both are positive."""
+    spacing = np.broadcast_to(np.asarray(spacing_mm, dtype=np.float64), (2,))
+    if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
+        raise ValueError(f"spacing_mm must be two positive lengths (row, column) in mm, got {spacing_mm!r}")
+    return float(spacing[0]), float(spacing[1])
+
+
 def node_dofs(nodes: np.ndarray) -> np.ndarray:
     """Interleaved degrees of freedom of the given nodes.
 

@@ -17,17 +17,13 @@ import numpy as np
 from scipy import ndimage, stats
 from skimage.filters import threshold_otsu
 
+from elastomap.stages.conventions import pixel_spacing
+from elastomap.stages.fem.mesh import barycentric, signed_areas
+
 # Barycentric coordinates are dimensionless: a pixel centre on an element's edge is inside it.
 _EDGE_TOLERANCE = 1e-9
 # Relative posterior std (std / E) above which an element counts as poorly identified.
 POORLY_IDENTIFIED = 0.5
-
-
-def _spacing(spacing_mm) -> tuple[float, float]:
-    spacing = np.broadcast_to(np.asarray(spacing_mm, dtype=np.float64), (2,))
-    if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
-        raise ValueError(f"spacing_mm must be two positive lengths (row, column) in mm, got {spacing_mm!r}")
-    return float(spacing[0]), float(spacing[1])
 
 
 def rasterize_elements(nodes, triangles, values, shape, spacing_mm) -> np.ndarray:
@@ -72,17 +68,15 @@ def rasterize_elements(nodes, triangles, values, shape, spacing_mm) -> np.ndarra
     if len(shape) != 2 or min(shape) < 0:
         raise ValueError(f"shape must be (H, W), got {shape!r}")
     H, W = int(shape[0]), int(shape[1])
-    sy, sx = _spacing(spacing_mm)
+    sy, sx = pixel_spacing(spacing_mm)
 
     image = np.full((H, W), np.nan, dtype=np.float32)
     if len(triangles) == 0 or H == 0 or W == 0:
         return image
     p = nodes[triangles[:, :3]]  # (Ne, 3, 2)
-    d1 = p[:, 1] - p[:, 0]
-    d2 = p[:, 2] - p[:, 0]
-    det = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]  # twice the signed area
-    if np.any(det == 0):
-        raise ValueError(f"triangles holds {int(np.sum(det == 0))} degenerate (zero-area) elements")
+    degenerate = signed_areas(nodes, triangles[:, :3]) == 0
+    if np.any(degenerate):
+        raise ValueError(f"triangles holds {int(np.sum(degenerate))} degenerate (zero-area) elements")
 
     # Candidate pixels: those whose centre lies in each element's bounding box.
     lo, hi = p.min(axis=1), p.max(axis=1)
@@ -97,10 +91,7 @@ def rasterize_elements(nodes, triangles, values, shape, spacing_mm) -> np.ndarra
     cols = c0[element] + local % n_cols[element]
     rows = r0[element] + local // n_cols[element]
 
-    q = np.column_stack([cols * sx, rows * sy]) - p[element, 0]
-    l1 = (q[:, 0] * d2[element, 1] - q[:, 1] * d2[element, 0]) / det[element]
-    l2 = (d1[element, 0] * q[:, 1] - d1[element, 1] * q[:, 0]) / det[element]
-    inside = (l1 >= -_EDGE_TOLERANCE) & (l2 >= -_EDGE_TOLERANCE) & (1.0 - l1 - l2 >= -_EDGE_TOLERANCE)
+    inside = np.all(barycentric(p[element], np.column_stack([cols * sx, rows * sy])) >= -_EDGE_TOLERANCE, axis=1)
 
     owner = np.full(H * W, len(triangles), dtype=np.int64)
     np.minimum.at(owner, rows[inside] * W + cols[inside], element[inside])
@@ -147,7 +138,7 @@ def _remote_wall(wall, infarct, spacing_mm, remote_distance_mm) -> np.ndarray:
     if not infarct.any():
         return wall.copy()
     # Distance (mm) from each pixel centre to the nearest infarct pixel centre, 0 inside the infarct.
-    distance = ndimage.distance_transform_edt(~infarct, sampling=_spacing(spacing_mm))
+    distance = ndimage.distance_transform_edt(~infarct, sampling=pixel_spacing(spacing_mm))
     return wall & (distance > remote_distance_mm)
 
 

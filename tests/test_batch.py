@@ -11,8 +11,8 @@ from distributed import Client
 
 from elastomap.pipeline.batch import Task, count_slices, local_cluster, run_batch, run_task, worker_thread_environment
 from elastomap.pipeline.cli import main
+from elastomap.pipeline.config import STAGE_NAMES
 from elastomap.pipeline.phantom import make_phantom
-from elastomap.pipeline.run import STAGES
 
 SEEDS = (1, 2, 3)
 BROKEN = "study-2"
@@ -54,7 +54,7 @@ def cluster():
 
 
 def stage_mtimes(run: Path) -> dict:
-    return {stage: (run / stage / "stage.json").stat().st_mtime_ns for stage in STAGES}
+    return {stage: (run / stage / "stage.json").stat().st_mtime_ns for stage in STAGE_NAMES}
 
 
 @pytest.mark.slow
@@ -67,7 +67,7 @@ def test_a_broken_study_fails_alone_naming_the_missing_key_and_the_others_report
         assert row["error"] == "" and row["method"] == "npfsi" and row["scale"] == "absolute"
         assert 0.5 < row["auc"] <= 1.0 and 0.0 <= row["dice"] <= 1.0
         assert row["ratio_true"] == pytest.approx(3.0) and row["ratio"] > 1.0 and row["median_kpa"] > 0
-        assert row["seconds"] > 0 and row["ran"].split() == list(STAGES)
+        assert row["seconds"] > 0 and row["ran"].split() == list(STAGE_NAMES)
         # Each study's run folder is what `elastomap run` writes.
         assert Path(row["out"]) == root / row["study"]
         assert (root / row["study"] / "report" / "report.json").exists() and (root / row["study"] / "run.toml").exists()

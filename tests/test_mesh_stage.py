@@ -8,7 +8,8 @@ import pytest
 from skimage.draw import disk
 
 from elastomap.pipeline.export import write_vtu
-from elastomap.stages.mesh import (
+from elastomap.stages.phantom.physics import PhantomGeometry, ring_mesh
+from elastomap.stages.wall_mesh import (
     MeshSettings,
     contours_from_mask,
     distance_to_polygon,
@@ -16,7 +17,6 @@ from elastomap.stages.mesh import (
     label_regions,
     mesh_wall,
 )
-from elastomap.stages.phantom.physics import PhantomGeometry, ring_mesh
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "phantom_default"
 

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from skimage.draw import disk
 
-from elastomap.stages.mesh import contours_from_mask, mesh_wall
 from elastomap.stages.sample import sample_kinematics
+from elastomap.stages.wall_mesh import contours_from_mask, mesh_wall
 
 
 def ring_wall(size=96):

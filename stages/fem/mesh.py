@@ -94,6 +94,18 @@ def signed_areas(nodes: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return 0.5 * (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
 
 
+def barycentric(corners: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates (K, 3) of points (K, 2) in the triangles with corners (K, 3, 2), one
+    triangle per point (none degenerate); a point is inside where all three are >= 0."""
+    d1 = corners[:, 1] - corners[:, 0]
+    d2 = corners[:, 2] - corners[:, 0]
+    q = points - corners[:, 0]
+    det = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    l1 = (q[:, 0] * d2[:, 1] - q[:, 1] * d2[:, 0]) / det
+    l2 = (d1[:, 0] * q[:, 1] - d1[:, 1] * q[:, 0]) / det
+    return np.column_stack([1.0 - l1 - l2, l1, l2])
+
+
 def rectangle_mesh(width: float, height: float, h: float) -> Mesh:
     """Structured mesh of [0, width] x [0, height] with nodes every ``h``.
 

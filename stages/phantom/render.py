@@ -23,6 +23,7 @@ from matplotlib.tri import Triangulation
 from scipy import ndimage
 
 from elastomap.stages.conventions import nodal_to_xy
+from elastomap.stages.fem.mesh import barycentric, signed_areas
 
 # Sub-triangles of a 6-node triangle [v0, v1, v2, m01, m12, m20]: the three corner triangles
 # and the middle one, each counter-clockwise when the parent is.
@@ -54,13 +55,6 @@ def split_quadratic(elements: np.ndarray) -> np.ndarray:
     if not np.issubdtype(elements.dtype, np.integer):
         raise ValueError(f"elements must be integer node indices, got dtype {elements.dtype}")
     return elements[:, _SUB_TRIANGLES].reshape(-1, 3).astype(np.int64)
-
-
-def _signed_areas(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    p = points[triangles]
-    d1 = p[:, 1] - p[:, 0]
-    d2 = p[:, 2] - p[:, 0]
-    return 0.5 * (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
 
 
 def locate(points: np.ndarray, triangles: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -102,14 +96,7 @@ def locate(points: np.ndarray, triangles: np.ndarray, query: np.ndarray) -> tupl
     tri = Triangulation(points[:, 0], points[:, 1], triangles)
     found = np.asarray(tri.get_trifinder()(query[:, 0], query[:, 1]), dtype=np.int64)
     inside = found >= 0
-    p = points[triangles[found[inside]]]  # (K, 3, 2)
-    d1 = p[:, 1] - p[:, 0]
-    d2 = p[:, 2] - p[:, 0]
-    q = query[inside] - p[:, 0]
-    det = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
-    l1 = (q[:, 0] * d2[:, 1] - q[:, 1] * d2[:, 0]) / det
-    l2 = (d1[:, 0] * q[:, 1] - d1[:, 1] * q[:, 0]) / det
-    weights[inside] = np.column_stack([1.0 - l1 - l2, l1, l2])
+    weights[inside] = barycentric(points[triangles[found[inside]]], query[inside])
     return found, weights
 
 
@@ -539,7 +526,7 @@ def render_frames(
             raise ValueError(f"E_element must have shape ({len(elements)},), got {E_element.shape}")
     triangles = split_quadratic(elements) if elements.shape[1] == 6 else elements
     per_element = 4 if elements.shape[1] == 6 else 1
-    if np.any(_signed_areas(nodes, triangles) <= 0):
+    if np.any(signed_areas(nodes, triangles) <= 0):
         raise ValueError("elements must be counter-clockwise with positive area at the reference nodes")
 
     size, h, s = int(settings.size), float(settings.spacing_mm), int(settings.supersample)
