@@ -31,13 +31,13 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from elastomap.stages.identify.filtering import DEFAULT_PASSES, TV_PASSES, regressor_motion, transition
+from elastomap.stages.identify.filtering import DEFAULT_PASSES, Diverged, PassStart, filter_passes, regressor_motion, transition
 from elastomap.stages.identify.ls_regularised import choose_prior
 from elastomap.stages.identify.parametrisation import ModulusParametrisation
 from elastomap.stages.identify.priors import error_std, initial_state_prior, parameter_information
 from elastomap.stages.identify.problem import IdentificationProblem
 from elastomap.stages.identify.robust import huber_weights
-from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, measurement_noise
 
 
 def ekf_predict(P: np.ndarray, Jx: np.ndarray, Jt: np.ndarray, Qx: np.ndarray) -> np.ndarray:
@@ -78,7 +78,7 @@ def ekf_update(z: np.ndarray, P: np.ndarray, y: np.ndarray, R: np.ndarray):
 def identify_ekf(
     problem: IdentificationProblem, settings: IdentifierSettings, *, progress=None, prior: PriorChoice | None = None
 ) -> IdentificationResult:
-    nf, ne = problem.n_free, problem.n_elements
+    nf = problem.n_free
     nx = 2 * nf
     sigma_u, sigma_v = measurement_noise(problem, settings)
     R = np.concatenate([np.full(nf, sigma_u**2), np.full(nf, sigma_v**2)])
@@ -87,52 +87,42 @@ def identify_ekf(
     lo, hi = param.bounds(settings.bounds)
     x0, P0x = initial_state_prior(problem, settings, R)
     prior = prior or choose_prior(problem, settings)
-    weight, weight_info, tv_start = prior.weight, prior.diagnostics, prior.estimate
-    tv = settings.prior == "tv"
-    theta = np.full(ne, float(settings.theta0))
-    history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": [sigma_u, sigma_v], "negative_updates": 0}
-    if weight is not None:
-        diagnostics.update(weight_info)
+    if prior.weight is not None:
+        diagnostics.update(prior.diagnostics)
     downweighted = []
-    P = None
-    passes = settings.passes or (TV_PASSES if tv else DEFAULT_PASSES)
-    for p in range(passes):
-        # TV passes are IRLS: restart at the prior mean with weights from the latest estimate.
-        start = np.full(ne, float(settings.theta0)) if tv else theta
-        Q0 = param.information(parameter_information(problem.model.mesh, settings, weight, (theta if p else tv_start) if tv else None))
-        z = np.concatenate([x0, param.parameter(start)])
+    P = Q0 = motion = None
+
+    def begin_pass(start: PassStart) -> np.ndarray:
+        nonlocal P, Q0, motion
+        Q0 = param.information(parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at))
         P = la.block_diag(np.diag(P0x), la.inv(Q0.toarray()))
-        motion = regressor_motion(problem, settings, x0, tv_start if p == 0 and tv_start is not None else theta)
-        for k in range(problem.n_frames - 1):
-            x_pred, Jx, Jt = transition(problem, k, np.concatenate([z[:nx], param.modulus(z[nx:])]), settings.substeps,
-                                        motion)
-            z = np.concatenate([x_pred, z[nx:]])
-            P = ekf_predict(P, Jx, Jt * param.slope(z[nx:]), Qx)
-            y = problem.measurement(k + 1)
-            R_k = R
-            if settings.robust:
-                w = huber_weights(y - z[:nx], np.sqrt(np.diag(P)[:nx] + R))
-                downweighted.append(float(np.mean(w < 1)))
-                R_k = R / w
-            try:
-                z, P = ekf_update(z, P, y, R_k)
-            except la.LinAlgError:
-                diagnostics.update(diverged=True, reason=f"innovation covariance lost positive definiteness at frame {k + 1}")
-                break
-            diagnostics["negative_updates"] += int(not settings.log_modulus and z[nx:].min() <= 0)
-            z[nx:] = np.clip(z[nx:], lo, hi)
-            reason = check_estimate(z, k + 1, p)
-            if reason:
-                diagnostics.update(diverged=True, reason=reason)
-                break
-            history.append(param.modulus(z[nx:]))
-            if progress is not None:
-                progress(len(history), passes * (problem.n_frames - 1))
-        if diagnostics["diverged"]:
-            break
-        theta = param.modulus(z[nx:])
-    E = history[-1] if history else theta
+        motion = regressor_motion(problem, settings, x0, start.reference)
+        return np.concatenate([x0, param.parameter(start.start)])
+
+    def update(k: int, z: np.ndarray, pass_index: int) -> np.ndarray:
+        nonlocal P
+        x_pred, Jx, Jt = transition(problem, k, np.concatenate([z[:nx], param.modulus(z[nx:])]), settings.substeps, motion)
+        z = np.concatenate([x_pred, z[nx:]])
+        P = ekf_predict(P, Jx, Jt * param.slope(z[nx:]), Qx)
+        y = problem.measurement(k + 1)
+        R_k = R
+        if settings.robust:
+            w = huber_weights(y - z[:nx], np.sqrt(np.diag(P)[:nx] + R))
+            downweighted.append(float(np.mean(w < 1)))
+            R_k = R / w
+        try:
+            z, P = ekf_update(z, P, y, R_k)
+        except la.LinAlgError:
+            raise Diverged(f"innovation covariance lost positive definiteness at frame {k + 1}") from None
+        return z
+
+    run = filter_passes(problem, settings, prior, diagnostics, default_passes=DEFAULT_PASSES,
+                        frames=range(problem.n_frames - 1), frame_label=1, begin_pass=begin_pass, update=update,
+                        modulus=param.modulus, bounds=(lo, hi), count_negative=not settings.log_modulus,
+                        progress=progress)
+    history, z, start = run.history, run.z, run.last.start
+    E = history[-1] if history else start
     std = posterior_std = None
     if P is not None:
         std = param.modulus_std(param.parameter(E), error_std(P[nx:, nx:], Q0.toarray(), z[nx:] - param.parameter(start)))

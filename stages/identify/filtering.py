@@ -2,11 +2,15 @@
 Jacobian blocks, the motion their regressor is evaluated on, and the existence failure's message."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Callable
+
 import numpy as np
 
 from elastomap.stages.identify.bridge import NewmarkBridge, model_motion
 from elastomap.stages.identify.modal import modal_transition
 from elastomap.stages.identify.problem import IdentificationProblem
+from elastomap.stages.identify.settings import check_estimate
 
 DEFAULT_PASSES = 1  # the paper's single pass over the frames
 # IRLS passes of the TV prior (measured before the first pass took the LS estimate's edge weights:
@@ -39,3 +43,89 @@ def regressor_motion(problem: IdentificationProblem, settings, x0: np.ndarray, r
         return None
     return model_motion(problem, reference, x0, settings.substeps)
 
+
+
+class Diverged(Exception):
+    """A filter's update failed at a frame; the message is the diagnostics' ``reason``."""
+
+
+@dataclass(frozen=True)
+class PassStart:
+    """How a pass over the frames starts.
+
+    Attributes
+    ----------
+    index : int
+        The pass, from 0.
+    start : ndarray, shape (Ne,)
+        The moduli the pass starts from, kPa: the prior's mean (theta0) for a restarting TV pass,
+        else the previous pass's estimate.
+    tv_weights_at : ndarray, shape (Ne,), or None
+        The estimate the TV edge weights are taken at (the first pass: the LS estimate that chose
+        W, where there is one); None for the other priors.
+    reference : ndarray, shape (Ne,)
+        The estimate the regressor's model motion is simulated at (``regressor_motion``).
+    """
+
+    index: int
+    start: np.ndarray
+    tv_weights_at: np.ndarray | None
+    reference: np.ndarray
+
+
+@dataclass
+class Passes:
+    """What ``filter_passes`` produced: the estimate after each update (kPa), the last pass's start
+    (``PassStart``) and the filter's last state vector."""
+
+    history: list
+    last: PassStart
+    z: np.ndarray
+
+
+def filter_passes(problem: IdentificationProblem, settings, prior, diagnostics: dict, *, default_passes: int,
+                  frames: range, begin_pass: Callable, update: Callable, modulus: Callable = np.copy,
+                  frame_label: int = 0, bounds: tuple | None = None, count_negative: bool = False,
+                  restart_tv: bool = True, progress=None) -> Passes:
+    """The passes over the frames that every filter makes, around its own predict and update.
+
+    For each pass ``begin_pass(PassStart) -> z`` sets the filter up and returns its state vector
+    (the moduli, in the filter's parametrisation, last: ``z[-Ne:]``); for each frame k of ``frames``
+    ``update(k, z, pass_index) -> z`` predicts and updates, raising ``Diverged`` when it cannot. After each
+    update this counts a non-positive modulus (``count_negative``), projects the moduli onto
+    ``bounds`` (lo, hi) where given, stops on a non-finite estimate (frame ``k + frame_label`` in the
+    message), records ``modulus(z[-Ne:])`` in kPa and reports progress. TV passes are IRLS: with
+    ``restart_tv`` each restarts at theta0 with the TV weights of the latest estimate. A divergence
+    ends all passes, with ``diverged`` and ``reason`` in ``diagnostics``.
+    """
+    ne = problem.n_elements
+    tv = settings.prior == "tv"
+    passes = settings.passes or (TV_PASSES if tv else default_passes)
+    theta = np.full(ne, float(settings.theta0))
+    history, z = [], None
+    for p in range(passes):
+        start = np.full(ne, float(settings.theta0)) if tv and restart_tv else theta
+        first_reference = prior.estimate if p == 0 and prior.estimate is not None else theta
+        last = PassStart(p, start, (theta if p else prior.estimate) if tv else None, first_reference)
+        z = begin_pass(last)
+        for k in frames:
+            try:
+                z = update(k, z, p)
+            except Diverged as error:
+                diagnostics.update(diverged=True, reason=str(error))
+                break
+            if count_negative:
+                diagnostics["negative_updates"] += int(z[-ne:].min() <= 0)
+            if bounds is not None:
+                z[-ne:] = np.clip(z[-ne:], *bounds)
+            reason = check_estimate(z, k + frame_label, p)
+            if reason:
+                diagnostics.update(diverged=True, reason=reason)
+                break
+            history.append(modulus(z[-ne:]))
+            if progress is not None:
+                progress(len(history), passes * len(frames))
+        if diagnostics["diverged"]:
+            break
+        theta = modulus(z[-ne:])
+    return Passes(history, last, z)

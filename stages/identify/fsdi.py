@@ -29,10 +29,11 @@ import numpy as np
 import scipy.linalg as la
 
 from elastomap.stages.identify.equation_error import linearised_rows
+from elastomap.stages.identify.filtering import Diverged, PassStart, filter_passes
 from elastomap.stages.identify.ls_regularised import choose_prior
 from elastomap.stages.identify.priors import parameter_information
 from elastomap.stages.identify.problem import DiscreteForm, IdentificationProblem
-from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, measurement_noise
 
 DEFAULT_PASSES = 4
 
@@ -62,33 +63,31 @@ def identify_fsdi(
 ) -> IdentificationResult:
     form = DiscreteForm.build(problem)
     prior = prior or choose_prior(problem, settings)
-    weight, weight_info, tv_start = prior.weight, prior.diagnostics, prior.estimate
-    theta = np.full(problem.n_elements, float(settings.theta0))
-    history = []
     diagnostics = {"diverged": False, "reason": ""}
-    if weight is not None:
-        diagnostics.update(weight_info)
-    passes = settings.passes or DEFAULT_PASSES
-    for p in range(passes):
-        Sigma = fsdi_prior_information(problem, settings, weight, (theta if p else tv_start) if settings.prior == "tv" else None)
-        for k in range(problem.n_frames - 1):
-            if settings.quadrature == "model" and np.any(theta <= 0):
-                diagnostics.update(diverged=True, reason=f"non-positive modulus at frame {k} of pass {p + 1}")
-                break
-            J, r = linearised_rows(form, k, theta, settings)
-            try:
-                Sigma, theta = fsdi_step(Sigma, theta, J, r, settings.gamma)
-            except la.LinAlgError:
-                diagnostics.update(diverged=True, reason=f"existence condition Sigma > 0 failed at frame {k + 1}")
-                break
-            reason = check_estimate(theta, k + 1, p)
-            if reason:
-                diagnostics.update(diverged=True, reason=reason)
-                break
-            history.append(theta.copy())
-            if progress is not None:
-                progress(len(history), passes * (problem.n_frames - 1))
-        if diagnostics["diverged"]:
-            break
-    E = history[-1] if history else theta
+    if prior.weight is not None:
+        diagnostics.update(prior.diagnostics)
+    Sigma = None
+
+    def begin_pass(start: PassStart) -> np.ndarray:
+        nonlocal Sigma
+        Sigma = fsdi_prior_information(problem, settings, prior.weight, start.tv_weights_at)
+        return start.start.copy()
+
+    def update(k: int, theta: np.ndarray, pass_index: int) -> np.ndarray:
+        nonlocal Sigma
+        if settings.quadrature == "model" and np.any(theta <= 0):
+            raise Diverged(f"non-positive modulus at frame {k} of pass {pass_index + 1}")
+        J, r = linearised_rows(form, k, theta, settings)
+        try:
+            Sigma, theta = fsdi_step(Sigma, theta, J, r, settings.gamma)
+        except la.LinAlgError:
+            raise Diverged(f"existence condition Sigma > 0 failed at frame {k + 1}") from None
+        return theta
+
+    # FSDI's passes continue from the previous estimate, TV or not: its prior carries no mean.
+    run = filter_passes(problem, settings, prior, diagnostics, default_passes=DEFAULT_PASSES,
+                        frames=range(problem.n_frames - 1), frame_label=1, begin_pass=begin_pass, update=update,
+                        restart_tv=False, progress=progress)
+    history = run.history
+    E = history[-1] if history else run.last.start
     return IdentificationResult("fsdi", E, np.array(history), diagnostics, settings.to_dict())

@@ -71,7 +71,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from elastomap.stages.identify.filtering import DEFAULT_PASSES, TV_PASSES, existence_failure, regressor_motion
+from elastomap.stages.identify.filtering import DEFAULT_PASSES, Diverged, PassStart, existence_failure, filter_passes, regressor_motion
 from elastomap.stages.identify.filtering import transition as model_transition
 from elastomap.stages.identify.linalg import ExistenceError
 from elastomap.stages.identify.ls_regularised import choose_prior
@@ -79,7 +79,7 @@ from elastomap.stages.identify.parametrisation import ModulusParametrisation
 from elastomap.stages.identify.priors import error_std, initial_state_prior, parameter_information
 from elastomap.stages.identify.problem import DiscreteForm, IdentificationProblem
 from elastomap.stages.identify.robust import huber_weights
-from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, measurement_noise
 
 
 def marginal_information_gain(Sigma: np.ndarray, R_inv: np.ndarray) -> np.ndarray:
@@ -181,64 +181,53 @@ def identify_npfsi(
     free_inverse = lambda X: inverse_free_transition(X, form.phi_dt, form.decay_dt, nf)  # noqa: E731
     x0, P0x = initial_state_prior(problem, settings, R)
     prior = prior or choose_prior(problem, settings)
-    weight, weight_info, tv_start = prior.weight, prior.diagnostics, prior.estimate
-    tv = settings.prior == "tv"
-    theta = np.full(ne, float(settings.theta0))
-    history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": [sigma_u, sigma_v], "path": "dense",
                    "negative_updates": 0}
-    if weight is not None:
-        diagnostics.update(weight_info)
+    if prior.weight is not None:
+        diagnostics.update(prior.diagnostics)
     downweighted = []
-    factor = None
-    passes = settings.passes or (TV_PASSES if tv else DEFAULT_PASSES)
-    for p in range(passes):
-        # TV passes are IRLS: restart at the prior mean with weights from the latest estimate.
-        start = np.full(ne, float(settings.theta0)) if tv else theta
-        Q0 = param.information(parameter_information(problem.model.mesh, settings, weight, (theta if p else tv_start) if tv else None))
-        z = np.concatenate([x0, param.parameter(start)])
+    factor = Sigma = Sigma_post = Q0 = motion = None
+
+    def begin_pass(start: PassStart) -> np.ndarray:
+        nonlocal Sigma, Q0, motion
+        Q0 = param.information(parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at))
         Sigma = la.block_diag(np.diag(1.0 / P0x), Q0.toarray())
-        motion = regressor_motion(problem, settings, x0, tv_start if p == 0 and tv_start is not None else theta)
-        for k in range(problem.n_frames):
-            y = problem.measurement(k)
-            R_inv_k = R_inv
-            if settings.robust:
-                P_xx = la.cho_solve(la.cho_factor(Sigma), np.eye(len(z), nx))[:nx]
-                w = huber_weights(y - z[:nx], np.sqrt(np.diag(P_xx) + R))
-                downweighted.append(float(np.mean(w < 1)))
-                R_inv_k = R_inv * w
-            try:
-                z, Sigma_post, factor = npfsi_update(z, Sigma, y, R_inv_k, error_weight, q_form=settings.q_form)
-            except ExistenceError:
-                diagnostics.update(diverged=True, reason=existence_failure(k, p))
-                break
-            diagnostics["negative_updates"] += int(not settings.log_modulus and z[nx:].min() <= 0)
-            z[nx:] = np.clip(z[nx:], lo, hi)
-            reason = check_estimate(z, k, p)
-            if reason:
-                diagnostics.update(diverged=True, reason=reason)
-                break
-            history.append(param.modulus(z[nx:]))
-            if progress is not None:
-                progress(len(history), passes * problem.n_frames)
-            if k == problem.n_frames - 1:
-                break
+        motion = regressor_motion(problem, settings, x0, start.reference)
+        return np.concatenate([x0, param.parameter(start.start)])
+
+    def update(k: int, z: np.ndarray, pass_index: int) -> np.ndarray:
+        nonlocal Sigma, Sigma_post, factor
+        if k > 0:  # the prediction from frame k - 1
             modulus = param.modulus(z[nx:])
             if measured:
-                Gamma, u = transitions[k]
+                Gamma, u = transitions[k - 1]
                 z = np.concatenate([form.propagate_free(z[:nx]) + Gamma @ modulus + u, z[nx:]])
                 Sigma = npfsi_predict(Sigma_post, Gamma * param.slope(z[nx:]), W_inv, free_inverse)
             else:
-                x_pred, Jx, Gamma = model_transition(problem, k, np.concatenate([z[:nx], modulus]), settings.substeps,
+                x_pred, Jx, Gamma = model_transition(problem, k - 1, np.concatenate([z[:nx], modulus]), settings.substeps,
                                                      motion)
                 z = np.concatenate([x_pred, z[nx:]])
                 lu = la.lu_factor(Jx)
                 Sigma = npfsi_predict(Sigma_post, Gamma * param.slope(z[nx:]), W_inv,
                                       lambda X: la.lu_solve(lu, X.T, trans=1).T)
-        if diagnostics["diverged"]:
-            break
-        theta = param.modulus(z[nx:])
-    E = history[-1] if history else theta
+        y = problem.measurement(k)
+        R_inv_k = R_inv
+        if settings.robust:
+            P_xx = la.cho_solve(la.cho_factor(Sigma), np.eye(len(z), nx))[:nx]
+            w = huber_weights(y - z[:nx], np.sqrt(np.diag(P_xx) + R))
+            downweighted.append(float(np.mean(w < 1)))
+            R_inv_k = R_inv * w
+        try:
+            z, Sigma_post, factor = npfsi_update(z, Sigma, y, R_inv_k, error_weight, q_form=settings.q_form)
+        except ExistenceError:
+            raise Diverged(existence_failure(k, pass_index)) from None
+        return z
+
+    run = filter_passes(problem, settings, prior, diagnostics, default_passes=DEFAULT_PASSES, frames=range(problem.n_frames),
+                        begin_pass=begin_pass, update=update, modulus=param.modulus, bounds=(lo, hi),
+                        count_negative=not settings.log_modulus, progress=progress)
+    history, start = run.history, run.last.start
+    E = history[-1] if history else start
     std = posterior_std = None
     if factor is not None and not diagnostics["diverged"]:
         cols = np.zeros((nx + ne, ne))

@@ -98,12 +98,12 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from elastomap.stages.identify.filtering import DEFAULT_PASSES, TV_PASSES, existence_failure
+from elastomap.stages.identify.filtering import DEFAULT_PASSES, Diverged, PassStart, existence_failure, filter_passes
 from elastomap.stages.identify.linalg import ExistenceError, factor_positive_definite
 from elastomap.stages.identify.ls_regularised import choose_prior
 from elastomap.stages.identify.priors import parameter_information
 from elastomap.stages.identify.problem import DiscreteForm, IdentificationProblem
-from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate, measurement_noise
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, measurement_noise
 
 # A dense update costs O(n^3): at n = 2000 about 10^10 flops, seconds per frame on one core. Below
 # it (the benchmark's h = 2 mesh: n = 710) the dense path is simply the right one and says nothing;
@@ -456,7 +456,7 @@ def identify_npfsi_sparse(
         raise ValueError(f"the sparse NPFSI needs the structure-keeping settings, but {structure_breaker(settings)}")
     form = DiscreteForm.build(problem)
     pattern = IncidencePattern.build(problem)
-    nf, ne = problem.n_free, problem.n_elements
+    nf = problem.n_free
     nx = 2 * nf
     sigma_u, sigma_v = measurement_noise(problem, settings)
     r_inv = (np.full(nf, sigma_u**-2), np.full(nf, sigma_v**-2))
@@ -467,51 +467,39 @@ def identify_npfsi_sparse(
     else:
         error_weight = settings.error_weight * q0 / settings.gamma**2
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
-    theta = np.full(ne, float(settings.theta0))
-    history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": [sigma_u, sigma_v], "path": "sparse", "negative_updates": 0}
-    factor = None
     prior = prior or choose_prior(problem, settings)
-    weight, weight_info, tv_start = prior.weight, prior.diagnostics, prior.estimate
-    if weight is not None:
-        diagnostics.update(weight_info)
-    tv = settings.prior == "tv"
-    passes = settings.passes or (TV_PASSES if tv else DEFAULT_PASSES)
-    for p in range(passes):
-        # As the dense path: TV passes are IRLS, restarting at theta0 with the latest estimate's weights.
-        start = np.full(ne, float(settings.theta0)) if tv else theta
-        z = np.concatenate([problem.measurement(0), start])
-        Q0 = parameter_information(problem.model.mesh, settings, weight, (theta if p else tv_start) if tv else None)
+    if prior.weight is not None:
+        diagnostics.update(prior.diagnostics)
+    factor = info = None
+
+    def begin_pass(start: PassStart) -> np.ndarray:
+        nonlocal info
+        Q0 = parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at)
         info = initial_information(problem, settings, r_inv, pattern, Q0)
-        for k in range(problem.n_frames):
-            try:
-                z, info, factor = sparse_npfsi_update(
-                    z, info, problem.measurement(k), r_inv, error_weight, pattern, q_form=settings.q_form
-                )
-            except ExistenceError:
-                diagnostics.update(diverged=True, reason=existence_failure(k, p))
-                break
-            diagnostics["negative_updates"] += int(z[nx:].min() <= 0)
-            z[nx:] = np.clip(z[nx:], lo, hi)
-            reason = check_estimate(z, k, p)
-            if reason:
-                diagnostics.update(diverged=True, reason=reason)
-                break
-            history.append(z[nx:].copy())
-            if progress is not None:
-                progress(len(history), passes * problem.n_frames)
-            if k == problem.n_frames - 1:
-                break
-            W_u, W_v, u = form.transition_fields(k)
+        return np.concatenate([problem.measurement(0), start.start])
+
+    def update(k: int, z: np.ndarray, pass_index: int) -> np.ndarray:
+        nonlocal info, factor
+        if k > 0:  # the prediction from frame k - 1
+            W_u, W_v, u = form.transition_fields(k - 1)
             gamma_u = -pattern.scaled_g(problem, W_u, form.inv_mass)
             gamma_v = -pattern.scaled_g(problem, W_v, form.inv_mass)
             g_theta = pattern.stacked(gamma_u, gamma_v) @ z[nx:]
             z = np.concatenate([form.propagate_free(z[:nx]) + g_theta + u, z[nx:]])
             info = sparse_npfsi_predict(info, gamma_u, gamma_v, w_inv, form.phi_dt, form.decay_dt, pattern)
-        if diagnostics["diverged"]:
-            break
-        theta = z[nx:].copy()
-    E = history[-1] if history else theta
+        try:
+            z, info, factor = sparse_npfsi_update(z, info, problem.measurement(k), r_inv, error_weight, pattern,
+                                                  q_form=settings.q_form)
+        except ExistenceError:
+            raise Diverged(existence_failure(k, pass_index)) from None
+        return z
+
+    # As the dense path: TV passes are IRLS, restarting at theta0 with the latest estimate's weights.
+    run = filter_passes(problem, settings, prior, diagnostics, default_passes=DEFAULT_PASSES, frames=range(problem.n_frames),
+                        begin_pass=begin_pass, update=update, bounds=(lo, hi), count_negative=True, progress=progress)
+    history = run.history
+    E = history[-1] if history else run.last.start
     std = None
     if factor is not None and not diagnostics["diverged"]:
         std = np.sqrt(np.clip(inverse_diagonal(factor), 0, None))

@@ -55,11 +55,12 @@ import scipy.sparse.linalg as spla
 
 from elastomap.stages.fem.assembly import ElasticModel, pressure_load
 from elastomap.stages.fem.mesh import boundary_edges, edges_within
-from elastomap.stages.identify.linalg import pseudo_inverse
+from elastomap.stages.identify.filtering import Diverged, PassStart, existence_failure, filter_passes
+from elastomap.stages.identify.linalg import ExistenceError, pseudo_inverse
 from elastomap.stages.identify.ls_regularised import DAMPING_START, STEP_TOLERANCE, damped_step
 from elastomap.stages.identify.priors import error_std
 from elastomap.stages.identify.problem import estimate_noise_std
-from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, check_estimate
+from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate
 
 MODES = ("pressure", "boundary")
 
@@ -340,30 +341,27 @@ def identify_static_fsdi(problem: StaticProblem, settings: IdentifierSettings, *
     # Noise std of a row: K(theta0) applied to white displacement noise, averaged over the rows.
     K = problem.model.stiffness(theta)[rows]
     sigma_row = sigma_u * float(np.sqrt(K.multiply(K).sum(axis=1).mean()))
-    Sigma = (sigma_row / (settings.prior_std * settings.theta0)) ** 2 * np.eye(ne)
-    history, diagnostics = [], {"diverged": False, "reason": "", "noise_std": sigma_u}
-    passes = settings.passes or 1
-    for p in range(passes):
-        if p:
-            Sigma = (sigma_row / (settings.prior_std * settings.theta0)) ** 2 * np.eye(ne)
-        for k in problem.frames:
-            G, R = _equation_rows(problem, k, rows)
-            Sigma = Sigma + (1.0 - settings.gamma**-2) * (G.T @ G)
-            try:
-                factor = la.cho_factor(Sigma)
-            except la.LinAlgError:
-                diagnostics.update(diverged=True, reason=f"existence condition Sigma > 0 failed at frame {k}")
-                break
-            theta = theta - la.cho_solve(factor, G.T @ (G @ theta - R))
-            reason = check_estimate(theta, int(k), p)
-            if reason:
-                diagnostics.update(diverged=True, reason=reason)
-                break
-            history.append(theta.copy())
-            if progress is not None:
-                progress(len(history), passes * len(problem.frames))
-        if diagnostics["diverged"]:
-            break
+    diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u}
+    Sigma = None
+
+    def begin_pass(start: PassStart) -> np.ndarray:
+        nonlocal Sigma
+        Sigma = (sigma_row / (settings.prior_std * settings.theta0)) ** 2 * np.eye(ne)
+        return start.start.copy()
+
+    def update(k: int, theta: np.ndarray, pass_index: int) -> np.ndarray:
+        nonlocal Sigma
+        G, R = _equation_rows(problem, k, rows)
+        Sigma = Sigma + (1.0 - settings.gamma**-2) * (G.T @ G)
+        try:
+            factor = la.cho_factor(Sigma)
+        except la.LinAlgError:
+            raise Diverged(f"existence condition Sigma > 0 failed at frame {k}") from None
+        return theta - la.cho_solve(factor, G.T @ (G @ theta - R))
+
+    run = filter_passes(problem, settings, PriorChoice(None), diagnostics, default_passes=1, frames=problem.frames,
+                        begin_pass=begin_pass, update=update, progress=progress)
+    theta, history = run.z, run.history
     return IdentificationResult("fsdi", theta, np.array(history), diagnostics, settings.to_dict())
 
 
@@ -391,9 +389,6 @@ def gram(H: np.ndarray) -> np.ndarray:
 
 def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, progress) -> IdentificationResult:
     """EKF and NPFSI in information form (see the module docstring)."""
-    from elastomap.stages.identify.filtering import existence_failure
-    from elastomap.stages.identify.linalg import ExistenceError
-
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
     r_inv = 1.0 / (sigma_u**2 * (1.0 + settings.process_std**2))
@@ -401,50 +396,46 @@ def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, p
     prior_information = q0 * spatial_prior_precision(problem.model.mesh.centroids(), settings.prior_length)
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     y = measured_rows(problem)
-    theta = np.full(ne, float(settings.theta0))
-    history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u}
-    factor = None
-    passes = settings.passes or 1
+    factor = Lambda = None
     gain = 1.0
     if method == "npfsi":
         gain = 1.0 - settings.error_weight / settings.gamma**2 if settings.q_form == "information" else 1.0
-    for p in range(passes):
+
+    def begin_pass(start: PassStart) -> np.ndarray:
+        nonlocal Lambda
         Lambda = prior_information.copy()
-        for k in problem.frames:
-            prior = theta.copy()
-            estimate = theta.copy()
-            try:
-                for _ in range(settings.update_iterations):
-                    h, H = StaticModel(problem, estimate).predict(k)
-                    info = Lambda + gain * r_inv * gram(H)
-                    if method == "npfsi" and settings.q_form == "fixed":
-                        info[np.diag_indices(ne)] -= settings.error_weight * q0 / settings.gamma**2
-                    try:
-                        factor = la.cho_factor(info)
-                    except la.LinAlgError:
-                        if method == "npfsi":
-                            raise ExistenceError from None
-                        raise
-                    innovation = y[k] - h - H @ (prior - estimate)
-                    estimate = np.clip(prior + la.cho_solve(factor, r_inv * (H.T @ innovation)), lo, hi)
-            except ExistenceError:
-                diagnostics.update(diverged=True, reason=existence_failure(int(k), p))
-                break
-            except la.LinAlgError:
-                diagnostics.update(diverged=True, reason=f"information matrix lost positive definiteness at frame {k}")
-                break
-            theta = estimate
-            Lambda = 0.5 * (info + info.T)
-            reason = check_estimate(theta, int(k), p)
-            if reason:
-                diagnostics.update(diverged=True, reason=reason)
-                break
-            history.append(theta.copy())
-            if progress is not None:
-                progress(len(history), passes * len(problem.frames))
-        if diagnostics["diverged"]:
-            break
+        return start.start.copy()
+
+    def update(k: int, theta: np.ndarray, pass_index: int) -> np.ndarray:
+        nonlocal factor, Lambda
+        prior = theta.copy()
+        estimate = theta.copy()
+        try:
+            for _ in range(settings.update_iterations):
+                h, H = StaticModel(problem, estimate).predict(k)
+                info = Lambda + gain * r_inv * gram(H)
+                if method == "npfsi" and settings.q_form == "fixed":
+                    info[np.diag_indices(ne)] -= settings.error_weight * q0 / settings.gamma**2
+                try:
+                    factor = la.cho_factor(info)
+                except la.LinAlgError:
+                    if method == "npfsi":
+                        raise ExistenceError from None
+                    raise
+                innovation = y[k] - h - H @ (prior - estimate)
+                estimate = np.clip(prior + la.cho_solve(factor, r_inv * (H.T @ innovation)), lo, hi)
+        except ExistenceError:
+            raise Diverged(existence_failure(int(k), pass_index)) from None
+        except la.LinAlgError:
+            raise Diverged(f"information matrix lost positive definiteness at frame {k}") from None
+        Lambda = 0.5 * (info + info.T)
+        return estimate
+
+    # The estimate is projected onto the bounds inside each linearisation, so the passes need not.
+    run = filter_passes(problem, settings, PriorChoice(None), diagnostics, default_passes=1, frames=problem.frames,
+                        begin_pass=begin_pass, update=update, progress=progress)
+    theta, history = run.z, run.history
     std = None
     if factor is not None and not diagnostics["diverged"]:
         std = error_std(la.cho_solve(factor, np.eye(ne)), prior_information, theta - settings.theta0)
