@@ -22,10 +22,13 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from elastomap.stages.names import METHODS
+from elastomap.stages.wall_settings import WallSettings
 
 STAGE_NAMES = ("load", "segment", "track", "mesh", "sample", "identify", "report")
 # "auto": velocity when the study has phase-contrast velocity, else flow (magnitude-only input).
 TRACKER_NAMES = ("auto", "velocity", "flow", "fused")
+
+_WALL = WallSettings()  # the identify stage's defaults, stated there once
 
 RUN_DEFAULTS: dict = {
     "method": "npfsi",
@@ -35,16 +38,16 @@ RUN_DEFAULTS: dict = {
     "use_mask": False,
     "lv_center": None,
     "truth_motion": False,
-    "reference_kpa": 75.0,
+    "reference_kpa": _WALL.theta0,
     "poisson": 0.47,
-    "prior_std": 0.5,
-    "gamma": 3.0,
-    "process_std": 0.0,
-    "passes": None,
-    "bounds": [0.05, 20.0],
-    "prior_length_mm": 6.0,
-    "model_error": 0.03,
-    "ls_residual": "equation",
+    "prior_std": _WALL.prior_std,
+    "gamma": _WALL.gamma,
+    "process_std": _WALL.process_std,
+    "passes": _WALL.passes,
+    "bounds": list(_WALL.bounds),
+    "prior_length_mm": _WALL.prior_length,
+    "model_error": _WALL.model_error,
+    "ls_residual": _WALL.ls_residual,
     "until": "report",
     "from_stage": None,
     "force": False,

@@ -10,12 +10,15 @@ import pytest
 from elastomap.stages.fem.assembly import ElasticModel, pressure_load
 from elastomap.stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, circle_projection, edges_within, to_quadratic
 from elastomap.stages.fem.solvers import solve_static
-from elastomap.stages.identify.settings import IdentifierSettings
+from elastomap.stages.wall_settings import WallSettings
 from elastomap.stages.identify.static import StaticModel, identify_static, pressure_problem, rigid_modes
 from elastomap.stages.identify.wall import identify_wall
 from elastomap.stages.phantom.physics import remove_rigid_motion
 
 PRESSURE = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
+# The algorithms under the settings these tests were written with (the paper's independent elements,
+# its state noise and wide bounds), not the pipeline's defaults, which the pipeline's tests cover.
+ALGORITHM = {"process_std": 0.1, "prior_length": 0.0, "model_error": 0.02, "bounds": (0.01, 100.0)}
 
 
 def pressurised_ring(order: int):
@@ -78,7 +81,7 @@ def test_the_model_reproduces_the_independent_solution_and_its_tangent_matches_f
 @pytest.mark.parametrize("method", ["ls", "fsdi"])
 def test_equation_error_methods_recover_every_element_from_noise_free_data(ring, method):
     model, E, _, U = ring
-    settings = IdentifierSettings(measurement_std=(1e-6, 1.0), passes=3)
+    settings = WallSettings(**ALGORITHM, measurement_std=(1e-6, 1.0), passes=3)
     result = identify_static(method, pressure_problem(model, U, PRESSURE), settings)
     assert not result.diagnostics["diverged"]
     assert np.max(np.abs(result.E / E - 1)) < 1e-6
@@ -89,7 +92,7 @@ def test_filters_recover_the_regions_from_noise_free_data(ring, method):
     model, E, infarct, U = ring
     # Independent elements and a tight noise level: the iterated update is needed (a single
     # linearisation at theta0 overshoots to the bounds), as the module docstring says.
-    settings = IdentifierSettings(measurement_std=(1e-3, 1.0), update_iterations=3, passes=3)
+    settings = WallSettings(**ALGORITHM, measurement_std=(1e-3, 1.0), update_iterations=3, passes=3)
     result = identify_static(method, pressure_problem(model, U, PRESSURE), settings)
     assert not result.diagnostics["diverged"]
     for region in (infarct, ~infarct):
@@ -100,7 +103,7 @@ def test_filters_recover_the_regions_from_noise_free_data(ring, method):
 def test_output_error_ls_recovers_every_element_from_noise_free_data(ring):
     """Levenberg-Marquardt on the output error converges to the true moduli when the data are exact."""
     model, E, _, U = ring
-    settings = IdentifierSettings(measurement_std=(1e-4, 1.0), prior_std=100.0, ls_residual="output", max_iterations=30)
+    settings = WallSettings(**ALGORITHM, measurement_std=(1e-4, 1.0), prior_std=100.0, ls_residual="output", max_iterations=30)
     result = identify_static("ls", pressure_problem(model, U, PRESSURE), settings)
     assert not result.diagnostics["diverged"] and result.diagnostics["ls_residual"] == "output"
     assert np.max(np.abs(result.E / E - 1)) < 1e-3
@@ -111,7 +114,7 @@ def test_rigid_motion_of_the_heart_does_not_change_the_estimate(ring):
     modes = rigid_modes(model.mesh.nodes)
     moved = U + (modes @ np.array([[0.0, 1.5, -2.0, 0.7, 0.3], [0.0, -0.8, 0.4, 1.1, 2.0],
                                    [0.0, 0.01, -0.02, 0.015, 0.005]])).T
-    settings = IdentifierSettings(measurement_std=(1e-3, 1.0))
+    settings = WallSettings(**ALGORITHM, measurement_std=(1e-3, 1.0))
     for method in ("ls", "ekf"):
         still = identify_static(method, pressure_problem(model, U, PRESSURE), settings).E
         shaken = identify_static(method, pressure_problem(model, moved, PRESSURE), settings).E
@@ -134,7 +137,7 @@ def test_without_pressure_only_ratios_are_identified_and_the_map_is_scaled_to_th
 
 def test_npfsi_reports_a_failed_existence_condition_instead_of_returning_garbage(ring):
     model, _, _, U = ring
-    settings = IdentifierSettings(q_form="fixed", error_weight=50.0, gamma=1.5, measurement_std=(1e-3, 1.0))
+    settings = WallSettings(**ALGORITHM, q_form="fixed", error_weight=50.0, gamma=1.5, measurement_std=(1e-3, 1.0))
     result = identify_static("npfsi", pressure_problem(model, U, PRESSURE), settings)
     assert result.diagnostics["diverged"] and "existence condition" in result.diagnostics["reason"]
 

@@ -117,7 +117,7 @@ def identify_ekf(
             raise Diverged(f"innovation covariance lost positive definiteness at frame {k + 1}") from None
         return z
 
-    run = filter_passes(problem, settings, prior, diagnostics, default_passes=DEFAULT_PASSES,
+    run = filter_passes(problem, settings, prior, diagnostics, tv=settings.prior == "tv", default_passes=DEFAULT_PASSES,
                         frames=range(problem.n_frames - 1), frame_label=1, begin_pass=begin_pass, update=update,
                         modulus=param.modulus, bounds=(lo, hi), count_negative=not settings.log_modulus,
                         progress=progress)

@@ -86,7 +86,7 @@ class Passes:
 def filter_passes(problem: IdentificationProblem, settings, prior, diagnostics: dict, *, default_passes: int,
                   frames: range, begin_pass: Callable, update: Callable, modulus: Callable = np.copy,
                   frame_label: int = 0, bounds: tuple | None = None, count_negative: bool = False,
-                  restart_tv: bool = True, progress=None) -> Passes:
+                  tv: bool = False, restart_tv: bool = True, progress=None) -> Passes:
     """The passes over the frames that every filter makes, around its own predict and update.
 
     For each pass ``begin_pass(PassStart) -> z`` sets the filter up and returns its state vector
@@ -94,12 +94,12 @@ def filter_passes(problem: IdentificationProblem, settings, prior, diagnostics: 
     ``update(k, z, pass_index) -> z`` predicts and updates, raising ``Diverged`` when it cannot. After each
     update this counts a non-positive modulus (``count_negative``), projects the moduli onto
     ``bounds`` (lo, hi) where given, stops on a non-finite estimate (frame ``k + frame_label`` in the
-    message), records ``modulus(z[-Ne:])`` in kPa and reports progress. TV passes are IRLS: with
-    ``restart_tv`` each restarts at theta0 with the TV weights of the latest estimate. A divergence
+    message), records ``modulus(z[-Ne:])`` in kPa and reports progress. With the TV prior (``tv``)
+    the passes are IRLS: with ``restart_tv`` each restarts at theta0 with the TV weights of the
+    latest estimate. A divergence
     ends all passes, with ``diverged`` and ``reason`` in ``diagnostics``.
     """
     ne = problem.n_elements
-    tv = settings.prior == "tv"
     passes = settings.passes or (TV_PASSES if tv else default_passes)
     theta = np.full(ne, float(settings.theta0))
     history, z = [], None

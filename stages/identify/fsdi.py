@@ -85,7 +85,7 @@ def identify_fsdi(
         return theta
 
     # FSDI's passes continue from the previous estimate, TV or not: its prior carries no mean.
-    run = filter_passes(problem, settings, prior, diagnostics, default_passes=DEFAULT_PASSES,
+    run = filter_passes(problem, settings, prior, diagnostics, tv=settings.prior == "tv", default_passes=DEFAULT_PASSES,
                         frames=range(problem.n_frames - 1), frame_label=1, begin_pass=begin_pass, update=update,
                         restart_tv=False, progress=progress)
     history = run.history

@@ -223,7 +223,8 @@ def identify_npfsi(
             raise Diverged(existence_failure(k, pass_index)) from None
         return z
 
-    run = filter_passes(problem, settings, prior, diagnostics, default_passes=DEFAULT_PASSES, frames=range(problem.n_frames),
+    run = filter_passes(problem, settings, prior, diagnostics, tv=settings.prior == "tv", default_passes=DEFAULT_PASSES,
+                        frames=range(problem.n_frames),
                         begin_pass=begin_pass, update=update, modulus=param.modulus, bounds=(lo, hi),
                         count_negative=not settings.log_modulus, progress=progress)
     history, start = run.history, run.last.start

@@ -496,7 +496,8 @@ def identify_npfsi_sparse(
         return z
 
     # As the dense path: TV passes are IRLS, restarting at theta0 with the latest estimate's weights.
-    run = filter_passes(problem, settings, prior, diagnostics, default_passes=DEFAULT_PASSES, frames=range(problem.n_frames),
+    run = filter_passes(problem, settings, prior, diagnostics, tv=settings.prior == "tv", default_passes=DEFAULT_PASSES,
+                        frames=range(problem.n_frames),
                         begin_pass=begin_pass, update=update, bounds=(lo, hi), count_negative=True, progress=progress)
     history = run.history
     E = history[-1] if history else run.last.start

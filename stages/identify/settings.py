@@ -1,4 +1,5 @@
-"""Settings and result of the identifiers, shared by LS, EKF, FSDI and NPFSI."""
+"""Settings and result of the dynamic identifiers (LS, EKF, FSDI and NPFSI of ``bench rect``); the wall's
+quasi-static family has its own, ``stages.wall_settings.WallSettings``."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
@@ -65,16 +66,6 @@ class IdentifierSettings:
         prediction; LS and FSDI with ``quadrature="model"``).
     max_iterations : int
         Gauss-Newton iterations of LS with the model quadrature.
-    prior_length : float
-        Correlation length of the prior on the moduli in mesh units (mm for the ventricle):
-        0 keeps the paper's independent elements; a few element sizes couple neighbours
-        (see ``static.spatial_prior_precision``).
-    model_error : float
-        Floor of the displacement noise std of the quasi-static form, relative to the rms
-        measured displacement (see ``static.displacement_noise_std``).
-    update_iterations : int
-        Linearisations per measurement update of the quasi-static EKF and NPFSI (1: the
-        extended filter; more: the iterated filter, see ``static``).
     quadrature : {"model", "hermite"}
         How LS and FSDI integrate the displacement between frames: by the model's
         Newmark bridge at the current estimate (exact for Newmark data with the same
@@ -128,9 +119,6 @@ class IdentifierSettings:
     substeps: int = 10
     quadrature: str = "model"
     max_iterations: int = 8
-    update_iterations: int = 1
-    prior_length: float = 0.0
-    model_error: float = 0.02
     prior: str = "none"
     prior_weight: float | None = None
     robust: bool = False
@@ -181,12 +169,6 @@ class IdentifierSettings:
             raise ValueError(f"bounds must satisfy 0 < low < 1 < high (relative to theta0), got {self.bounds}")
         if self.quadrature not in ("model", "hermite"):
             raise ValueError(f"quadrature must be 'model' or 'hermite', got {self.quadrature!r}")
-        if int(self.update_iterations) != self.update_iterations or self.update_iterations < 1:
-            raise ValueError(f"update_iterations must be a positive integer, got {self.update_iterations}")
-        if not self.model_error >= 0:
-            raise ValueError(f"model_error must be >= 0, got {self.model_error}")
-        if not self.prior_length >= 0:
-            raise ValueError(f"prior_length must be >= 0, got {self.prior_length}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
         if self.prior not in ("none", "smooth", "tv"):

@@ -60,7 +60,8 @@ from elastomap.stages.identify.linalg import ExistenceError, pseudo_inverse
 from elastomap.stages.identify.ls_regularised import DAMPING_START, STEP_TOLERANCE, damped_step
 from elastomap.stages.identify.priors import error_std
 from elastomap.stages.identify.problem import estimate_noise_std
-from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, check_estimate
+from elastomap.stages.identify.settings import IdentificationResult, PriorChoice, check_estimate
+from elastomap.stages.wall_settings import WallSettings
 
 MODES = ("pressure", "boundary")
 
@@ -223,7 +224,7 @@ def measured_rows(problem: StaticProblem) -> np.ndarray:
     return problem.U[:, StaticModel(problem, np.ones(problem.n_elements)).rows]
 
 
-def displacement_noise_std(problem: StaticProblem, settings: IdentifierSettings) -> float:
+def displacement_noise_std(problem: StaticProblem, settings: WallSettings) -> float:
     """sigma_U: given, or the larger of the white noise (4th temporal differences) and the model
     error floor ``model_error`` x the rms measured displacement.
 
@@ -246,7 +247,7 @@ def _equation_rows(problem: StaticProblem, k: int, rows: np.ndarray):
     return G, R
 
 
-def identify_static_ls(problem: StaticProblem, settings: IdentifierSettings, *, progress=None) -> IdentificationResult:
+def identify_static_ls(problem: StaticProblem, settings: WallSettings, *, progress=None) -> IdentificationResult:
     rows = StaticModel(problem, np.full(problem.n_elements, settings.theta0)).rows
     ne = problem.n_elements
     N = np.zeros((ne, ne))
@@ -294,7 +295,7 @@ def _output_misfit(problem: StaticProblem, theta: np.ndarray, y: np.ndarray, r_i
     return F, g, chi2
 
 
-def identify_static_output_ls(problem: StaticProblem, settings: IdentifierSettings, *, progress=None) -> IdentificationResult:
+def identify_static_output_ls(problem: StaticProblem, settings: WallSettings, *, progress=None) -> IdentificationResult:
     """LS on the output error with the filters' prior (module docstring), Levenberg-Marquardt."""
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
@@ -333,7 +334,7 @@ def identify_static_output_ls(problem: StaticProblem, settings: IdentifierSettin
     return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict(), std)
 
 
-def identify_static_fsdi(problem: StaticProblem, settings: IdentifierSettings, *, progress=None) -> IdentificationResult:
+def identify_static_fsdi(problem: StaticProblem, settings: WallSettings, *, progress=None) -> IdentificationResult:
     ne = problem.n_elements
     theta = np.full(ne, float(settings.theta0))
     rows = StaticModel(problem, theta).rows
@@ -387,7 +388,7 @@ def gram(H: np.ndarray) -> np.ndarray:
     return out
 
 
-def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, progress) -> IdentificationResult:
+def _filter(method: str, problem: StaticProblem, settings: WallSettings, progress) -> IdentificationResult:
     """EKF and NPFSI in information form (see the module docstring)."""
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
@@ -443,7 +444,7 @@ def _filter(method: str, problem: StaticProblem, settings: IdentifierSettings, p
     return IdentificationResult(method, theta, np.array(history), diagnostics, settings.to_dict(), std)
 
 
-def identify_static(method: str, problem: StaticProblem, settings: IdentifierSettings, *, progress=None) -> IdentificationResult:
+def identify_static(method: str, problem: StaticProblem, settings: WallSettings, *, progress=None) -> IdentificationResult:
     """Run one identifier (``"ls"``, ``"fsdi"``, ``"ekf"``, ``"npfsi"``) on a quasi-static problem."""
     if method == "ls":
         if settings.ls_residual == "output":

@@ -12,8 +12,9 @@ import numpy as np
 
 from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.fem.mesh import Mesh
-from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings
+from elastomap.stages.identify.settings import IdentificationResult
 from elastomap.stages.identify.static import identify_static, pressure_problem
+from elastomap.stages.wall_settings import WallSettings
 
 MYOCARDIUM_DENSITY_KG_MM3 = 1.05e-6
 # The measurement noise is estimated from 4th temporal differences (problem.estimate_noise_std): 6 frames at least.
@@ -35,9 +36,9 @@ class WallIdentification:
     warning: str
 
 
-def identifier_settings(settings: dict) -> IdentifierSettings:
-    """IdentifierSettings from the run settings (``pipeline.config.RUN_DEFAULTS`` keys)."""
-    return IdentifierSettings(
+def identifier_settings(settings: dict) -> WallSettings:
+    """WallSettings from the run settings (``pipeline.config.RUN_DEFAULTS`` keys)."""
+    return WallSettings(
         theta0=settings["reference_kpa"],
         gamma=settings["gamma"],
         process_std=settings["process_std"],
