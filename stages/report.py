@@ -337,3 +337,10 @@ def modulus_summary(E) -> dict:
         raise ValueError(f"E holds {int(np.sum(~np.isfinite(E)))} non-finite moduli")
     p05, median, p95 = np.percentile(E, [5.0, 50.0, 95.0])
     return {"median": float(median), "p05": float(p05), "p95": float(p95)}
+
+
+def peak_frame(displacement: np.ndarray, wall: np.ndarray) -> int:
+    """The frame whose mean displacement magnitude over the reference wall (H, W) is largest;
+    ``displacement`` (T, 2, H, W) mm."""
+    wall = np.asarray(wall).astype(bool)
+    return int(np.argmax([np.hypot(d[0][wall], d[1][wall]).mean() for d in displacement]))

@@ -196,3 +196,4 @@ def unwrap_velocity(velocity: np.ndarray, masks: np.ndarray, venc_mm_s: float) -
             out[t, c][wall] = v[wall]
             previous[c] = np.median(v[wall])
     return out
+

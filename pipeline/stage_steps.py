@@ -1,0 +1,403 @@
+"""The seven stages of ``elastomap run`` as one abstraction (``Stage``), in order (``STAGES``).
+
+A stage says what its fingerprint folds in (the upstream stages' keys and its own settings), what
+it records as its settings, how it computes and writes its folder, and how its products are read
+back for the stages after it, with the line the run's log shows. The science is in ``stages/``;
+everything here is the application's: files, logs, progress and debug pictures. The runner
+(``run.run_stages``) is a loop over ``STAGES``.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from elastomap.pipeline.artifacts import ArtifactStore, fingerprint
+from elastomap.pipeline.config import STAGE_NAMES
+from elastomap.pipeline.progress import ProgressBar
+from elastomap.stages.fem.mesh import Mesh
+from elastomap.stages.segment import SegmentSettings, segment
+from elastomap.stages.track import TrackSettings
+from elastomap.stages.trackers import track_sequence
+from elastomap.stages.wall_mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
+
+IDENTIFY_KEYS = ("method", "reference_kpa", "poisson", "prior_std", "gamma", "process_std", "passes", "bounds",
+                 "prior_length_mm", "model_error", "ls_residual")
+
+
+@dataclass
+class RunContext:
+    """What the stages of one run share: the loaded study (an ``ImageSequence``), its path, the run's
+    settings (``RUN_DEFAULTS`` keys), the artifact store, the log (a callable or None), and, as the
+    stages go, each stage's fingerprint (``keys``) and the products read back (``products``)."""
+
+    sequence: object
+    study_path: Path
+    settings: dict
+    store: ArtifactStore
+    log: Callable | None
+    show_progress: bool
+    load_options: dict
+    keys: dict = field(default_factory=dict)
+    products: dict = field(default_factory=dict)
+
+    def say(self, line: str) -> None:
+        if self.log is not None:
+            self.log(line)
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage: ``key(ctx)`` its fingerprint, ``settings(ctx)`` what ``stage.json`` records,
+    ``compute(ctx, folder)`` writes the folder's files and returns the summary, ``read(ctx)`` loads the
+    products into ``ctx.products`` and returns the log line (warnings it logs itself), and
+    ``committed(ctx)``, where given, what follows a computed stage once its folder is in place."""
+
+    name: str
+    key: Callable[[RunContext], str]
+    settings: Callable[[RunContext], dict]
+    compute: Callable[[RunContext, Path], dict]
+    read: Callable[[RunContext], str]
+    committed: Callable[[RunContext], None] | None = None
+
+
+def study_stamp(path: Path) -> list:
+    """Names, sizes and modification times of the study's files (or of the study file): its fingerprint input."""
+    if path.is_file():
+        return [(path.name, path.stat().st_size, path.stat().st_mtime_ns)]
+    return sorted((str(p.relative_to(path)), p.stat().st_size, p.stat().st_mtime_ns) for p in path.rglob("*") if p.is_file())
+
+
+def load_mesh(path: Path) -> Mesh:
+    data = np.load(path)
+    return Mesh(data["nodes"], data["triangles"], {"endo": data["endo"], "epi": data["epi"]}, data["regions"],
+                ("remote", "infarct"))
+
+
+# ----------------------------------------------------------------------------- load
+
+def _load_key(ctx: RunContext) -> str:
+    path = ctx.study_path
+    return fingerprint("load", study_stamp(path) if path.exists() else str(path), ctx.load_options)
+
+
+def _load_compute(ctx: RunContext, folder: Path) -> dict:
+    sequence = ctx.sequence
+    np.save(folder / "magnitude.npy", sequence.magnitude)
+    if sequence.velocity is not None:
+        np.save(folder / "velocity.npy", sequence.velocity)
+    info = {"spacing_mm": sequence.spacing_mm, "frame_times_s": sequence.times.tolist(),
+            "pressure_kpa": None if sequence.pressure_kpa is None else sequence.pressure_kpa.tolist(),
+            "source": sequence.source, "slice": sequence.slice_info, "frames": len(sequence.times),
+            "velocity": sequence.velocity is not None, "warnings": list(sequence.warnings)}
+    (folder / "study.json").write_text(json.dumps(info, indent=2))
+    from elastomap.pipeline.stage_figures import debug_load  # matplotlib: only when a stage is computed
+
+    debug_load(folder / "load.png", sequence)
+    return {"frames": len(sequence.times), "pressure": sequence.pressure_kpa is not None}
+
+
+def _load_read(ctx: RunContext) -> str:
+    sequence, chosen = ctx.sequence, ctx.sequence.slice_info
+    return (f"{len(sequence.times)} frames {sequence.magnitude.shape[1:]}, "
+            f"velocity {'yes' if sequence.velocity is not None else 'no'}, "
+            f"pressure {'yes' if sequence.pressure_kpa is not None else 'no'}"
+            + (f", slice {chosen['index']} (0-based, of 0..{chosen['count'] - 1})" if chosen else ""))
+
+
+def _load_warnings(ctx: RunContext) -> None:
+    for warning in ctx.sequence.warnings:
+        ctx.say(f"warning: {warning}")
+
+
+# ----------------------------------------------------------------------------- segment
+
+def _segment_settings(ctx: RunContext) -> dict:
+    return {**asdict(SegmentSettings()), "use_mask": ctx.settings["use_mask"], "lv_center": ctx.settings["lv_center"]}
+
+
+def _segment_key(ctx: RunContext) -> str:
+    return fingerprint("segment", ctx.keys["load"], asdict(SegmentSettings()), ctx.settings["use_mask"], ctx.settings["lv_center"])
+
+
+def _segment_compute(ctx: RunContext, folder: Path) -> dict:
+    sequence = ctx.sequence
+    result = segment(sequence.magnitude, SegmentSettings(), spacing_mm=sequence.spacing_mm[1], lv_center=ctx.settings["lv_center"])
+    if result.filled:
+        frames = ", ".join(map(str, result.filled))
+        ctx.say(f"warning: segment: no ring of their own in frame(s) {frames} "
+                f"({next(iter(result.filled.values()))}); their contours are interpolated from the neighbouring frames")
+    if result.thick_wall:
+        ctx.say("segment: little but background around the bright region at the LV centre: read as a cavity "
+                "inside a thick (hypertrophic) wall; if the wall is not thick, check segment/segment.png")
+    masks = result.myocardium
+    if ctx.settings["use_mask"]:
+        if sequence.myocardium_mask is None:
+            raise FileNotFoundError("--use-mask needs myocardium_mask.png in the study folder")
+        masks = masks.copy()
+        masks[0] = sequence.myocardium_mask
+    contours = contours_from_mask(masks[0], sequence.spacing_mm)
+    np.save(folder / "myocardium.npy", masks.astype(np.uint8))
+    px = lambda poly: (poly / np.array([sequence.spacing_mm[1], sequence.spacing_mm[0]])).tolist()  # noqa: E731
+    (folder / "contours.json").write_text(json.dumps({
+        "endo_mm": contours.endo.tolist(), "epi_mm": contours.epi.tolist(),
+        "endo_px": px(contours.endo), "epi_px": px(contours.epi)}))
+    from elastomap.pipeline.stage_figures import debug_segment  # matplotlib: only when a stage is computed
+
+    debug_segment(folder / "segment.png", sequence, masks, contours)
+    return {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled), "thick_wall_reading": result.thick_wall}
+
+
+def _segment_read(ctx: RunContext) -> str:
+    masks = np.load(ctx.store.root / "segment" / "myocardium.npy").astype(bool)
+    ctx.products["masks"] = masks
+    return f"wall {masks[0].sum()} px at the reference frame"
+
+
+# ----------------------------------------------------------------------------- track
+
+def _track_settings(ctx: RunContext) -> TrackSettings:
+    tracker = ctx.settings["tracker"]
+    if tracker == "auto":
+        tracker = "velocity" if ctx.sequence.velocity is not None else "flow"
+    return TrackSettings(tracker=tracker)
+
+
+def _track_key(ctx: RunContext) -> str:
+    if ctx.settings["tracker"] == "auto" and ctx.sequence.velocity is None:
+        ctx.say("note: the study has no velocity maps (magnitude only): tracking with --tracker flow")
+    return fingerprint("track", ctx.keys["segment"], asdict(_track_settings(ctx)))
+
+
+def _track_compute(ctx: RunContext, folder: Path) -> dict:
+    settings, masks = _track_settings(ctx), ctx.products["masks"]
+    bar = ProgressBar(f"track ({settings.tracker})", enabled=ctx.show_progress)
+    sequence = ctx.sequence
+    tracked = track_sequence(sequence.magnitude, sequence.velocity, sequence.venc_mm_s, sequence.times, sequence.spacing_mm,
+                             masks, settings, progress=bar)
+    bar.close()
+    np.save(folder / "displacement.npy", tracked.displacement)
+    np.save(folder / "velocity.npy", tracked.velocity)
+    from elastomap.pipeline.stage_figures import debug_track  # matplotlib: only when a stage is computed
+
+    debug_track(folder / "track.png", ctx.sequence, masks, tracked.displacement)
+    return {"peak_mm": float(np.hypot(*tracked.displacement[:, :, masks[0]].transpose(1, 0, 2)).max())}
+
+
+def _track_read(ctx: RunContext) -> str:
+    displacement = np.load(ctx.store.root / "track" / "displacement.npy")
+    ctx.products["displacement"] = displacement
+    return f"peak displacement {np.hypot(displacement[:, 0], displacement[:, 1]).max():.2f} mm"
+
+
+# ----------------------------------------------------------------------------- mesh
+
+def _mesh_settings(ctx: RunContext) -> MeshSettings:
+    return MeshSettings(ctx.settings["element_size_mm"], ctx.settings["element_order"])
+
+
+def _mesh_compute(ctx: RunContext, folder: Path) -> dict:
+    sequence = ctx.sequence
+    contour_data = json.loads((ctx.store.root / "segment" / "contours.json").read_text())
+    contours = WallContours(np.array(contour_data["endo_mm"]), np.array(contour_data["epi_mm"]))
+    mesh = mesh_wall(contours, _mesh_settings(ctx))
+    if sequence.infarct_mask is not None:
+        mesh = label_regions(mesh, sequence.infarct_mask, sequence.spacing_mm)
+    np.savez(folder / "mesh.npz", nodes=mesh.nodes, triangles=mesh.elements, endo=mesh.boundary["endo"],
+             epi=mesh.boundary["epi"], regions=mesh.regions)
+    from elastomap.pipeline.export import write_vtu  # meshio: only when a mesh is written
+
+    write_vtu(folder / "mesh.vtu", mesh)
+    from elastomap.pipeline.stage_figures import debug_mesh  # matplotlib: only when a stage is computed
+
+    debug_mesh(folder / "mesh.png", sequence, mesh)
+    return {"nodes": mesh.n_nodes, "elements": mesh.n_elements, "min_angle_deg": float(element_angles(mesh).min())}
+
+
+def _mesh_read(ctx: RunContext) -> str:
+    mesh = load_mesh(ctx.store.root / "mesh" / "mesh.npz")
+    ctx.products["mesh"] = mesh
+    return f"{mesh.n_nodes} nodes, {mesh.n_elements} elements"
+
+
+# ----------------------------------------------------------------------------- sample
+
+def _sample_compute(ctx: RunContext, folder: Path) -> dict:
+    from elastomap.stages.sample import sample_kinematics
+
+    sequence, mesh = ctx.sequence, ctx.products["mesh"]
+    if ctx.settings["truth_motion"]:
+        # Debug path: the phantom's true Lagrangian motion in place of the tracked one.
+        field_mm = np.load(ctx.study_path / "truth" / "displacement.npy").astype(np.float64)
+        wall0 = np.load(ctx.study_path / "truth" / "myocardium_mask.npy")[0]
+        velocity = np.gradient(field_mm, sequence.times, axis=0)
+        U, Udot = sample_kinematics(mesh.nodes, field_mm, velocity, wall0, sequence.spacing_mm)
+    else:
+        velocity = np.load(ctx.store.root / "track" / "velocity.npy")
+        U, Udot = sample_kinematics(mesh.nodes, ctx.products["displacement"], velocity, ctx.products["masks"][0],
+                                    sequence.spacing_mm)
+    np.savez(folder / "kinematics.npz", U=U, Udot=Udot)
+    from elastomap.pipeline.stage_figures import debug_sample  # matplotlib: only when a stage is computed
+
+    debug_sample(folder / "sample.png", sequence, mesh.nodes, mesh.elements, U)
+    return {"peak_nodal_mm": float(np.abs(U).max())}
+
+
+def _sample_read(ctx: RunContext) -> str:
+    U = np.load(ctx.store.root / "sample" / "kinematics.npz")["U"]
+    ctx.products["U"] = U
+    return f"peak nodal displacement {np.abs(U).max():.2f} mm" + (" (truth motion)" if ctx.settings["truth_motion"] else "")
+
+
+# ----------------------------------------------------------------------------- identify
+
+def _identify_settings(ctx: RunContext) -> dict:
+    return {key: ctx.settings[key] for key in IDENTIFY_KEYS}
+
+
+def _identify_compute(ctx: RunContext, folder: Path) -> dict:
+    from elastomap.stages.identify.wall import data_warnings, identify_wall  # scipy.linalg: only when identifying
+
+    mesh, U, settings = ctx.products["mesh"], ctx.products["U"], _identify_settings(ctx)
+    bar = ProgressBar(f"identify ({settings['method']})", enabled=ctx.show_progress)
+    outcome = identify_wall(mesh, U, ctx.sequence.pressure_kpa, settings, progress=bar)
+    bar.close()
+    if outcome.warning:
+        ctx.say(f"warning: {outcome.warning}")
+    result = outcome.result
+    np.save(folder / "youngs_modulus.npy", outcome.E)
+    np.save(folder / "history.npy", outcome.history)
+    if result.std is not None:
+        np.save(folder / "std.npy", outcome.scale_factor * result.std)
+    record = {"method": result.method, "settings": result.settings, "diagnostics": result.diagnostics,
+              "scale": outcome.scale, "warning": outcome.warning, "scale_factor": outcome.scale_factor,
+              "data_warnings": data_warnings(U, min(ctx.sequence.spacing_mm))}
+    (folder / "identify.json").write_text(json.dumps(record, indent=2, default=float))
+    from elastomap.pipeline.stage_figures import debug_identify  # matplotlib: only when a stage is computed
+
+    debug_identify(folder / "identify.png", mesh, outcome)
+    return {"median_kpa": float(np.median(outcome.E)), "scale": outcome.scale, "diverged": bool(result.diagnostics["diverged"])}
+
+
+def _identify_read(ctx: RunContext) -> str:
+    E = np.load(ctx.store.root / "identify" / "youngs_modulus.npy")
+    record = json.loads((ctx.store.root / "identify" / "identify.json").read_text())
+    ctx.products.update(E=E, record=record)
+    for warning in record.get("data_warnings", []):
+        ctx.say(f"warning: {warning}")
+    if record["diagnostics"]["diverged"]:
+        ctx.say(f"warning: {record['method']} diverged: {record['diagnostics']['reason']}")
+    median, p05, p95 = np.median(E), np.percentile(E, 5), np.percentile(E, 95)
+    if record["scale"] == "absolute":
+        return f"{record['method']}: E median {median:.1f} kPa (p05 {p05:.1f}, p95 {p95:.1f}), scale absolute"
+    return (f"{record['method']}: relative stiffness, p05 {p05 / median:.2f} and p95 {p95 / median:.2f} of the median "
+            f"(the map is scaled to a median of {median:.0f} kPa)")
+
+
+# ----------------------------------------------------------------------------- report
+
+def _report_compute(ctx: RunContext, folder: Path) -> dict:
+    report = build_report(ctx.store, ctx.sequence, ctx.study_path, ctx.products["mesh"], ctx.products["E"],
+                          ctx.products["record"], folder)
+    return {k: report["infarct"][k] for k in ("auc", "dice", "ratio")} if report.get("infarct") else {}
+
+
+def _report_committed(ctx: RunContext) -> None:
+    from elastomap.pipeline.export import write_vtu
+
+    # The mesh stage's export gains the modulus; replaced atomically, its fingerprint stays valid.
+    write_vtu(ctx.store.root / "mesh" / "mesh.vtu", ctx.products["mesh"], cell_data={"youngs_modulus_kpa": ctx.products["E"]})
+
+
+def _report_read(ctx: RunContext) -> str:
+    report = json.loads((ctx.store.root / "report" / "report.json").read_text())
+    scores = report.get("infarct")
+    return ("infarct auc {auc:.3f}, dice {dice:.3f}, ratio {ratio:.2f}".format(**scores) if scores
+            else f"{report.get('scores_skipped', 'no infarct mask')}: no scores")
+
+
+def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
+    """The report stage's files: stiffness map, overlay, uncertainty and summary pages, report.json.
+
+    Where no infarct scores can be computed (no mask, or an empty one: a healthy control) the report
+    has no ``infarct`` entry and ``scores_skipped`` says why.
+    """
+    # matplotlib and scipy.stats: imported only when a report is drawn, so that a cached rerun stays quick.
+    from elastomap.pipeline.figures import write_overlay, write_summary, write_uncertainty
+    from elastomap.stages.report import (
+        infarct_metrics,
+        modulus_summary,
+        peak_frame,
+        rasterize_elements,
+        relative_std_summary,
+        skipped_scores_reason,
+        true_group_moduli,
+        true_ratio,
+    )
+
+    shape, spacing, mask = sequence.magnitude.shape[1:], sequence.spacing_mm, sequence.infarct_mask
+    stiffness_map = rasterize_elements(mesh.nodes, mesh.elements, E, shape, spacing)
+    np.save(folder / "stiffness_map.npy", stiffness_map)
+    # The median a relative map was scaled to: the identify stage's own setting.
+    reference_kpa = json.loads((store.root / "identify" / "stage.json").read_text())["settings"]["reference_kpa"]
+    labels = {"scale": record["scale"], "reference_kpa": reference_kpa}
+    report = {"method": record["method"], "n_nodes": mesh.n_nodes, "n_elements": mesh.n_elements,
+              "E_kpa": modulus_summary(E), "scale": record["scale"],
+              "stages": {name: store.seconds(name) for name in STAGE_NAMES[:-1]},
+              "diverged": record["diagnostics"]["diverged"], "reason": record["diagnostics"]["reason"],
+              "warnings": list(record.get("data_warnings", []))}
+    truth_path = study_path / "truth" / "youngs_modulus.npy"
+    truth_map = np.load(truth_path) if truth_path.exists() else None
+    skipped = skipped_scores_reason(mask)
+    if skipped is None:
+        report["infarct"] = infarct_metrics(stiffness_map, mask, spacing)
+        if truth_map is not None:
+            report["infarct"]["ratio_true"] = true_ratio(truth_map, mask, spacing)
+    else:
+        report["scores_skipped"] = skipped
+    std_path = store.root / "identify" / "std.npy"
+    if std_path.exists():
+        std = np.load(std_path)
+        std_map = rasterize_elements(mesh.nodes, mesh.elements, std, shape, spacing)
+        np.save(folder / "std_map.npy", std_map)
+        report["uncertainty"] = relative_std_summary(E, std)
+        write_uncertainty(folder / "uncertainty.png", sequence.magnitude[0], spacing, stiffness_map, std_map,
+                          summary=report["uncertainty"], infarct_mask=mask, **labels)
+    (folder / "report.json").write_text(json.dumps(report, indent=2, default=float))
+    scores = {"scores": report.get("infarct"), "scores_skipped": skipped}
+    write_overlay(folder / "overlay.png", sequence.magnitude[0], spacing, stiffness_map, infarct_mask=mask,
+                  nodes=mesh.nodes, triangles=mesh.elements, method=record["method"], **labels, **scores)
+    contours = json.loads((store.root / "segment" / "contours.json").read_text())
+    displacement = np.load(store.root / "track" / "displacement.npy", mmap_mode="r")
+    masks = np.load(store.root / "segment" / "myocardium.npy", mmap_mode="r")
+    history = np.load(store.root / "identify" / "history.npy")
+    truth_kpa = None if truth_map is None or mask is None else true_group_moduli(truth_map, mask, spacing)
+    write_summary(folder / "summary.png", magnitude=sequence.magnitude[0], spacing_mm=spacing,
+                  endo_mm=np.array(contours["endo_mm"]), epi_mm=np.array(contours["epi_mm"]),
+                  displacement=np.asarray(displacement[peak_frame(displacement, masks[0])]),
+                  wall=np.asarray(masks[0]).astype(bool), nodes=mesh.nodes, triangles=mesh.elements,
+                  stiffness_map=stiffness_map, infarct_mask=mask, history=history,
+                  element_labels=mesh.regions if mask is not None else None, truth_kpa=truth_kpa,
+                  title=f"{Path(sequence.source).name}: {record['method'].upper()}, scale {record['scale']}",
+                  **labels, **scores)
+    return report
+
+
+STAGES = (
+    Stage("load", _load_key, lambda ctx: ctx.load_options, _load_compute, _load_read),
+    Stage("segment", _segment_key, _segment_settings, _segment_compute, _segment_read),
+    Stage("track", _track_key, lambda ctx: asdict(_track_settings(ctx)), _track_compute, _track_read),
+    Stage("mesh", lambda ctx: fingerprint("mesh", ctx.keys["segment"], asdict(_mesh_settings(ctx))),
+          lambda ctx: asdict(_mesh_settings(ctx)), _mesh_compute, _mesh_read),
+    Stage("sample", lambda ctx: fingerprint("sample", ctx.keys["track"], ctx.keys["mesh"], ctx.settings["truth_motion"]),
+          lambda ctx: {"truth_motion": ctx.settings["truth_motion"]}, _sample_compute, _sample_read),
+    Stage("identify", lambda ctx: fingerprint("identify", ctx.keys["sample"], ctx.keys["mesh"], _identify_settings(ctx)),
+          _identify_settings, _identify_compute, _identify_read),
+    Stage("report", lambda ctx: fingerprint("report", ctx.keys["identify"]), lambda ctx: {}, _report_compute, _report_read,
+          committed=_report_committed),
+)
+LOAD_NOTES = _load_warnings  # the load stage's warnings follow its log line
+assert tuple(stage.name for stage in STAGES) == STAGE_NAMES
