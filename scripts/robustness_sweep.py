@@ -105,6 +105,20 @@ def line(record: dict) -> str:
             + (f"  (level bit-identical to {record['same_as']}'s)" if "same_as" in record else ""))
 
 
+def markdown_table(records: list[dict]) -> str:
+    """The cells as a Markdown table, in the order of (theta0, SNR, noise, seed, method)."""
+    rows = ["| seed | theta0 | noise | method | W | normal | hard | soft | worst bias | verdict |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    order = {"npfsi": 0, "ekf": 1}
+    for r in sorted(records, key=lambda r: (r["theta0"] != 75, r["theta0"], r["snr_db"], r["noise"], r["seed"],
+                                            order.get(r["method"], 2))):
+        status, bias, _ = verdict(r)
+        regions = " | ".join(f"{v['mean']:.1f} / {v['rmse']:.2f}" for v in r["regions"].values())
+        rows.append(f"| {r['seed']} | {r['theta0']:g} | {r['snr_db']:g} dB {r['noise']} | {r['method'].upper()} | "
+                    f"{r['options']['prior_weight']:.3g} | {regions} | {100 * bias:.1f} % | {status} |")
+    return "\n".join(rows)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10, help="noise draws 0 .. N-1")
@@ -117,6 +131,9 @@ def main() -> int:
     parser.add_argument("--prior", default="tv", choices=("smooth", "tv"))
     parser.add_argument("--workers", type=int, default=os.cpu_count())
     parser.add_argument("--out", default="results/robustness")
+    parser.add_argument("--cached-only", action="store_true",
+                        help="report the cells already under --out and run nothing (a sweep still running)")
+    parser.add_argument("--markdown", action="store_true", help="also print the cells as a Markdown table")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -124,6 +141,9 @@ def main() -> int:
     # The start outermost: every noise condition at the first theta0, the reference of the others, comes first.
     conditions = [(seed, theta0, noise, snr) for theta0 in args.theta0 for snr in args.snr for noise in args.noise
                   for seed in seeds]
+    if args.cached_only:
+        conditions = [c for c in conditions
+                      if all((out / (cell_name(*c, method) + ".json")).exists() for method in args.methods)]
     print(f"{len(conditions)} conditions x {len(args.methods)} methods at h = {args.h:g}, prior {args.prior}, "
           f"{args.workers} workers; cells in {out}", flush=True)
     records = []
@@ -136,11 +156,15 @@ def main() -> int:
                 records.append(record)
                 print(line(record), flush=True)
             print(f"  [{done}/{len(conditions)} conditions, {time.perf_counter() - start:.0f} s]", flush=True)
+    if args.markdown:
+        print(markdown_table(records))
     print("\nworst case per method and SNR (over seeds, starts and noise kinds):")
     exit_code = 0
     for method in args.methods:
         for snr in args.snr:
             cells = [r for r in records if r["method"] == method and r["snr_db"] == snr]
+            if not cells:
+                continue
             verdicts = [verdict(r) for r in cells]
             failed = sum(v[0] == "FAILED" for v in verdicts)
             worst_bias = max(v[1] for v in verdicts)
