@@ -7,8 +7,9 @@ Plain Python, so that the CLI's ``--help`` stays light.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
+
+from elastomap.stages.settings_checks import check_shared_settings
 
 
 @dataclass(frozen=True)
@@ -75,29 +76,14 @@ class WallSettings:
     ls_residual: str = "equation"
 
     def __post_init__(self):
-        if not (math.isfinite(self.theta0) and self.theta0 > 0):
-            raise ValueError(f"theta0 must be a positive modulus in kPa, got {self.theta0}")
-        if not self.gamma > 1:
-            raise ValueError(f"gamma must exceed its bound gamma* = 1, got {self.gamma}")
-        if self.measurement_std is not None and (len(self.measurement_std) != 2 or min(self.measurement_std) <= 0):
-            raise ValueError("measurement_std must be two positive numbers (displacement, velocity)")
-        for name in ("process_std", "model_error", "prior_length"):
+        check_shared_settings(self)
+        for name in ("model_error", "prior_length"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("prior_std", "error_weight"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.q_form not in ("information", "fixed"):
-            raise ValueError(f"q_form must be 'information' or 'fixed', got {self.q_form!r}")
-        if self.q_form == "information" and self.error_weight >= self.gamma**2:
-            raise ValueError(f"gamma = {self.gamma} is at or below its bound sqrt(error_weight) = {self.error_weight ** 0.5:g}")
-        for name in ("passes", "max_iterations", "update_iterations"):
+        for name in ("max_iterations", "update_iterations"):
             value = getattr(self, name)
-            if value is not None and (int(value) != value or value < 1):
+            if int(value) != value or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value}")
-        lo, hi = self.bounds
-        if not 0 < lo < 1 < hi:
-            raise ValueError(f"bounds must satisfy 0 < low < 1 < high (relative to theta0), got {self.bounds}")
         if self.ls_residual not in ("equation", "output"):
             raise ValueError(f"ls_residual must be 'equation' or 'output', got {self.ls_residual!r}")
 

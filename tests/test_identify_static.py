@@ -146,3 +146,16 @@ def test_a_pressure_curve_of_the_wrong_length_is_refused(ring):
     model, _, _, U = ring
     with pytest.raises(ValueError, match="one value per frame"):
         pressure_problem(model, U, PRESSURE[:3])
+
+
+def test_each_family_refuses_the_others_options_and_bad_values():
+    from elastomap.stages.identify.settings import IdentifierSettings
+
+    with pytest.raises(TypeError, match="prior_length"):
+        IdentifierSettings(prior_length=6.0)  # the wall's option, not the dynamic family's
+    with pytest.raises(TypeError, match="substeps"):
+        WallSettings(substeps=10)  # the dynamic family's Newmark substeps, not the wall's
+    for bad, word in (({"prior_length": -1.0}, "prior_length"), ({"bounds": (2.0, 3.0)}, "bounds"),
+                      ({"update_iterations": 0}, "update_iterations"), ({"gamma": 1.0}, "gamma")):
+        with pytest.raises(ValueError, match=word):
+            WallSettings(**bad)

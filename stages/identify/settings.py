@@ -8,6 +8,7 @@ import numpy as np
 
 from elastomap.stages.identify.problem import IdentificationProblem, estimate_noise_std
 from elastomap.stages.names import METHODS  # noqa: F401  (re-exported: the identifiers' names)
+from elastomap.stages.settings_checks import check_shared_settings
 
 # What the output-error fit and the spatial prior need to work, made their defaults: the model's
 # motion started from the first frame's noisy displacement strains it with noise that nu = 0.49
@@ -138,35 +139,11 @@ class IdentifierSettings:
                 object.__setattr__(self, name, value if companion else PAPER_DEFAULTS[name])
         if self.regressor_motion not in ("filtered", "model"):
             raise ValueError(f"regressor_motion must be 'filtered' or 'model', got {self.regressor_motion!r}")
-        if not np.isfinite(self.theta0) or self.theta0 <= 0:
-            raise ValueError(f"theta0 must be a positive modulus in kPa, got {self.theta0}")
-        if not self.gamma > 1:
-            raise ValueError(f"gamma must exceed its bound gamma* = 1, got {self.gamma}")
-        if self.measurement_std is not None and (
-            len(self.measurement_std) != 2 or min(self.measurement_std) <= 0
-        ):
-            raise ValueError("measurement_std must be two positive numbers (displacement, velocity)")
-        if self.process_std < 0:
-            raise ValueError(f"process_std must be >= 0, got {self.process_std}")
-        if self.prior_std <= 0:
-            raise ValueError(f"prior_std must be > 0, got {self.prior_std}")
-        if self.error_weight <= 0:
-            raise ValueError(f"error_weight must be > 0, got {self.error_weight}")
+        check_shared_settings(self)
         if self.npfsi_regressor not in ("estimate", "measured"):
             raise ValueError(f"npfsi_regressor must be 'estimate' or 'measured', got {self.npfsi_regressor!r}")
         if self.npfsi_path not in ("auto", "sparse", "dense"):
             raise ValueError(f"npfsi_path must be 'auto', 'sparse' or 'dense', got {self.npfsi_path!r}")
-        if self.q_form not in ("information", "fixed"):
-            raise ValueError(f"q_form must be 'information' or 'fixed', got {self.q_form!r}")
-        if self.q_form == "information" and self.error_weight >= self.gamma**2:
-            raise ValueError(
-                f"gamma = {self.gamma} is at or below its bound sqrt(error_weight) = {self.error_weight ** 0.5:g}"
-            )
-        if self.passes is not None and (int(self.passes) != self.passes or self.passes < 1):
-            raise ValueError(f"passes must be a positive integer, got {self.passes}")
-        lo, hi = self.bounds
-        if not 0 < lo < 1 < hi:
-            raise ValueError(f"bounds must satisfy 0 < low < 1 < high (relative to theta0), got {self.bounds}")
         if self.quadrature not in ("model", "hermite"):
             raise ValueError(f"quadrature must be 'model' or 'hermite', got {self.quadrature!r}")
         if self.substeps < 1:
