@@ -7,7 +7,7 @@ contoured slice: myocardium Dice at end-diastole (ED: the phase with an epicardi
 endocardium Dice at ED and at end-systole (ES), and the mean distance (mm) of the segmented endo-
 and epicardial contours at ED from the expert's, fully automatic (the LV centre is located by
 ``stages.segment.locate_lv``); per patient and pooled medians, and the slices where the LV was
-not found. Tracking: the ED endocardial contour carried to ES by
+found (``LV_FOUND_DICE``). Tracking: the ED endocardial contour carried to ES by
 the image-motion tracker (``flow``: this study has no phase-contrast maps), Dice and mean contour
 distance against the expert ES contour, beside the Dice of the ED contour left in place. Targets (issue 6): median myocardium Dice >= 0.80,
 endocardium Dice >= 0.90, tracked-contour Dice >= 0.85.
@@ -36,6 +36,9 @@ from elastomap.stages.segment import segment  # noqa: E402
 from elastomap.stages.track import track_flow  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+# The LV counts as found on a slice when the segmented ED pool and the expert's overlap by at least
+# half (endocardium Dice): below it the pool is mostly another structure or mostly missed.
+LV_FOUND_DICE = 0.5
 
 
 def read_slices(folder: Path) -> dict:
@@ -172,7 +175,7 @@ def main() -> int:
           f"{'tracked':>8}")
     for name, table in {**tables, "pooled": np.vstack(list(tables.values()))}.items():
         median = np.nanmedian(table[:, 1:], axis=0)
-        found = int(np.count_nonzero(table[:, 1] > 0))
+        found = int(np.count_nonzero(table[:, 2] >= LV_FOUND_DICE))
         print(f"{name:<22} {len(table):6d} {found:8d} {median[0]:7.3f} {median[1]:8.3f} {median[2]:8.3f} {median[3]:10.2f} "
               f"{median[4]:8.3f}")
     print("targets (issue 18, per patient, medians): myocardium ED >= 0.80, endocardium ED >= 0.90 and ES >= 0.85, "
