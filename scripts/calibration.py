@@ -4,7 +4,7 @@
                                   [--methods ls,npfsi] [--h 2] [--workers 2] [--out results/calibration]
 
 For each seed, the regularised output-error LS (prior, W from its evidence, start at rest)
-and then each filter with that LS's W (start at rest, process_std 0.01: the options of
+and then each filter with that LS's W (start at rest, the prior's companions: the options of
 ``reproduce_table1.py --prior``). Coverage: the fraction of elements whose error lies within
 +-2 reported std (``priors.error_std``: the rms error, spread plus estimated bias; 0.954
 for a calibrated Gaussian error), per seed and pooled over the
@@ -34,7 +34,8 @@ def run_seed(args):
     weight = None
     for method in ["ls"] + [m for m in methods if m != "ls"]:
         options = {"prior": prior, "prior_weight": weight, "initial_state": "rest"}
-        options.update({"ls_residual": "output"} if method == "ls" else {"process_std": 0.01})
+        if method == "ls":
+            options["ls_residual"] = "output"
         record, history = run_rect(method, noise, snr, seed, h=h, **options)
         weight = record["options"]["prior_weight"] if method == "ls" else weight
         if method not in methods:

@@ -9,8 +9,9 @@ worker processes (one BLAS thread each).
 
 Beyond the paper (``--prior smooth`` or ``tv``): every method gets the spatial prior; LS fits
 the output error (``--ls-residual output``), and LS and the filters start at rest
-(``--initial-state rest``) with the filters' process noise at ``--process-std 0.01`` (the data
-are the model's own: no model error for the state noise to cover); each can be overridden.
+(``--initial-state rest``) with the filters' process noise as small as NPFSI allows (the prior's
+companions, ``IdentifierSettings``: the data are the model's own, no model error for the state noise
+to cover); each can be overridden.
 W is chosen from the data once per condition, by the evidence of that condition's LS cell, and
 handed to the EKF, FSDI and NPFSI cells of the condition (``--prior-weight`` fixes it instead).
 The table then also gives the paper's region RMSE, sqrt(bias^2 + std^2) from its mean +- std,
@@ -59,7 +60,7 @@ def cell_options(method, args, weight=None):
         options["ls_residual"] = args.ls_residual or ("output" if beyond else "equation")
     if method in ("ekf", "npfsi"):
         options.update(robust=args.robust, log_modulus=args.log_modulus)
-        process_std = args.process_std if args.process_std is not None else (0.01 if beyond else None)
+        process_std = args.process_std  # None: the prior's companion
         if process_std is not None:
             options["process_std"] = process_std
     return options

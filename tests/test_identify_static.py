@@ -10,10 +10,10 @@ import pytest
 from elastomap.stages.fem.assembly import ElasticModel, pressure_load
 from elastomap.stages.fem.mesh import Mesh, annulus_mesh, boundary_edges, circle_projection, edges_within, to_quadratic
 from elastomap.stages.fem.solvers import solve_static
-from elastomap.stages.wall_settings import WallSettings
 from elastomap.stages.identify.static import StaticModel, identify_static, pressure_problem, rigid_modes
 from elastomap.stages.identify.wall import identify_wall
 from elastomap.stages.phantom.physics import remove_rigid_motion
+from elastomap.stages.wall_settings import WallSettings
 
 PRESSURE = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
 # The algorithms under the settings these tests were written with (the paper's independent elements,
