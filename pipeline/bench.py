@@ -160,9 +160,10 @@ def format_table(record: dict) -> str:
               + (f" around the data's level {record['level_kpa']:.1f} kPa" if "level_kpa" in record else "")
               ] if options.get("prior", "none") != "none" else []
     beyond += [name for name in ("robust", "log_modulus") if options.get(name)]
-    beyond += [f"{key}={options[key]}" for key, default in (("initial_state", "measured"), ("ls_residual", "equation"),
-                                                            ("regressor_motion", "filtered"))
-               if options.get(key, default) != default]
+    shown = [("initial_state", "measured"), ("ls_residual", "equation")]
+    if record["method"] in ("ekf", "npfsi"):  # the only methods with a regressor motion
+        shown.append(("regressor_motion", "filtered"))
+    beyond += [f"{key}={options[key]}" for key, default in shown if options.get(key, default) != default]
     if beyond:
         lines.append("options: " + ", ".join(beyond))
     for warning in record["diagnostics"].get("prior_weight_warnings", []):
