@@ -119,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="the filters' start: the first measurement (the paper's) or at rest, known (default: "
                       "rest with --prior or --ls-residual output, else measured)")
     rect.add_argument("--process-std", type=float, metavar="REL",
-                      help="state process noise of EKF and NPFSI relative to the measurement noise (default: 0.001 "
+                      help="state process noise of EKF and NPFSI relative to the measurement noise (default: 0.01 "
                       "with --prior or --ls-residual output, else 0.1)")
     rect.add_argument("--regressor-motion", choices=("filtered", "model"), default=None,
                       help="the motion EKF and NPFSI take the moduli derivative on: their own state (the paper's) or "

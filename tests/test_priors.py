@@ -267,7 +267,7 @@ def test_the_prior_brings_its_companions_as_defaults_and_the_paper_keeps_its_own
     assert (paper.initial_state, paper.process_std) == ("measured", 0.1)
     for settings in (IdentifierSettings(prior="tv"), IdentifierSettings(prior="smooth"),
                      IdentifierSettings(ls_residual="output")):
-        assert (settings.initial_state, settings.process_std) == ("rest", 0.001)
+        assert (settings.initial_state, settings.process_std) == ("rest", 0.01)
     given = IdentifierSettings(prior="tv", initial_state="measured", process_std=0.2)
     assert (given.initial_state, given.process_std) == ("measured", 0.2)
 

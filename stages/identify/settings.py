@@ -18,13 +18,12 @@ from elastomap.stages.settings_checks import check_shared_settings
 # 30 dB): ``--prior tv`` without these gave region RMSE 24-67 kPa, with them 1.2-2.1 (issue 16).
 # The filters' regressor then takes the model's noise-free motion (``regressor_motion``): the
 # filtered state's noise in the regressor diluted the hard region's contrast (20 dB Poisson, seed 7:
-# EKF hard mean 101.0 kPa, 102.8 on the model's motion, 102.8 on the true motion). And the state
-# noise is as small as NPFSI allows: the benchmark's motion has no state disturbance, and a state
-# noise lets the filters explain part of the moduli's effect on the motion as disturbance, which
-# dilutes the contrast as well (20 dB Gaussian, seed 4, EKF: hard mean 100.9 kPa at 0.01, 102.4 at
-# 0.001, 102.5 at 0, the output-error LS's 102.5); at 0 NPFSI's existence condition fails (seeds 4
-# and 7), at 0.001 it holds (102.5).
-PRIOR_COMPANIONS = {"initial_state": "rest", "process_std": 0.001, "regressor_motion": "model"}
+# EKF hard mean 101.0 kPa, 102.8 on the model's motion, 102.8 on the true motion). The state noise
+# stays at 0.01: less of it brings the hard disc's mean to the output-error LS's (20 dB Gaussian,
+# seed 4, EKF: 100.9 kPa at 0.01, 102.4 at 0.001, the LS's 102.5) but takes the filters towards
+# NPFSI's existence limit (it fails at 0 on seeds 4 and 7), and at 0.001 the soft disc's scatter
+# grew past the target on one draw of ten (seed 5: NPFSI region RMSE 6.91 kPa against 2.24 at 0.01).
+PRIOR_COMPANIONS = {"initial_state": "rest", "process_std": 0.01, "regressor_motion": "model"}
 PAPER_DEFAULTS = {"initial_state": "measured", "process_std": 0.1, "regressor_motion": "filtered"}
 
 
