@@ -83,7 +83,7 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
 
     Each stage's key folds in the upstream keys, so a stage is current exactly when everything it
     depends on is unchanged (``stage_steps``)."""
-    from elastomap.pipeline.stage_steps import LOAD_NOTES, STAGES, RunContext
+    from elastomap.pipeline.stage_steps import STAGES, RunContext
 
     ctx = RunContext(sequence, study_path, settings, runner.store, log, show_progress, load_options)
     for stage in STAGES[: STAGE_NAMES.index(settings["until"]) + 1]:
@@ -95,8 +95,8 @@ def run_stages(runner: Runner, sequence, study_path: Path, load_options: dict, s
             if stage.committed is not None:
                 stage.committed(ctx)
         runner.done(stage.name, stage.read(ctx))
-        if stage.name == "load":
-            LOAD_NOTES(ctx)
+        if stage.notes is not None:
+            stage.notes(ctx)
     return runner.status
 
 

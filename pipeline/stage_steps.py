@@ -53,8 +53,9 @@ class RunContext:
 class Stage:
     """One stage: ``key(ctx)`` its fingerprint, ``settings(ctx)`` what ``stage.json`` records,
     ``compute(ctx, folder)`` writes the folder's files and returns the summary, ``read(ctx)`` loads the
-    products into ``ctx.products`` and returns the log line (warnings it logs itself), and
-    ``committed(ctx)``, where given, what follows a computed stage once its folder is in place."""
+    products into ``ctx.products`` and returns the log line (warnings it logs itself),
+    ``committed(ctx)``, where given, what follows a computed stage once its folder is in place, and
+    ``notes(ctx)``, where given, what is logged after the stage's line."""
 
     name: str
     key: Callable[[RunContext], str]
@@ -62,6 +63,7 @@ class Stage:
     compute: Callable[[RunContext, Path], dict]
     read: Callable[[RunContext], str]
     committed: Callable[[RunContext], None] | None = None
+    notes: Callable[[RunContext], None] | None = None
 
 
 def study_stamp(path: Path) -> list:
@@ -387,7 +389,7 @@ def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
 
 
 STAGES = (
-    Stage("load", _load_key, lambda ctx: ctx.load_options, _load_compute, _load_read),
+    Stage("load", _load_key, lambda ctx: ctx.load_options, _load_compute, _load_read, notes=_load_warnings),
     Stage("segment", _segment_key, _segment_settings, _segment_compute, _segment_read),
     Stage("track", _track_key, lambda ctx: asdict(_track_settings(ctx)), _track_compute, _track_read),
     Stage("mesh", lambda ctx: fingerprint("mesh", ctx.keys["segment"], asdict(_mesh_settings(ctx))),
@@ -399,5 +401,4 @@ STAGES = (
     Stage("report", lambda ctx: fingerprint("report", ctx.keys["identify"]), lambda ctx: {}, _report_compute, _report_read,
           committed=_report_committed),
 )
-LOAD_NOTES = _load_warnings  # the load stage's warnings follow its log line
 assert tuple(stage.name for stage in STAGES) == STAGE_NAMES

@@ -18,12 +18,10 @@ DEFAULT_PASSES = 1  # the paper's single pass over the frames
 TV_PASSES = 3
 
 
-
 def existence_failure(frame: int, pass_index: int) -> str:
     """The diagnostics' reason when the existence condition fails at ``frame`` of pass ``pass_index`` (from 0)."""
     return (f"H-infinity existence condition Sigma > 0 failed at frame {frame} of pass {pass_index + 1}: "
             "raise gamma or lower error_weight")
-
 
 
 def transition(problem: IdentificationProblem, k: int, z: np.ndarray, substeps: int, motion=None):
@@ -35,14 +33,12 @@ def transition(problem: IdentificationProblem, k: int, z: np.ndarray, substeps: 
     return modal_transition(NewmarkBridge(problem, z[2 * nf :], substeps), k, z[:nf], z[nf : 2 * nf], regressor)
 
 
-
 def regressor_motion(problem: IdentificationProblem, settings, x0: np.ndarray, reference: np.ndarray):
     """The motion the filters' Jt is evaluated on (``IdentifierSettings.regressor_motion``): None for
     the filter's own state, else the model's noise-free motion at ``reference`` (Ne,) kPa from x0."""
     if settings.regressor_motion != "model":
         return None
     return model_motion(problem, reference, x0, settings.substeps)
-
 
 
 class Diverged(Exception):
