@@ -117,17 +117,21 @@ def _load_warnings(ctx: RunContext) -> None:
 
 # ----------------------------------------------------------------------------- segment
 
+def _segmenter(ctx: RunContext) -> SegmentSettings:
+    return SegmentSettings(**ctx.settings.get("segment", {}))
+
+
 def _segment_settings(ctx: RunContext) -> dict:
-    return {**asdict(SegmentSettings()), "use_mask": ctx.settings["use_mask"], "lv_center": ctx.settings["lv_center"]}
+    return {**asdict(_segmenter(ctx)), "use_mask": ctx.settings["use_mask"], "lv_center": ctx.settings["lv_center"]}
 
 
 def _segment_key(ctx: RunContext) -> str:
-    return fingerprint("segment", ctx.keys["load"], asdict(SegmentSettings()), ctx.settings["use_mask"], ctx.settings["lv_center"])
+    return fingerprint("segment", ctx.keys["load"], asdict(_segmenter(ctx)), ctx.settings["use_mask"], ctx.settings["lv_center"])
 
 
 def _segment_compute(ctx: RunContext, folder: Path) -> dict:
     sequence = ctx.sequence
-    result = segment(sequence.magnitude, SegmentSettings(), spacing_mm=sequence.spacing_mm[1], lv_center=ctx.settings["lv_center"])
+    result = segment(sequence.magnitude, _segmenter(ctx), spacing_mm=sequence.spacing_mm[1], lv_center=ctx.settings["lv_center"])
     if result.filled:
         frames = ", ".join(map(str, result.filled))
         ctx.say(f"warning: segment: no ring of their own in frame(s) {frames} "
@@ -150,7 +154,9 @@ def _segment_compute(ctx: RunContext, folder: Path) -> dict:
     from elastomap.pipeline.stage_figures import debug_segment  # matplotlib: only when a stage is computed
 
     debug_segment(folder / "segment.png", sequence, masks, contours)
-    return {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled), "thick_wall_reading": result.thick_wall}
+    return {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled), "thick_wall_reading": result.thick_wall,
+            # Per frame, the fraction of rays along which the epicardium met an edge (0: frame interpolated).
+            "confidence": [round(float(c), 3) for c in result.confidence]}
 
 
 def _segment_read(ctx: RunContext) -> str:

@@ -25,14 +25,20 @@ trabeculae in the pool, bright fat, coil shading), not only for phantoms:
    leaves the wall's band: up towards the blood's level (right ventricle, fat), or down past
    half-way to the image's dark floor for a run (lung, air); a thin dark line is not yet outside,
    unless brighter tissue follows it (the chemical-shift line at a fat border is the border),
-   searched between
-   ``min_thickness_mm`` and ``max_thickness_mm``; rays with no exit or an implausible one take
-   the median thickness. The wall's level is first taken just outside the pool, then re-measured
-   over the wall so found (trabeculae brighten the first guess, which lets the contours stop
-   short), and both contours sought again. Both radii are smoothed around the ring (circular
-   median, then a truncated Fourier series). Dark lines thinner than a few pixels (tags) are
-   first filled by a grey closing; in the image where the edges are sought only when the
+   searched between ``min_thickness_mm`` and ``max_thickness_mm``. The epicardium is the closed
+   contour of least cost through those exits (``wall_thickness_search``, dynamic programming
+   around the ring: ``ring_search``), which keeps the ring's thickness where no border shows
+   (liver, the right ventricle's wall). The wall's level is first taken just outside the pool,
+   then re-measured over the wall so found (trabeculae brighten the first guess, which lets the
+   contours stop short), and both contours sought again. Both radii are smoothed around the ring
+   (circular median, then a truncated Fourier series). Dark lines thinner than a few pixels (tags)
+   are first filled by a grey closing; in the image where the edges are sought only when the
    sequence is tagged (``tag_peak``), since the closing would fill the chemical-shift line too.
+4. Over the cycle (a cine is periodic) the endocardial radius and the wall thickness are running
+   medians over three frames; frames where no ring is found, or whose epicardium met an edge along
+   far fewer rays than the rest (``Segmentation.confidence``), take their neighbours' contours.
+5. A stack (``segment_stack``) is located jointly: a slice whose LV candidate lies far from the
+   other slices' centre is located again near it (``locate_lv_stack``).
 """
 from __future__ import annotations
 
@@ -45,6 +51,8 @@ from skimage import measure
 from skimage.feature import peak_local_max
 from skimage.filters import threshold_otsu
 from skimage.morphology import convex_hull_image, disk
+
+from .ring_search import circular_path
 
 N_ANGLES = 180
 HARMONICS = 8
@@ -90,7 +98,44 @@ class SegmentSettings:
     on the real patient's slices, on their altered copies and on normal phantoms, 0.16-0.30 on
     phantoms with a 15-22 mm wall, 0.33 on the real slices with their contrast raised (intensity
     to the power 1.5); area ratio 1.1-2.2 on the real slices (either contrast), 3.4-10.8 on the
-    thick walls."""
+    thick walls.
+
+    epicardium: "search" takes the closed contour of least cost through the rays' exits from the
+    wall (``wall_thickness_search``), "threshold" each ray's exit smoothed around the ring
+    (``wall_thickness``); thickness_prior_mm, thickness_spread: the search's pull towards the ring's
+    median thickness (mm of border evidence that a deviation of thickness_spread times that median
+    is worth; normal walls vary by about a third around the ring); stack_offset_mm: how far (mm)
+    the LV centre of one slice of a stack may lie from the slices' median (``locate_lv_stack``; less
+    than a pool's radius); unsure_fraction: a frame whose epicardium met an edge along less than
+    this fraction of the cycle's median share of rays takes its neighbours' contours; level_passes:
+    how often the wall's level is re-measured over the wall found and both contours sought again;
+    wall_percentile: the percentile of the samples over the wall found that is taken as its level
+    when re-measured (50, the median; lower, the compact wall rather than trabeculae against it).
+
+    Locating the LV (``locate_lv``): candidates are the local maxima of the time-averaged image
+    smoothed by candidate_smoothing_mm (a pool is 1-6 cm across), at least candidate_spacing_mm apart,
+    brighter than candidate_brightness of the brightest (blood is among the brightest tissue in SSFP),
+    at most max_candidates of them; a candidate's pool, grown from it, must cover min_pool_area_mm2 to
+    max_pool_area_mm2 (an apical ES cavity of 1.4 cm across to a dilated basal ED one of 9 cm); the
+    temporal standard deviation, smoothed by motion_smoothing_mm, is the motion at its edge; a pool
+    whose area changes by typical_contraction over the cycle (a third, less in failing hearts) scores
+    fully for contraction; the wall is sought in the wall_ring_mm around a pool (about a wall's
+    thickness), and a pool's seed may lie up to seed_reach_mm (a papillary muscle's size) from its
+    bright region. Per frame: a pool under min_frame_pool_mm2 (a 7 mm disc) is none; the blood's
+    level is taken from blood_inner_fraction of the pool's radius out to its edge (the centre can be
+    dark with inflow voids or a papillary tip), the wall's first level over the wall_band_mm beyond
+    the edge (less than the thinnest wall), and the wall must stand above the dark floor by
+    min_wall_contrast of the blood's height; an epicardial exit must be found along
+    min_ring_fraction of the rays, and with epicardium "threshold" a ray's exit counts when its
+    thickness lies within plausible_thickness times the ring's median (normal walls vary by about a
+    third around the ring).
+
+    endo_shift_mm (12 mm, a papillary muscle's depth; 7 mm before), the epicardium's reading,
+    papillary_width_mm, level_passes and wall_percentile were chosen
+    leave-one-patient-out on the three shared Sunnybrook patients (``scripts/eval_real.py --lopo``,
+    docs/real-data.md): among the candidates that keep every patient within 0.02 of the previous
+    rules' median myocardium Dice and every phantom test case at a Dice of 0.91 or more, the best
+    on average."""
 
     smoothing_mm: float = 1.5
     ray_step_px: float = 0.25
@@ -103,7 +148,7 @@ class SegmentSettings:
     bright_fraction: float = 0.3
     edge_smoothing_mm: float = 0.7
     endo_outer_fraction: float = 0.05
-    endo_shift_mm: float = 7.0
+    endo_shift_mm: float = 12.0
     endo_wall_percentile: float = 75.0
     dark_run_mm: float = 3.0
     leak_roundness: float = 0.8
@@ -113,6 +158,29 @@ class SegmentSettings:
     max_failed_fraction: float = 0.25
     thick_wall_contrast: float = 0.35
     thick_wall_area_ratio: float = 3.0
+    epicardium: str = "search"
+    thickness_prior_mm: float = 1.0
+    thickness_spread: float = 0.35
+    stack_offset_mm: float = 20.0
+    unsure_fraction: float = 0.6
+    level_passes: int = 1
+    wall_percentile: float = 50.0
+    min_pool_area_mm2: float = 150.0
+    max_pool_area_mm2: float = 6000.0
+    min_frame_pool_mm2: float = 35.0
+    candidate_smoothing_mm: float = 4.0
+    candidate_spacing_mm: float = 8.0
+    candidate_brightness: float = 0.2
+    max_candidates: int = 40
+    motion_smoothing_mm: float = 4.0
+    typical_contraction: float = 0.3
+    wall_ring_mm: float = 4.0
+    seed_reach_mm: float = 8.0
+    blood_inner_fraction: float = 0.3
+    wall_band_mm: float = 3.0
+    min_wall_contrast: float = 0.1
+    min_ring_fraction: float = 0.25
+    plausible_thickness: tuple = (0.5, 1.6)
 
     def __post_init__(self):
         if self.smoothing_mm < 0 or self.ray_step_px <= 0 or self.line_removal_mm < 0 or self.opening_mm < 0:
@@ -135,6 +203,23 @@ class SegmentSettings:
             raise ValueError("papillary_width_mm and tag_peak_ratio must be >= 0")
         if not 0 <= self.max_failed_fraction < 1:
             raise ValueError(f"max_failed_fraction must lie in [0, 1), got {self.max_failed_fraction}")
+        if self.epicardium not in ("search", "threshold"):
+            raise ValueError(f"epicardium must be 'search' or 'threshold', got {self.epicardium!r}")
+        if self.thickness_prior_mm < 0 or self.thickness_spread <= 0 or self.stack_offset_mm <= 0:
+            raise ValueError("thickness_prior_mm must be >= 0, thickness_spread and stack_offset_mm > 0")
+        positive = ("min_pool_area_mm2", "min_frame_pool_mm2", "candidate_smoothing_mm", "candidate_spacing_mm",
+                    "motion_smoothing_mm", "typical_contraction", "wall_ring_mm", "seed_reach_mm", "wall_band_mm")
+        if any(getattr(self, name) <= 0 for name in positive) or self.max_pool_area_mm2 <= self.min_pool_area_mm2:
+            raise ValueError(f"{', '.join(positive)} must be > 0 and max_pool_area_mm2 > min_pool_area_mm2")
+        fractions = ("candidate_brightness", "blood_inner_fraction", "min_wall_contrast", "min_ring_fraction")
+        if not all(0 <= getattr(self, name) < 1 for name in fractions) or self.max_candidates < 1:
+            raise ValueError(f"{', '.join(fractions)} must lie in [0, 1) and max_candidates be >= 1")
+        if len(self.plausible_thickness) != 2 or not 0 < self.plausible_thickness[0] < 1 < self.plausible_thickness[1]:
+            raise ValueError(f"plausible_thickness must be (low, high) with 0 < low < 1 < high, got {self.plausible_thickness}")
+        if self.level_passes < 0 or not 0 <= self.wall_percentile <= 100:
+            raise ValueError("level_passes must be >= 0 and wall_percentile lie in [0, 100]")
+        if not 0 <= self.unsure_fraction <= 1:
+            raise ValueError(f"unsure_fraction must lie in [0, 1], got {self.unsure_fraction}")
 
 
 @dataclass(frozen=True)
@@ -142,7 +227,9 @@ class Segmentation:
     """myocardium (T, H, W) bool; endo, epi: (T, K, 2) contour polygons in pixels (x = col, y = row);
     centers (T, 2) blood-pool centres (x, y) in pixels; filled: {frame: why it was not found}
     for the frames whose contours were interpolated from their neighbours in time; thick_wall:
-    whether the pool was read as the brighter class inside a thick wall (see ``surround_contrast``)."""
+    whether the pool was read as the brighter class inside a thick wall (see ``surround_contrast``);
+    confidence (T,): per frame, the fraction of rays along which the epicardium met an edge (0 for a
+    frame that failed); frames far below the cycle's median are in ``filled``."""
 
     myocardium: np.ndarray
     endo: np.ndarray
@@ -150,6 +237,7 @@ class Segmentation:
     centers: np.ndarray
     filled: dict = field(default_factory=dict)
     thick_wall: bool = False
+    confidence: np.ndarray | None = None
 
 
 def smooth_circular(radii: np.ndarray, window: int = 15, harmonics: int = HARMONICS) -> np.ndarray:
@@ -234,7 +322,7 @@ def grow_pool(image: np.ndarray, center_rc, settings: SegmentSettings, spacing_m
     def grow(threshold):
         bright = patch > threshold
         opened = ndimage.binary_opening(bright, structure=footprint) if footprint is not None else bright
-        core = _component_near(opened, local, 8.0 / spacing_mm)
+        core = _component_near(opened, local, settings.seed_reach_mm / spacing_mm)
         if core is None or footprint is None:
             return core
         # Give back the edge the opening took, but not the bridges it cut.
@@ -248,7 +336,8 @@ def grow_pool(image: np.ndarray, center_rc, settings: SegmentSettings, spacing_m
     if pool is None:
         return None
     if refine:
-        wall_ring = ndimage.binary_dilation(pool, iterations=max(1, int(round(4.0 / spacing_mm)))) & ~ndimage.binary_dilation(pool)
+        wall_ring = (ndimage.binary_dilation(pool, iterations=max(1, int(round(settings.wall_ring_mm / spacing_mm))))
+                     & ~ndimage.binary_dilation(pool))
         if wall_ring.any():
             halfway = 0.5 * (np.median(patch[pool]) + np.median(patch[wall_ring]))
             pool = grow(halfway) if grow(halfway) is not None else pool
@@ -302,13 +391,20 @@ def roundness(mask: np.ndarray) -> float:
     return props.axis_minor_length / max(props.axis_major_length, 1e-9) * props.solidity
 
 
-def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(), *, spacing_mm: float = 1.0) -> tuple[int, int]:
-    """(row, col) px of the left-ventricular pool in a smoothed sequence (T, H, W): see module docstring."""
+def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(), *, spacing_mm: float = 1.0,
+              near=None) -> tuple[int, int]:
+    """(row, col) px of the left-ventricular pool in a smoothed sequence (T, H, W): see module docstring.
+
+    ``near`` (row, col) px, where given, admits only candidates within ``stack_offset_mm`` of it
+    (the centre the other slices of the stack agree on, ``locate_lv_stack``)."""
     mean = frames.mean(axis=0)
-    motion = ndimage.gaussian_filter(frames.std(axis=0), 3.0)
-    peaks = peak_local_max(ndimage.gaussian_filter(mean, 4.0 / spacing_mm), min_distance=max(1, int(8 / spacing_mm)),
-                           threshold_rel=0.2, num_peaks=40)
-    area_mm2 = (150.0, 6000.0)
+    motion = ndimage.gaussian_filter(frames.std(axis=0), settings.motion_smoothing_mm / spacing_mm)
+    peaks = peak_local_max(ndimage.gaussian_filter(mean, settings.candidate_smoothing_mm / spacing_mm),
+                           min_distance=max(1, int(settings.candidate_spacing_mm / spacing_mm)),
+                           threshold_rel=settings.candidate_brightness, num_peaks=settings.max_candidates)
+    if near is not None:
+        peaks = peaks[np.hypot(*(peaks - np.asarray(near)[None]).T) * spacing_mm <= settings.stack_offset_mm]
+    area_mm2 = (settings.min_pool_area_mm2, settings.max_pool_area_mm2)
     best, best_score = None, 0.0
     for peak in map(tuple, peaks):
         pool = grow_pool(frames[0], peak, settings, spacing_mm, refine=False, hull=False)
@@ -322,21 +418,54 @@ def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(),
         # A single frame cannot show contraction; then roundness and contrast decide alone. A frame
         # where nothing grew is no contraction, but counts against the candidate.
         grew = [area for area in areas if area > 0]
-        contraction = (1 - min(grew) / max(grew)) * len(grew) / len(areas) if len(frames) > 1 else 0.3
-        ring = ndimage.binary_dilation(pool, iterations=max(1, int(round(4 / spacing_mm)))) & ~pool
+        contraction = (1 - min(grew) / max(grew)) * len(grew) / len(areas) if len(frames) > 1 else settings.typical_contraction
+        ring = ndimage.binary_dilation(pool, iterations=max(1, int(round(settings.wall_ring_mm / spacing_mm)))) & ~pool
         window = _window(frames[0].shape, peak, max(8, int(round(settings.window_mm / spacing_mm))))
         darker = np.mean(frames[0][ring] < threshold_otsu(frames[0][window])) if ring.any() else 0.0
         edge = ndimage.binary_dilation(pool, iterations=2) & ~ndimage.binary_erosion(pool, iterations=2)
         moving = motion[edge].mean() / max(motion.max(), 1e-12) if len(frames) > 1 else 1.0
         # The upper quartile over the cycle: the pool may leak into a bright neighbour in several
         # frames (a thin wall bridged at a coarse resolution), but it is round where it does not.
-        score = np.percentile(shapes, 75) * darker * min(contraction / 0.3, 1.0) * np.sqrt(moving)
+        score = np.percentile(shapes, 75) * darker * min(contraction / settings.typical_contraction, 1.0) * np.sqrt(moving)
         if score > best_score:
             best, best_score = peak, score
     if best is None:
         raise ValueError("no left-ventricular blood pool found (a bright, round, contracting region); "
                          "is this a short-axis cine? give its centre with --lv-center ROW,COL")
     return int(best[0]), int(best[1])
+
+
+
+def locate_lv_stack(stack: list, settings: SegmentSettings = SegmentSettings(), *, spacing_mm: float = 1.0) -> list:
+    """(row, col) px of the LV pool in each slice of a short-axis stack: a list of smoothed sequences
+    (T, H, W) on one in-plane grid (one series). Short-axis slices are planned across the LV's long
+    axis, so its centre moves little from slice to slice; a slice whose own best candidate lies more
+    than ``stack_offset_mm`` from the median of the slices' centres took another bright, round,
+    moving structure and is located again among the candidates near that median, or, if none of
+    them passes, seeded at that median. Raises ``ValueError`` when no slice shows a pool."""
+    own = []
+    for frames in stack:
+        try:
+            own.append(locate_lv(frames, settings, spacing_mm=spacing_mm))
+        except ValueError:
+            own.append(None)
+    found = np.array([c for c in own if c is not None], dtype=float)
+    if len(found) == 0:
+        raise ValueError("no left-ventricular blood pool found in any slice of the stack; give its centre with "
+                         "--lv-center ROW,COL")
+    consensus = np.median(found, axis=0)
+    centres = []
+    for index, (frames, centre) in enumerate(zip(stack, own)):
+        if centre is not None and np.hypot(*(np.asarray(centre) - consensus)) * spacing_mm <= settings.stack_offset_mm:
+            centres.append(centre)
+            continue
+        try:
+            centres.append(locate_lv(frames, settings, spacing_mm=spacing_mm, near=consensus))
+        except ValueError:
+            # No candidate near it passes as a pool of its own (a frame where it did not contract,
+            # a dim apical slice): the pool is grown from the stack's centre itself.
+            centres.append((int(round(consensus[0])), int(round(consensus[1]))))
+    return centres
 
 
 def fall_width(profiles: np.ndarray, radii: np.ndarray, r_pool: np.ndarray, blood: np.ndarray, wall: np.ndarray,
@@ -438,13 +567,14 @@ def endocardial_radii(profiles: np.ndarray, radii: np.ndarray, r_pool: np.ndarra
     return smooth_circular(radius)
 
 
-def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, blood: np.ndarray,
-                   wall: np.ndarray, floor: float, settings: SegmentSettings, spacing_mm: float,
-                   frame: int) -> np.ndarray:
-    """Wall thickness (N_ANGLES,) px from the endocardium ``r_endo`` (N_ANGLES,) to where the
-    profile (N_ANGLES, R) leaves the wall's level ``wall`` (N_ANGLES,): up towards the ``blood``
-    level (right ventricle, fat) or down towards the dark ``floor`` for a run (lung, air); see the
-    module docstring."""
+def epicardial_exits(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, blood: np.ndarray,
+                     wall: np.ndarray, floor: float, settings: SegmentSettings, spacing_mm: float,
+                     frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """(thickness (N_ANGLES,) px, found (N_ANGLES,) bool): along each ray, from the endocardium
+    ``r_endo`` (N_ANGLES,) to where the profile (N_ANGLES, R) leaves the wall's level ``wall``
+    (N_ANGLES,): up towards the ``blood`` level (right ventricle, fat) or down towards the dark
+    ``floor`` for a run (lung, air); see the module docstring. Raises ``ValueError`` when too few
+    rays leave the wall for a ring."""
     band = (radii[None] > r_endo[:, None] + settings.min_thickness_mm / spacing_mm) & (
         radii[None] < r_endo[:, None] + settings.max_thickness_mm / spacing_mm)
     brighter = profiles > (wall + settings.bright_fraction * (blood - wall))[:, None]
@@ -459,7 +589,7 @@ def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, 
     line = band & dark & (np.arange(profiles.shape[1])[None] <= first[:, None])
     at_fat = found & brighter[np.arange(len(first)), first] & line.any(axis=1)
     leaves = np.where(at_fat[:, None], line, leaves)
-    if found.mean() < 0.25:
+    if found.mean() < settings.min_ring_fraction:
         raise ValueError(
             f"frame {frame}: no myocardial ring around the blood pool (an epicardial edge along only "
             f"{100 * found.mean():.0f} % of the rays within {settings.max_thickness_mm:g} mm)")
@@ -468,8 +598,46 @@ def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, 
     if typical * spacing_mm < settings.min_thickness_mm:
         raise ValueError(f"frame {frame}: no myocardial ring around the blood pool (median wall thickness "
                          f"{typical * spacing_mm:.1f} mm, at least {settings.min_thickness_mm:g} mm expected)")
-    plausible = found & (thickness > 0.5 * typical) & (thickness < 1.6 * typical)
-    return smooth_circular(np.where(plausible, thickness, typical), window=21)
+    return thickness, found
+
+
+def wall_thickness(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, blood: np.ndarray,
+                   wall: np.ndarray, floor: float, settings: SegmentSettings, spacing_mm: float,
+                   frame: int) -> tuple[np.ndarray, float]:
+    """(wall thickness (N_ANGLES,) px, the fraction of rays with an exit): each ray's
+    ``epicardial_exits``; the rays without one or with one far from the ring's median take the
+    median, then a circular median and a truncated Fourier series smooth them."""
+    thickness, found = epicardial_exits(profiles, radii, r_endo, blood, wall, floor, settings, spacing_mm, frame)
+    typical = np.median(thickness[found])
+    low, high = settings.plausible_thickness
+    plausible = found & (thickness > low * typical) & (thickness < high * typical)
+    return smooth_circular(np.where(plausible, thickness, typical), window=21), float(found.mean())
+
+
+def wall_thickness_search(profiles: np.ndarray, radii: np.ndarray, r_endo: np.ndarray, blood: np.ndarray,
+                          wall: np.ndarray, floor: float, settings: SegmentSettings, spacing_mm: float,
+                          frame: int) -> tuple[np.ndarray, float]:
+    """(wall thickness (N_ANGLES,) px, the fraction of rays with an exit): the closed epicardium of
+    least cost (``ring_search.circular_path``) through the rays' ``epicardial_exits``. A ray's cost
+    for a thickness is its distance from that ray's exit in mm, truncated at ``dark_run_mm`` (an exit
+    further off is another border: the far side of fat, a vessel), and nothing for a ray without an
+    exit; plus ``thickness_prior_mm`` times the squared deviation from the ring's median thickness in
+    units of ``thickness_spread`` of it, so that where nothing borders the wall with contrast (liver,
+    the right ventricle's wall) the ring keeps its thickness. Between neighbouring rays the thickness
+    changes by at most the arc between them (the epicardium meets a ray at 45 degrees or more). The
+    exits within reach of that contour keep their own radius, the other rays take the contour's."""
+    exits, found = epicardial_exits(profiles, radii, r_endo, blood, wall, floor, settings, spacing_mm, frame)
+    step = settings.ray_step_px
+    reach = np.arange(settings.min_thickness_mm / spacing_mm, settings.max_thickness_mm / spacing_mm, step)
+    typical = float(np.median(exits[found]))
+    distance_mm = np.minimum(np.abs(reach[None] - exits[:, None]) * spacing_mm, settings.dark_run_mm)
+    cost = np.where(found[:, None], distance_mm, 0.0)
+    cost += settings.thickness_prior_mm * ((reach - typical) / (settings.thickness_spread * typical))[None] ** 2
+    arc = 2 * np.pi / len(r_endo) * max(float(np.median(r_endo)) + typical, 1.0)
+    path = reach[circular_path(cost, max_step=max(1, int(np.ceil(arc / step))))]
+    # The programme chooses which exits belong to the ring; those keep their own position.
+    kept = found & (np.abs(exits - path) * spacing_mm < settings.dark_run_mm)
+    return smooth_circular(np.where(kept, exits, path)), float(found.mean())
 
 
 def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame: int, spacing_mm: float = 1.0,
@@ -483,7 +651,7 @@ def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame
     if not np.isfinite(image).all() or np.ptp(image) <= 1e-12 * max(abs(image.max()), 1.0):
         raise ValueError(f"frame {frame} is empty or constant: nothing to segment")
     pool = grow_pool(image, center_rc, settings, spacing_mm, within=within, inner=inner)
-    if pool is None or pool.sum() < 20:
+    if pool is None or pool.sum() * spacing_mm**2 < settings.min_frame_pool_mm2:
         raise ValueError(f"frame {frame}: no blood pool near the LV centre (row, col) = {tuple(center_rc)}; "
                          "give it with --lv-center ROW,COL")
     H, W = image.shape
@@ -498,28 +666,31 @@ def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame
     r_pool = smooth_circular(radii[np.argmax(~inside, axis=1)])
     source = image if profile_image is None else profile_image
     profiles = ndimage.map_coordinates(source, [ys.ravel(), xs.ravel()], order=1, mode="nearest").reshape(xs.shape)
-    blood = ring_level(ray_level(profiles, radii, 0.3 * r_pool, r_pool - 1.0))
-    wall = ring_level(ray_level(profiles, radii, r_pool + 1.0, r_pool + 1.0 + 3.0 / spacing_mm))
+    blood = ring_level(ray_level(profiles, radii, settings.blood_inner_fraction * r_pool, r_pool - 1.0))
+    wall = ring_level(ray_level(profiles, radii, r_pool + 1.0, r_pool + 1.0 + settings.wall_band_mm / spacing_mm))
     # The dark floor (lung, air, or a noise floor well above zero) is the image's, not a ray's.
     floor = float(np.percentile(profiles, 5))
     if not np.median(wall) < np.median(blood):
         raise ValueError(f"frame {frame}: no darker wall around the blood pool")
-    if not np.median(wall) - floor > 0.1 * (np.median(blood) - floor):
+    if not np.median(wall) - floor > settings.min_wall_contrast * (np.median(blood) - floor):
         raise ValueError(f"frame {frame}: nothing but background around the blood pool (no wall above the dark floor)")
 
     known_width = sharp_edge_width(image.shape, (cx, cy), r_pool, radii, settings, spacing_mm)
 
     def contours(wall, wall_top):
         r_endo = endocardial_radii(profiles, radii, r_pool, blood, wall_top, settings, spacing_mm, known_width)
-        return r_endo, r_endo + wall_thickness(profiles, radii, r_endo, blood, wall, floor, settings, spacing_mm, frame)
+        search = wall_thickness_search if settings.epicardium == "search" else wall_thickness
+        thickness, support = search(profiles, radii, r_endo, blood, wall, floor, settings, spacing_mm, frame)
+        return r_endo, r_endo + thickness, support
 
     # The wall's level just outside the pool is a first guess (trabeculae brighten it, and the
     # contours stop short); re-measured over the wall so found, both contours are sought again.
-    r_endo, r_epi = contours(wall, wall)
-    inner, outer = r_endo + 1.0, np.maximum(r_epi - 1.0, r_endo + 1.0)
-    r_endo, r_epi = contours(ring_level(ray_level(profiles, radii, inner, outer)),
-                             ring_level(ray_level(profiles, radii, inner, outer, settings.endo_wall_percentile)))
-    return ring_mask(image.shape, (cx, cy), r_endo, r_epi), r_endo, r_epi, np.array([cx, cy])
+    r_endo, r_epi, support = contours(wall, wall)
+    for _ in range(settings.level_passes):
+        inner, outer = r_endo + 1.0, np.maximum(r_epi - 1.0, r_endo + 1.0)
+        r_endo, r_epi, support = contours(ring_level(ray_level(profiles, radii, inner, outer, settings.wall_percentile)),
+                                          ring_level(ray_level(profiles, radii, inner, outer, settings.endo_wall_percentile)))
+    return r_endo, r_epi, np.array([cx, cy]), support
 
 
 def ring_mask(shape, center_xy, r_endo: np.ndarray, r_epi: np.ndarray) -> np.ndarray:
@@ -600,6 +771,19 @@ def pool_bounds(pools: list, settings: SegmentSettings, spacing_mm: float) -> li
     return [bound if shape < settings.leak_roundness * shapes.max() else None for shape in shapes]
 
 
+
+def cycle_smoothed(r_endo: np.ndarray, r_epi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Endocardial radii and wall thickness (T, N_ANGLES) px, each a running median over three
+    consecutive frames around the cycle (a cine is periodic): at 20 or more frames per beat the
+    wall moves a few tenths of a millimetre between frames, so a contour that jumps by more in one
+    frame alone is the segmenter's error, not motion. Fewer than five frames are left alone."""
+    if len(r_endo) < 5:
+        return r_endo, r_epi
+    thickness = ndimage.median_filter(r_epi - r_endo, size=(3, 1), mode="wrap")
+    r_endo = ndimage.median_filter(r_endo, size=(3, 1), mode="wrap")
+    return r_endo, r_endo + thickness
+
+
 def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings(), *, spacing_mm: float = 1.0,
             lv_center=None) -> Segmentation:
     """Segment every frame of a magnitude sequence (T, H, W).
@@ -626,16 +810,14 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
             raise ValueError(f"--lv-center {center} lies outside the {magnitude.shape[1]} x {magnitude.shape[2]} image")
     pools, thick_wall = cycle_pools(frames, center, settings, spacing_mm)
     bounds = pool_bounds(pools, settings, spacing_mm)
-    found, masks, failures = [], [], {}
+    found, confidence, failures = [], np.zeros(len(frames)), {}
     for t, image in enumerate(frames):
         try:
-            mask, r_endo, r_epi, c = segment_frame(image, center, settings, t, spacing_mm, sharp[t], bounds[t],
-                                                   inner=thick_wall)
+            r_endo, r_epi, c, confidence[t] = segment_frame(image, center, settings, t, spacing_mm, sharp[t], bounds[t],
+                                                            inner=thick_wall)
             found.append((r_endo, r_epi, c))
-            masks.append(mask)
         except ValueError as error:
             found.append(None)
-            masks.append(None)
             failures[t] = str(error)
     # A frame or two without a ring of their own (a leak, a flow void) take their neighbours'
     # contours; more than that means the location or the images are wrong, and is an error.
@@ -643,12 +825,37 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
         first = min(failures)
         more = f" (and {len(failures) - 1} more of the {len(frames)} frames)" if len(failures) > 1 else ""
         raise ValueError(failures[first] + more)
+    # The frames the segmenter is least sure of (an epicardial edge along far fewer rays than in the
+    # rest of the cycle) take their neighbours' contours too, as long as enough frames remain.
+    typical = np.median(confidence[confidence > 0]) if np.any(confidence > 0) else 0.0
+    for t in np.argsort(confidence):
+        if len(failures) >= settings.max_failed_fraction * len(frames) or confidence[t] >= settings.unsure_fraction * typical:
+            break
+        if t not in failures:
+            failures[int(t)] = (f"frame {t}: an epicardial edge along {100 * confidence[t]:.0f} % of the rays, "
+                                f"against {100 * typical:.0f} % over the cycle")
+            found[t] = None
     found = fill_failed_frames(found, failures)
+    r_endo, r_epi = cycle_smoothed(np.array([f[0] for f in found]), np.array([f[1] for f in found]))
+    centers = np.array([c for _, _, c in found])
     angles = np.linspace(0, 2 * np.pi, N_ANGLES, endpoint=False)
     direction = np.column_stack([np.cos(angles), np.sin(angles)])
-    masks = [ring_mask(magnitude.shape[1:], c, r_endo, r_epi) if mask is None else mask
-             for mask, (r_endo, r_epi, c) in zip(masks, found)]
-    endo = [c + r_endo[:, None] * direction for r_endo, _, c in found]
-    epi = [c + r_epi[:, None] * direction for _, r_epi, c in found]
-    centers = [c for _, _, c in found]
-    return Segmentation(np.array(masks), np.array(endo), np.array(epi), np.array(centers), failures, thick_wall)
+    masks = np.array([ring_mask(magnitude.shape[1:], c, a, b) for c, a, b in zip(centers, r_endo, r_epi)])
+    endo = centers[:, None] + r_endo[:, :, None] * direction[None]
+    epi = centers[:, None] + r_epi[:, :, None] * direction[None]
+    return Segmentation(masks, endo, epi, centers, failures, thick_wall, confidence)
+
+
+def segment_stack(magnitudes: list, settings: SegmentSettings = SegmentSettings(), *, spacing_mm: float = 1.0) -> list:
+    """Segment every slice of a short-axis stack: ``magnitudes`` a list of sequences (T, H, W) on one
+    in-plane grid. The LV is located jointly (``locate_lv_stack``); returns per slice a
+    ``Segmentation``, or the ``ValueError`` that says why that slice could not be segmented."""
+    prepared = [np.stack([_prepare(image, settings, spacing_mm) for image in np.asarray(m)]) for m in magnitudes]
+    centres = locate_lv_stack(prepared, settings, spacing_mm=spacing_mm)
+    out = []
+    for index, (magnitude, centre) in enumerate(zip(magnitudes, centres)):
+        try:
+            out.append(segment(magnitude, settings, spacing_mm=spacing_mm, lv_center=centre))
+        except ValueError as error:
+            out.append(ValueError(f"slice {index}: {error}"))
+    return out

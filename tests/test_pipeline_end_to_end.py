@@ -158,6 +158,8 @@ def test_a_frame_without_a_ring_takes_its_neighbours_contours_and_the_run_says_s
     assert any("frame(s) 4" in line and "interpolated" in line for line in lines), lines
     summary = json.loads((tmp_path / "out" / "segment" / "stage.json").read_text())["summary"]
     assert summary["interpolated_frames"] == [4]
+    # Its confidence says so too: no epicardial edge of its own, while the other frames have one all round.
+    assert summary["confidence"][4] == 0 and min(np.delete(summary["confidence"], 4)) > 0.5, summary["confidence"]
     assert summary["thick_wall_reading"] is False and not any("thick" in line for line in lines)
 
 
