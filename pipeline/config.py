@@ -9,6 +9,9 @@ dashes and underscores are the same (``element-size-mm`` is ``element_size_mm``)
     element-size-mm = 2.5
     bounds = [0.1, 10.0]
 
+    [segment]               # any field of stages.segment.SegmentSettings (mm, or fractions)
+    stack-offset-mm = 15.0
+
 Precedence is command line > settings file > defaults (``merge_settings``). ``dump_toml`` writes
 the settings of a run back as such a file, so ``OUT/run.toml`` can rerun it.
 """
@@ -57,6 +60,8 @@ RUN_DEFAULTS: dict = {
     "venc": None,
     "series": None,
     "frame_interval_s": None,
+    # Overrides of the segmenter's settings (stages.segment.SegmentSettings), from a [segment] table.
+    "segment": {},
 }
 
 # What a setting left out (None) means, for the comments of ``dump_toml``.
@@ -174,6 +179,46 @@ def _series(key, value, source):
     return value.strip()
 
 
+def _segment_overrides(key, value, source):
+    """A table of ``SegmentSettings`` fields (dashes or underscores), checked by building the settings."""
+    from dataclasses import fields
+
+    from elastomap.stages.segment import SegmentSettings
+
+    if not isinstance(value, dict):
+        raise _type_error(key, "a table ([segment]) of segmentation settings", value, source)
+    defaults = {f.name: f.default for f in fields(SegmentSettings)}
+    overrides = {}
+    for name, item in value.items():
+        field_name = name.replace("-", "_")
+        if field_name not in defaults:
+            close = difflib.get_close_matches(field_name, list(defaults), n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(f"unknown segmentation setting {name!r} in {source}{hint}; valid: {', '.join(defaults)}")
+        # The value takes the type of the setting's default: a count, a number, a word or a pair.
+        default, label = defaults[field_name], f"segment.{name}"
+        numbers = lambda v: isinstance(v, int | float) and not isinstance(v, bool)  # noqa: E731
+        if isinstance(default, int) and not isinstance(default, bool):
+            if isinstance(item, bool) or not isinstance(item, int):
+                raise _type_error(label, "an integer", item, source)
+        elif isinstance(default, float):
+            if not numbers(item):
+                raise _type_error(label, "a number", item, source)
+            item = float(item)
+        elif isinstance(default, tuple):
+            if not isinstance(item, list | tuple) or len(item) != len(default) or not all(map(numbers, item)):
+                raise _type_error(label, f"a list of {len(default)} numbers", item, source)
+            item = tuple(float(v) for v in item)
+        elif not isinstance(item, str):
+            raise _type_error(label, "a word", item, source)
+        overrides[field_name] = item
+    try:
+        SegmentSettings(**overrides)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"[segment] in {source}: {error}") from None
+    return overrides
+
+
 _CHECKS = {
     "method": _choice(METHODS),
     "tracker": _choice(TRACKER_NAMES),
@@ -200,6 +245,7 @@ _CHECKS = {
     "venc": _optional(_number(lambda v: v > 0, "a positive velocity encoding in mm/s")),
     "series": _optional(_series),
     "frame_interval_s": _optional(_number(lambda v: v > 0, "a positive frame interval in s")),
+    "segment": _segment_overrides,
 }
 
 
@@ -256,6 +302,7 @@ def load_config(path) -> dict:
         raise ValueError(f"settings file {path} is not UTF-8 text: {error}") from None
 
     entries = [(name, value) for name, value in document.items() if name != "run"]
+    # [segment] is one setting (a table), not a group of run settings.
     if "run" in document:
         if not isinstance(document["run"], dict):
             raise ValueError(f"'run' in {path} must be a table ([run]), got {document['run']!r}")
@@ -290,7 +337,8 @@ def merge_settings(defaults: Mapping, config: Mapping | None, cli_overrides: Map
 
     Raises ``ValueError`` for a key not in ``defaults`` or an invalid command-line value.
     """
-    merged = {key: list(value) if isinstance(value, list) else value for key, value in defaults.items()}
+    merged = {key: list(value) if isinstance(value, list) else dict(value) if isinstance(value, dict) else value
+              for key, value in defaults.items()}
     for source, layer in (("the settings file", config), ("the command line", cli_overrides)):
         for key, value in (layer or {}).items():
             if key not in merged:
@@ -327,9 +375,15 @@ def dump_toml(settings: Mapping) -> str:
     """
     lines = ["# elastomap run settings", "[run]"]
     for key, value in settings.items():
+        if key == "segment":
+            continue
         name = _file_name(key)
         if value is None:
             lines.append(f"# {name} = (not given: {UNSET_MEANS.get(key, 'the default')})")
         else:
             lines.append(f"{name} = {_toml_value(key, value)}")
+    if "segment" in settings:
+        lines += ["", "# the segmenter's settings that differ from stages.segment.SegmentSettings", "[segment]"]
+        lines += [f"{name} = {_toml_value(name, list(value) if isinstance(value, tuple) else value)}"
+                  for name, value in settings["segment"].items()]
     return "\n".join(lines) + "\n"

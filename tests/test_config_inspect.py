@@ -42,7 +42,7 @@ def test_none_is_written_as_a_comment_and_reads_back_as_the_default(tmp_path):
 
 def test_dump_is_valid_toml_under_a_run_table():
     document = tomllib.loads(dump_toml(RUN_DEFAULTS))
-    assert set(document) == {"run"}
+    assert set(document) == {"run", "segment"} and document["segment"] == {}
     assert document["run"]["bounds"] == [0.05, 20.0]
 
 
