@@ -26,13 +26,16 @@ def circular_path(cost: np.ndarray, max_step: int, step_cost: float = 0.0) -> np
     back = np.zeros(turns.shape, dtype=np.int64)
     total = turns[0].copy()
     padded = np.full(candidates + 2 * max_step, np.inf)
+    # windows[j, s] views padded[j + s]: arriving at candidate j from candidate j + steps[s].
+    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * max_step + 1)
+    penalty = step_cost * steps**2
+    index = np.arange(candidates)
     for a in range(1, len(turns)):
         padded[max_step:max_step + candidates] = total
-        # options[s, j]: arriving at candidate j from candidate j + steps[s] on the previous ray.
-        options = np.stack([padded[max_step + s:max_step + s + candidates] for s in steps]) + step_cost * steps[:, None] ** 2
-        choice = np.argmin(options, axis=0)
-        back[a] = np.clip(np.arange(candidates) + steps[choice], 0, candidates - 1)
-        total = turns[a] + options[choice, np.arange(candidates)]
+        options = windows + penalty if step_cost else windows
+        choice = np.argmin(options, axis=1)
+        back[a] = np.clip(index + steps[choice], 0, candidates - 1)
+        total = turns[a] + options[index, choice]
     path = np.empty(len(turns), dtype=np.int64)
     path[-1] = int(np.argmin(total))
     for a in range(len(turns) - 1, 0, -1):
