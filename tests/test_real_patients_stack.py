@@ -15,7 +15,7 @@ from elastomap.stages.segment import segment_stack
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 PATIENTS = ("sunnybrook_SC-HF-I-1",
-            # Its most apical contoured slice (98.4 mm): the pool found overlaps the expert's by 0.4, the
+            # Its most apical contoured slice (98.4 mm): the pool found overlaps the expert's by 0.49, the
             # wall around that small cavity taken as far too thick (issue 18 is open on it).
             pytest.param("sunnybrook_SC-HF-I-2", marks=pytest.mark.xfail(
                 strict=True, reason="its apical slice: the pool found overlaps the expert's by less than half")),
@@ -61,5 +61,5 @@ def test_the_left_ventricle_is_found_on_every_contoured_slice_of_the_stack(patie
         ours, theirs = polygon2mask(shape, seg.endo[k_ed][:, ::-1]), polygon2mask(shape, endo[:, ::-1])
         overlaps.append(2 * (ours & theirs).sum() / (ours.sum() + theirs.sum()))
     # Found: the pool overlaps the expert's by half or more (eval_real.LV_FOUND_DICE); before the
-    # stack was located jointly, SC-HF-I-2's third slice took a structure below the heart (Dice 0.10).
+    # stack was located jointly, SC-HF-I-2's third slice took a structure below the heart (Dice 0).
     assert min(overlaps) >= 0.5, np.round(overlaps, 2)
