@@ -175,7 +175,31 @@ def main() -> int:
             print(f"  {method:<6} {snr:>3g} dB: {len(cells)} cells, {failed} FAILED, worst mean bias {100 * worst_bias:.1f} % "
                   f"(target 2 %), worst region RMSE {worst_rmse:.2f} kPa (target {target:g}): "
                   f"{'met' if met else 'NOT met'}")
+    print_versus_paper(records)
     return exit_code
+
+
+def print_versus_paper(records: list[dict]) -> None:
+    """Per method and condition, the worst region RMSE over the sweep's cells beside the paper's Table 1
+    RMSE (sqrt(bias^2 + std^2) of its mean +- std): the claim "Table 1 beaten" in the worst case."""
+    from elastomap.stages.rect_benchmark import PAPER_CONDITIONS, PAPER_TABLE1, paper_rmse
+
+    print("\nworst region RMSE (kPa; normal / hard / soft) against the paper's Table 1 RMSE:")
+    beaten = total = 0
+    for method in sorted({r["method"] for r in records}):
+        for noise, snr in PAPER_CONDITIONS:
+            cells = [r for r in records if r["method"] == method and r["noise"] == noise and r["snr_db"] == snr]
+            paper = PAPER_TABLE1.get(method, [None] * len(PAPER_CONDITIONS))[PAPER_CONDITIONS.index((noise, snr))]
+            if not cells or paper is None:
+                continue
+            worst = [max(r["regions"][name]["rmse"] for r in cells) for name in cells[0]["regions"]]
+            theirs = paper_rmse(paper)
+            wins = [a < b for a, b in zip(worst, theirs)]
+            beaten, total = beaten + sum(wins), total + len(wins)
+            print(f"  {method:<6} {snr:>3g} dB {noise:<8} ({len(cells)} cells): "
+                  + " / ".join(f"{a:.2f}" for a in worst) + "  paper " + " / ".join(f"{b:.2f}" for b in theirs)
+                  + "  " + " ".join("beaten" if w else "NOT beaten" for w in wins))
+    print(f"  {beaten} of {total} region cells beaten in the worst case")
 
 
 if __name__ == "__main__":
