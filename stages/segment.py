@@ -435,7 +435,6 @@ def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(),
     return int(best[0]), int(best[1])
 
 
-
 def locate_lv_stack(stack: list, settings: SegmentSettings = SegmentSettings(), *, spacing_mm: float = 1.0) -> list:
     """(row, col) px of the LV pool in each slice of a short-axis stack: a list of smoothed sequences
     (T, H, W) on one in-plane grid (one series). Short-axis slices are planned across the LV's long
@@ -771,7 +770,6 @@ def pool_bounds(pools: list, settings: SegmentSettings, spacing_mm: float) -> li
     return [bound if shape < settings.leak_roundness * shapes.max() else None for shape in shapes]
 
 
-
 def cycle_smoothed(r_endo: np.ndarray, r_epi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Endocardial radii and wall thickness (T, N_ANGLES) px, each a running median over three
     consecutive frames around the cycle (a cine is periodic): at 20 or more frames per beat the
@@ -790,24 +788,37 @@ def segment(magnitude: np.ndarray, settings: SegmentSettings = SegmentSettings()
 
     ``lv_center`` (row, col) in pixels skips the automatic LV location.
     """
-    magnitude = np.asarray(magnitude)
-    if magnitude.ndim != 3 or magnitude.shape[0] < 1:
-        raise ValueError(f"magnitude must have shape (T, H, W), got {magnitude.shape}")
-    for t, image in enumerate(magnitude):
-        if not np.isfinite(image).all() or np.ptp(image) <= 1e-12 * max(abs(float(image.max())), 1.0):
-            raise ValueError(f"frame {t} is empty or constant: nothing to segment")
-    frames = np.stack([_prepare(image, settings, spacing_mm) for image in magnitude])
-    # The grey closing that fills tag lines would also fill the thin dark line (chemical shift)
-    # that marks the wall's border with fat: the edge image is closed only when tagged.
-    tagged = tag_peak(magnitude[0], spacing_mm) > settings.tag_peak_ratio
-    sharp = np.stack([_prepare(image, settings, spacing_mm, settings.edge_smoothing_mm, None if tagged else 0.0)
-                      for image in magnitude])
+    magnitude, frames = _checked_and_prepared(magnitude, settings, spacing_mm)
     if lv_center is None:
         center = locate_lv(frames, settings, spacing_mm=spacing_mm)
     else:
         center = (int(round(lv_center[0])), int(round(lv_center[1])))
         if not (0 <= center[0] < magnitude.shape[1] and 0 <= center[1] < magnitude.shape[2]):
             raise ValueError(f"--lv-center {center} lies outside the {magnitude.shape[1]} x {magnitude.shape[2]} image")
+    return _segment_located(magnitude, frames, center, settings, spacing_mm)
+
+
+def _checked_and_prepared(magnitude, settings: SegmentSettings, spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(magnitude (T, H, W), its smoothed frames for pool growth and LV location); ``ValueError`` naming
+    the frame that is empty or constant."""
+    magnitude = np.asarray(magnitude)
+    if magnitude.ndim != 3 or magnitude.shape[0] < 1:
+        raise ValueError(f"magnitude must have shape (T, H, W), got {magnitude.shape}")
+    for t, image in enumerate(magnitude):
+        if not np.isfinite(image).all() or np.ptp(image) <= 1e-12 * max(abs(float(image.max())), 1.0):
+            raise ValueError(f"frame {t} is empty or constant: nothing to segment")
+    return magnitude, np.stack([_prepare(image, settings, spacing_mm) for image in magnitude])
+
+
+def _segment_located(magnitude: np.ndarray, frames: np.ndarray, center, settings: SegmentSettings,
+                     spacing_mm: float) -> Segmentation:
+    """``segment`` once the sequence is checked and prepared (``_checked_and_prepared``) and the LV
+    centre (row, col) px is known."""
+    # The grey closing that fills tag lines would also fill the thin dark line (chemical shift)
+    # that marks the wall's border with fat: the edge image is closed only when tagged.
+    tagged = tag_peak(magnitude[0], spacing_mm) > settings.tag_peak_ratio
+    sharp = np.stack([_prepare(image, settings, spacing_mm, settings.edge_smoothing_mm, None if tagged else 0.0)
+                      for image in magnitude])
     pools, thick_wall = cycle_pools(frames, center, settings, spacing_mm)
     bounds = pool_bounds(pools, settings, spacing_mm)
     found, confidence, failures = [], np.zeros(len(frames)), {}
@@ -850,12 +861,17 @@ def segment_stack(magnitudes: list, settings: SegmentSettings = SegmentSettings(
     """Segment every slice of a short-axis stack: ``magnitudes`` a list of sequences (T, H, W) on one
     in-plane grid. The LV is located jointly (``locate_lv_stack``); returns per slice a
     ``Segmentation``, or the ``ValueError`` that says why that slice could not be segmented."""
-    prepared = [np.stack([_prepare(image, settings, spacing_mm) for image in np.asarray(m)]) for m in magnitudes]
-    centres = locate_lv_stack(prepared, settings, spacing_mm=spacing_mm)
-    out = []
-    for index, (magnitude, centre) in enumerate(zip(magnitudes, centres)):
+    out, usable = [], []
+    for index, magnitude in enumerate(magnitudes):
         try:
-            out.append(segment(magnitude, settings, spacing_mm=spacing_mm, lv_center=centre))
+            out.append(_checked_and_prepared(magnitude, settings, spacing_mm))
+            usable.append(index)
         except ValueError as error:
             out.append(ValueError(f"slice {index}: {error}"))
+    centres = locate_lv_stack([out[index][1] for index in usable], settings, spacing_mm=spacing_mm)
+    for index, centre in zip(usable, centres):
+        try:
+            out[index] = _segment_located(*out[index], centre, settings, spacing_mm)
+        except ValueError as error:
+            out[index] = ValueError(f"slice {index}: {error}")
     return out
