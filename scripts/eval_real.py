@@ -176,12 +176,17 @@ PHANTOM_CASES = [{}, {"tags": True}, {"shape_irregularity": 0.08, "tags": True, 
 PHANTOM_FLOOR = 0.91
 
 
+def cache_key(overrides: dict) -> str:
+    """Every setting of ``SegmentSettings(**overrides)`` and the segmenter's source as imported, hashed:
+    a changed default or rule recomputes."""
+    settings = json.dumps(asdict(SegmentSettings(**overrides)), sort_keys=True).encode()
+    return hashlib.sha256(settings + SEGMENTER_SOURCE).hexdigest()[:16]
+
+
 def patient_medians(patient: Path, overrides: dict) -> list:
     """[myo ED, endo ED, endo ES, distance mm, LV found, slices]: one patient's medians over its contoured
     slices with ``SegmentSettings(**overrides)``; cached under ``LOPO_CACHE`` by patient and settings."""
-    # Keyed by every setting and by the segmenter's source as imported, so that a changed default or rule recomputes.
-    key = hashlib.sha256(json.dumps(asdict(SegmentSettings(**overrides)), sort_keys=True).encode() + SEGMENTER_SOURCE).hexdigest()[:16]
-    cached = LOPO_CACHE / f"{patient.name}_{key}.json"
+    cached = LOPO_CACHE / f"{patient.name}_{cache_key(overrides)}.json"
     if cached.exists():
         return json.loads(cached.read_text())
     slices = contoured_slices(patient, read_slices(patient / "dicom"))
@@ -204,8 +209,7 @@ def phantom_min_dice(overrides: dict) -> float:
 
     from elastomap.pipeline.phantom import make_phantom
 
-    key = hashlib.sha256(json.dumps(asdict(SegmentSettings(**overrides)), sort_keys=True).encode() + SEGMENTER_SOURCE).hexdigest()[:16]
-    cached = LOPO_CACHE / f"phantoms_{key}.json"
+    cached = LOPO_CACHE / f"phantoms_{cache_key(overrides)}.json"
     if cached.exists():
         return json.loads(cached.read_text())
     least = 1.0
