@@ -7,7 +7,7 @@ import sys
 
 from elastomap.pipeline.config import RUN_DEFAULTS, STAGE_NAMES, load_config, merge_settings
 from elastomap.stages.names import METHODS, NOISE_KINDS
-from elastomap.stages.phantom.anatomy import ANGLE_CONVENTION, ENDO_RADIUS_MM, EPI_RADIUS_MM
+from elastomap.stages.phantom.anatomy import ANGLE_CONVENTION, CYCLE_DURATION_S, CYCLE_FRAMES, ENDO_RADIUS_MM, EPI_RADIUS_MM
 
 
 def _row_col(text: str) -> list[float]:
@@ -51,6 +51,9 @@ def add_run_settings(parser: argparse.ArgumentParser, *, with_range: bool = True
     parser.add_argument("--ls-residual", choices=("equation", "output"),
                         help="what LS fits: the paper's equation error (default) or the measured displacement "
                         "against the model's, with the filters' prior")
+    parser.add_argument("--wall-load", choices=("pressure", "prescribed"),
+                        help="pressure (default): the free wall under the study's cavity pressure, or a nominal one "
+                        "(relative maps); prescribed: the measured contour motion imposed, the interior fitted")
     parser.add_argument("--gamma", type=float, help=f"H-infinity level of FSDI and NPFSI (default {d['gamma']})")
     parser.add_argument("--process-std", type=float, help="state process noise relative to the measurement (default 0)")
     parser.add_argument("--passes", type=int, help="passes over the frames (default: the method's)")
@@ -169,8 +172,15 @@ def build_parser() -> argparse.ArgumentParser:
                          "files and folders are replaced; nothing else there is deleted)")
     phantom.add_argument("--size", type=int, default=112, help="image size in pixels (square)")
     phantom.add_argument("--spacing", type=float, default=1.0, help="pixel spacing in mm")
-    phantom.add_argument("--frames", type=int, default=20, help="number of frames (passive filling from frame 0)")
-    phantom.add_argument("--frame-interval", type=float, default=0.04, help="seconds between frames")
+    phantom.add_argument("--frames", type=int, default=None,
+                         help="number of frames (default 20 of passive filling from frame 0; 25 over the beat with --cycle)")
+    phantom.add_argument("--frame-interval", type=float, default=None,
+                         help="seconds between frames (default 0.04; 0.034 with --cycle, a beat of 0.85 s)")
+    phantom.add_argument("--cycle", action="store_true",
+                         help="an ED-triggered heart beat (contraction, relaxation, filling back to ED, Wiggers-like "
+                         "cavity pressure) instead of passive filling from rest")
+    phantom.add_argument("--infarct-contractility", type=float, default=0.0,
+                         help="with --cycle: the infarct's active tension as a fraction of the healthy wall's (0: akinetic)")
     phantom.add_argument("--infarct-center-deg", type=float, default=45.0,
                          help="direction of the infarct's centre, degrees (0 lateral, 90 inferior, 180 septal, "
                          "270 anterior; the default 45 is inferolateral)")
@@ -324,12 +334,17 @@ def phantom(args) -> int:
     from elastomap.pipeline.progress import ProgressBar
 
     bar = ProgressBar("writing frames", enabled=sys.stderr.isatty())
+    frames = args.frames if args.frames is not None else (CYCLE_FRAMES if args.cycle else 20)
+    interval = args.frame_interval if args.frame_interval is not None else (
+        CYCLE_DURATION_S / frames if args.cycle else 0.04)
     times = make_phantom(
         args.out,
         size=args.size,
         spacing=args.spacing,
-        frames=args.frames,
-        frame_interval_s=args.frame_interval,
+        frames=frames,
+        frame_interval_s=interval,
+        cycle=args.cycle,
+        infarct_contractility=args.infarct_contractility,
         infarct_center_deg=args.infarct_center_deg,
         infarct_width_deg=args.infarct_width_deg,
         infarct_ratio=args.infarct_ratio,
@@ -346,7 +361,7 @@ def phantom(args) -> int:
     )
     bar.close()
     total = sum(times.values())
-    print(f"wrote {args.out} ({args.size}x{args.size}, {args.frames} frames) in {total:.1f} s")
+    print(f"wrote {args.out} ({args.size}x{args.size}, {frames} frames{', one beat' if args.cycle else ''}) in {total:.1f} s")
     if args.verbose:
         print("  " + ", ".join(f"{name} {seconds:.2f} s" for name, seconds in times.items()))
     return 0

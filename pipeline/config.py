@@ -51,6 +51,10 @@ RUN_DEFAULTS: dict = {
     "prior_length_mm": _WALL.prior_length,
     "model_error": _WALL.model_error,
     "ls_residual": _WALL.ls_residual,
+    # How the wall is loaded (SPEC section 11): "pressure", the free body under the study's cavity pressure or,
+    # without one, a nominal waveform on the detected phases; "prescribed", the measured endo- and epicardial
+    # motion imposed and only the interior's equations fitted (relative stiffness).
+    "wall_load": "pressure",
     "until": "report",
     "from_stage": None,
     "force": False,
@@ -237,6 +241,7 @@ _CHECKS = {
     "prior_length_mm": _number(lambda v: v >= 0, ">= 0 mm (0: independent elements)"),
     "model_error": _number(lambda v: v >= 0, ">= 0 (a fraction of the rms displacement)"),
     "ls_residual": _choice(("equation", "output")),
+    "wall_load": _choice(("pressure", "prescribed")),
     "until": _choice(STAGE_NAMES),
     "from_stage": _from_stage,
     "force": _flag,

@@ -28,6 +28,9 @@ SUMMARY_FIGSIZE = (15.0, 9.5)  # inches; at SUMMARY_DPI: 2250 x 1425 px
 SUMMARY_DPI = 150
 STIFFNESS_CMAP = "turbo"  # the modulus's colormap in every picture, report and debug
 STIFFNESS_ALPHA = 0.85
+# Contractility in another colormap than stiffness, so that the two maps are never read for each other;
+# perceptually uniform, dark where the muscle does not pull (where an infarct is expected).
+CONTRACTILITY_CMAP = "viridis"
 MARGIN_MM = 10.0  # around the wall's bounding box in image panels
 # One arrow per 4 mm: a 10 mm wall then shows 2-3 arrows across and a 100 mm field of view about 25,
 # and neighbouring arrows are nearly independent samples (the trackers smooth over about 1 mm).
@@ -47,6 +50,15 @@ def stiffness_label(scale: str = "absolute", reference_kpa: float = 75.0) -> str
     if scale == "relative":
         return f"relative stiffness (scaled to median {reference_kpa:g} kPa)"
     raise ValueError(f"scale must be 'absolute' or 'relative', got {scale!r}")
+
+
+def contractility_label(scale: str = "kPa") -> str:
+    """The active tension's label: kPa at end-systole (the study's pressure), or relative to the wall's median."""
+    if scale == "kPa":
+        return "active tension at ES (kPa)"
+    if scale == "relative":
+        return "relative contractility (wall median 1)"
+    raise ValueError(f"contractility scale must be 'kPa' or 'relative', got {scale!r}")
 
 
 def scores_text(scores: dict | None, skipped: str | None = None) -> str:
@@ -127,9 +139,9 @@ def _stiffness_norm(stiffness_map) -> colors.Normalize:
     return colors.Normalize(lo, hi)
 
 
-def _show_stiffness(fig, ax, stiffness_map, spacing, label: str) -> None:
+def _show_stiffness(fig, ax, stiffness_map, spacing, label: str, cmap: str = STIFFNESS_CMAP) -> None:
     norm = _stiffness_norm(stiffness_map)
-    ax.imshow(np.ma.masked_invalid(stiffness_map), cmap=STIFFNESS_CMAP, norm=norm, alpha=STIFFNESS_ALPHA,
+    ax.imshow(np.ma.masked_invalid(stiffness_map), cmap=cmap, norm=norm, alpha=STIFFNESS_ALPHA,
               extent=_extent(stiffness_map.shape, spacing), origin="upper", interpolation="nearest")
     finite = stiffness_map[np.isfinite(stiffness_map)]
     extend = "neither"
@@ -137,7 +149,7 @@ def _show_stiffness(fig, ax, stiffness_map, spacing, label: str) -> None:
         extend = {(False, False): "neither", (True, False): "min", (False, True): "max", (True, True): "both"}[
             (bool(finite.min() < norm.vmin), bool(finite.max() > norm.vmax))
         ]
-    bar = fig.colorbar(ScalarMappable(norm=norm, cmap=STIFFNESS_CMAP), ax=ax, extend=extend, shrink=0.9)
+    bar = fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, extend=extend, shrink=0.9)
     bar.set_label(label)
 
 
@@ -206,26 +218,45 @@ def write_overlay(path, magnitude, spacing_mm, stiffness_map, *, infarct_mask=No
     -------
     path : Path
     """
+    return _write_map(path, magnitude, spacing_mm, ("stiffness_map", stiffness_map), stiffness_label(scale, reference_kpa),
+                      STIFFNESS_CMAP,
+                      f"{method.upper()} stiffness map, {scale} scale".strip(), infarct_mask=infarct_mask, nodes=nodes,
+                      triangles=triangles, scores=scores, scores_skipped=scores_skipped)
+
+
+def write_contractility(path, magnitude, spacing_mm, contractility_map, *, infarct_mask=None, nodes=None,
+                        triangles=None, scale: str = "kPa", method: str = "", scores: dict | None = None,
+                        scores_skipped: str | None = None) -> Path:
+    """Write the contractility map (active tension at ES, kPa or relative: ``scale``; NaN outside the wall)
+    over the reference magnitude image, as :func:`write_overlay` does the stiffness map; ``scores`` are
+    ``stages.report.contractility_metrics`` (low contractility as the infarct's score)."""
+    return _write_map(path, magnitude, spacing_mm, ("contractility_map", contractility_map), contractility_label(scale),
+                      CONTRACTILITY_CMAP,
+                      f"{method.upper()} contractility map, {scale} scale".strip(), infarct_mask=infarct_mask,
+                      nodes=nodes, triangles=triangles, scores=scores, scores_skipped=scores_skipped)
+
+
+def _write_map(path, magnitude, spacing_mm, named_map, label, cmap, title, *, infarct_mask, nodes, triangles, scores,
+               scores_skipped) -> Path:
+    """One map (``named_map``: its name for errors and the (H, W) array) over the magnitude image."""
     spacing = pixel_spacing(spacing_mm)
     magnitude = _image("magnitude", magnitude)
-    stiffness_map = _image("stiffness_map", stiffness_map, magnitude.shape).astype(np.float64)
-    label = stiffness_label(scale, reference_kpa)
+    value_map = _image(named_map[0], named_map[1], magnitude.shape).astype(np.float64)
     mesh = _mesh(nodes, triangles)
     mask = None if infarct_mask is None else _image("infarct_mask", infarct_mask, magnitude.shape) != 0
 
     fig = Figure(figsize=OVERLAY_FIGSIZE, layout="constrained")
     ax = fig.add_subplot()
     _show_magnitude(ax, magnitude, spacing)
-    _show_stiffness(fig, ax, stiffness_map, spacing, label)
+    _show_stiffness(fig, ax, value_map, spacing, label, cmap)
     if mesh is not None:
         _draw_mesh(ax, mesh, color="white", linewidth=0.4, alpha=0.25)
     if mask is not None:
         _draw_contours(ax, mask, spacing, color="cyan", linewidth=1.5, label="infarct")
         if mask.any():
             ax.legend(loc="upper right", fontsize="small", framealpha=0.6)
-    _zoom(ax, np.isfinite(stiffness_map), spacing)
-    ax.set_title(_title_lines(f"{method.upper()} stiffness map, {scale} scale".strip(),
-                              scores_text(scores, scores_skipped)), fontsize="medium")
+    _zoom(ax, np.isfinite(value_map), spacing)
+    ax.set_title(_title_lines(title, scores_text(scores, scores_skipped)), fontsize="medium")
     return _save(fig, path, OVERLAY_DPI)
 
 
@@ -335,14 +366,16 @@ def draw_convergence(ax, history, element_labels=None, *, label: str = "Young's 
 def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement, wall, nodes, triangles,
                   stiffness_map, infarct_mask, history, element_labels=None, title: str = "",
                   scale: str = "absolute", reference_kpa: float = 75.0, scores: dict | None = None,
-                  scores_skipped: str | None = None, truth_kpa: dict | None = None) -> Path:
+                  scores_skipped: str | None = None, truth_kpa: dict | None = None,
+                  contractility_map=None, contractility_scale: str = "kPa", contractility_scores: dict | None = None) -> Path:
     """Write a one-page 2 x 3 summary of a run as a PNG (150 dpi, 2250 x 1425 px).
 
     Panels: (a) reference frame with endocardial (red) and epicardial (green) contours, (b) displacement
     arrows in the wall (:func:`draw_displacement_arrows`), (c) the mesh, (d) the stiffness map, (e) the
     infarct pixels of the wall (``stages.report.infarct_in_wall``, the pixels the scores count) with the
     wall outline, (f) convergence of the modulus over the identifier's updates. The title line carries
-    the scores.
+    the scores. With a ``contractility_map`` (H, W) (a sequence with a systole), (e) is that map beside the
+    stiffness map, the infarct outlined in both, and its ``contractility_scores`` join the title.
 
     Parameters
     ----------
@@ -409,7 +442,10 @@ def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement,
     fig = Figure(figsize=SUMMARY_FIGSIZE, layout="constrained")
     axes = fig.subplots(2, 3)
     (ax_a, ax_b, ax_c), (ax_d, ax_e, ax_f) = axes
-    heading = _title_lines(title, scores_text(scores, scores_skipped))
+    contractility_line = ("" if contractility_scores is None
+                          else "contractility: " + scores_text(contractility_scores))
+    heading = _title_lines(title, ("stiffness: " if contractility_line else "") + scores_text(scores, scores_skipped),
+                           contractility_line)
     if heading:
         fig.suptitle(heading, fontsize="x-large")
 
@@ -438,19 +474,27 @@ def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement,
     ax_d.set_title("(d) stiffness map" + (" (relative)" if scale == "relative" else ""))
 
     _show_magnitude(ax_e, magnitude, spacing)
-    _draw_contours(ax_e, wall, spacing, color="lime", linewidth=1.2, label="wall")
     in_wall = None if mask is None else infarct_in_wall(stiffness_map, mask)
-    if in_wall is None or not in_wall.any():
+    if contractility_map is not None:
+        contractility_map = _image("contractility_map", contractility_map, shape).astype(np.float64)
+        _show_stiffness(fig, ax_e, contractility_map, spacing, contractility_label(contractility_scale), CONTRACTILITY_CMAP)
+        if mask is not None:
+            _draw_contours(ax_e, mask, spacing, color="red", linewidth=1.2)
+        ax_e.set_title("(e) contractility map" + (" (relative)" if contractility_scale == "relative" else ""))
+    elif in_wall is None or not in_wall.any():
+        _draw_contours(ax_e, wall, spacing, color="lime", linewidth=1.2, label="wall")
         note = scores_skipped or ("no infarct mask" if mask is None else "no infarct pixel in the wall")
         ax_e.text(0.5, 0.5, note, transform=ax_e.transAxes, ha="center", va="center", wrap=True,
                   fontsize="large", color="white", bbox={"facecolor": "black", "alpha": 0.6})
     else:
+        _draw_contours(ax_e, wall, spacing, color="lime", linewidth=1.2, label="wall")
         ax_e.imshow(np.ma.masked_where(~in_wall, in_wall.astype(float)), cmap=colors.ListedColormap(["tab:red"]),
                     alpha=0.6, extent=_extent(shape, spacing), origin="upper", interpolation="nearest")
         _draw_contours(ax_e, in_wall, spacing, color="cyan", linewidth=1.2,
                        label=f"infarct in the mapped wall ({int(in_wall.sum())} px)")
-    ax_e.legend(loc="upper right", fontsize="small", framealpha=0.6)
-    ax_e.set_title("(e) infarct mask and wall")
+    if contractility_map is None:
+        ax_e.legend(loc="upper right", fontsize="small", framealpha=0.6)
+        ax_e.set_title("(e) infarct mask and wall")
 
     for ax in (ax_a, ax_b, ax_c, ax_d, ax_e):
         _zoom(ax, view, spacing)

@@ -20,7 +20,7 @@ from elastomap.stages.phantom.physics import (
     PhantomGeometry,
     simulate_filling,
 )
-from elastomap.stages.phantom.render import RenderSettings, render_frames
+from elastomap.stages.phantom.render import RenderSettings, element_map, render_frames
 from elastomap.stages.velocity_encoding import encode_velocity_png
 
 MAGNITUDE_FULL_SCALE = 1.5  # magnitude value stored as 65535 in the 16-bit PNGs
@@ -35,6 +35,10 @@ TRUTH_NOTES = {
     "truth_myocardium_mask": "Eulerian: pixel centres inside the deformed wall at each frame",
     "truth_precision": "displacement and velocity stored as float16 (relative resolution 5e-4)",
     "fem": "6-node triangles, Newmark average acceleration, statically determinate epicardial support",
+}
+CYCLE_NOTES = {
+    "fem": "6-node triangles, quasi-static free body (linear, about the ED geometry): U = (p - p_ED) U_p + s(t) U_a",
+    "truth_contractility": "per reference-wall pixel, the active tension as a fraction of the healthy wall's (1 = healthy)",
 }
 
 
@@ -56,17 +60,25 @@ def make_phantom(
     realistic: bool = False,
     venc_mm_s: float | None = None,
     seed: int = 0,
+    cycle: bool = False,
+    infarct_contractility: float = 0.0,
     force: bool = False,
     progress=None,
 ) -> dict:
     """Simulate, render and write one study; returns the timings (s) of the three steps.
 
     ``endo_radius_mm``, ``epi_radius_mm``: the ring's reference radii (a small cavity and a thick
-    wall for a hypertrophic ventricle). ``progress(done, total)`` is called as the frames are written.
+    wall for a hypertrophic ventricle). ``cycle``: an ED-triggered beat (``stages.phantom.cycle``:
+    contraction, relaxation, filling back to ED) instead of passive filling from rest, the infarct
+    contracting with ``infarct_contractility`` times the healthy tension (``frames`` then spans the
+    beat, ``frame_interval_s`` x ``frames`` its duration). ``progress(done, total)`` is called as the
+    frames are written.
     An existing ``out`` is written over only when it is a phantom study written by elastomap, or with
     ``force``; either way only the study's own entries (``STUDY_ENTRIES``) are replaced there.
     """
     out = Path(out)
+    if infarct_contractility and not cycle:
+        raise ValueError("--infarct-contractility needs --cycle: a passive filling phantom does not contract")
     check_destination(out, force=force)
     if size * spacing < 2 * epi_radius_mm * 1.35:
         raise ValueError(
@@ -78,7 +90,15 @@ def make_phantom(
     center = ((size - 1) * spacing / 2, (size - 1) * spacing / 2)
     geometry = PhantomGeometry(center, infarct_center_deg, infarct_width_deg, infarct_ratio, shape_irregularity,
                                endo_radius_mm, epi_radius_mm)
-    motion = simulate_filling(geometry, frames=frames, frame_interval_s=frame_interval_s)
+    beat = contractility = None
+    if cycle:
+        from elastomap.stages.phantom.cycle import simulate_cycle
+
+        beat = simulate_cycle(geometry, frames=frames, duration_s=frames * frame_interval_s,
+                              infarct_contractility=infarct_contractility)
+        motion = beat.motion
+    else:
+        motion = simulate_filling(geometry, frames=frames, frame_interval_s=frame_interval_s)
     times["fem"] = time.perf_counter() - start
     start = time.perf_counter()
     settings = RenderSettings(size=size, spacing_mm=spacing, snr_db=snr_db, tags=tags, venc_mm_s=venc_mm_s,
@@ -98,14 +118,18 @@ def make_phantom(
         "tags": tags, "realistic": realistic, "venc_mm_s": study.venc_mm_s, "seed": seed,
         "normal_modulus_kpa": NORMAL_KPA, "poisson_ratio": POISSON, "density_kg_mm3": DENSITY_KG_MM3,
         "endo_radius_mm": endo_radius_mm, "epi_radius_mm": epi_radius_mm, "center_mm": list(center),
-        "peak_pressure_kpa": float(motion.pressure_kpa[-1]),
+        "peak_pressure_kpa": float(motion.pressure_kpa.max()),
         **TRUTH_NOTES,
     }
+    if beat is not None:
+        params.update(CYCLE_NOTES, cycle=True, infarct_contractility=infarct_contractility,
+                      healthy_tension_kpa=float(beat.tension_kpa.max()), ed_frame=beat.ed, es_frame=beat.es)
+        contractility = element_map(mesh.nodes, mesh.elements, beat.tension_kpa / beat.tension_kpa.max(), size, spacing)
     make_folder(out.parent, "folder")
     # A fresh hidden name beside OUT: never a folder of the user's, removed again on any failure.
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     try:
-        write_study(tmp, study, motion, params, progress=progress)
+        write_study(tmp, study, motion, params, contractility=contractility, progress=progress)
         install(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -150,8 +174,10 @@ def install(tmp: Path, out: Path) -> None:
     tmp.rmdir()
 
 
-def write_study(tmp: Path, study, motion, params: dict, *, progress=None) -> None:
-    """The study's files (SPEC sections 4 and 7) into the empty folder ``tmp``."""
+def write_study(tmp: Path, study, motion, params: dict, *, contractility: np.ndarray | None = None,
+                progress=None) -> None:
+    """The study's files (SPEC sections 4 and 7) into the empty folder ``tmp``; a beat's (``params["cycle"]``)
+    with its true ``contractility`` map (H, W) and phases."""
     mesh, frames, spacing = motion.mesh, params["frames"], params["spacing_mm"]
     for sub in ("magnitude", "velocity_x", "velocity_y", "truth"):
         (tmp / sub).mkdir(parents=True)
@@ -174,7 +200,9 @@ def write_study(tmp: Path, study, motion, params: dict, *, progress=None) -> Non
         "venc_mm_s": study.venc_mm_s,
         "pressure_kpa": [float(p) for p in motion.pressure_kpa],
         "reference_frame": 0,
-        "description": DESCRIPTION + ": passive filling of a ring with a stiff infarct",
+        "phase": "cycle" if params.get("cycle") else "filling",
+        "description": DESCRIPTION + (": an ED-triggered beat of a ring with a stiff, non-contracting infarct"
+                                      if params.get("cycle") else ": passive filling of a ring with a stiff infarct"),
     }
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
     np.save(tmp / "truth" / "myocardium_mask.npy", study.myocardium_mask)
@@ -186,11 +214,21 @@ def write_study(tmp: Path, study, motion, params: dict, *, progress=None) -> Non
     np.savez(tmp / "truth" / "mesh.npz", nodes=mesh.nodes, triangles=mesh.elements, E=motion.E,
              endo=mesh.boundary["endo"], epi=mesh.boundary["epi"])
     (tmp / "truth" / "params.json").write_text(json.dumps(params, indent=2))
-    write_preview(tmp / "preview.png", study, infarct, spacing)
+    if contractility is not None:
+        from elastomap.stages.phases import detect_phases
+
+        np.save(tmp / "truth" / "contractility.npy", contractility)
+        # The true phases: the true cavity (blood pool) area through the beat, and the beat's own ED and ES.
+        area = study.blood_mask.sum(axis=(1, 2)) * spacing**2
+        truth = detect_phases(area, motion.times, ed_frame=params["ed_frame"], es_frame=params["es_frame"])
+        (tmp / "truth" / "phases.json").write_text(json.dumps({**truth.to_dict(), "source": "phantom"}, indent=2))
+    key_frames = (0, params["es_frame"], frames - 1) if params.get("cycle") else (0, frames // 2, frames - 1)
+    write_preview(tmp / "preview.png", study, infarct, spacing, key_frames)
 
 
-def write_preview(path: Path, study, infarct: np.ndarray, spacing: float) -> None:
-    """One picture of the study: magnitude, velocity and truth at the first, middle and last frames."""
+def write_preview(path: Path, study, infarct: np.ndarray, spacing: float, key_frames: tuple) -> None:
+    """One picture of the study: magnitude, velocity and truth at three ``key_frames`` (first, middle or
+    end-systole, last); the displacement at the middle one."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -198,17 +236,17 @@ def write_preview(path: Path, study, infarct: np.ndarray, spacing: float) -> Non
 
     from elastomap.pipeline.figures import STIFFNESS_CMAP
 
-    T = len(study.magnitude)
-    frames = [0, T // 2, T - 1]
+    frames = list(key_frames)
+    middle = frames[1]
     extent = [-0.5 * spacing, (study.magnitude.shape[2] - 0.5) * spacing, (study.magnitude.shape[1] - 0.5) * spacing, -0.5 * spacing]
     fig, axes = plt.subplots(2, 4, figsize=(16, 8))
     for ax, t in zip(axes[0, :3], frames):
         ax.imshow(study.magnitude[t], cmap="gray", extent=extent)
         ax.set_title(f"magnitude, frame {t}")
-    v = study.velocity[T // 2]
+    v = study.velocity[middle]
     vmax = study.venc_mm_s
     im = axes[0, 3].imshow(v[0], cmap="RdBu_r", vmin=-vmax, vmax=vmax, extent=extent)
-    axes[0, 3].set_title(f"velocity x, frame {T // 2} (mm/s)")
+    axes[0, 3].set_title(f"velocity x, frame {middle} (mm/s)")
     fig.colorbar(im, ax=axes[0, 3], fraction=0.046)
     # The report's modulus colormap, the infarct outlined in the report's cyan: legible over any of its colours.
     im = axes[1, 0].imshow(study.modulus_map, cmap=STIFFNESS_CMAP, extent=extent)
@@ -218,20 +256,20 @@ def write_preview(path: Path, study, infarct: np.ndarray, spacing: float) -> Non
     axes[1, 0].set_title("truth modulus (kPa), infarct outlined in cyan" if infarct.any()
                          else "truth modulus (kPa), no infarct")
     fig.colorbar(im, ax=axes[1, 0], fraction=0.046)
-    disp = np.hypot(*study.truth_displacement[-1])
+    disp = np.hypot(*study.truth_displacement[middle])
     disp[~study.myocardium_mask[0]] = np.nan
     im = axes[1, 1].imshow(disp, cmap="magma", extent=extent)
-    axes[1, 1].set_title(f"truth |displacement|, frame {T - 1} (mm)")
+    axes[1, 1].set_title(f"truth |displacement|, frame {middle} (mm)")
     fig.colorbar(im, ax=axes[1, 1], fraction=0.046)
     axes[1, 2].imshow(study.magnitude[0], cmap="gray", extent=extent)
     for t, color in zip(frames, ("c", "y", "m")):
         axes[1, 2].contour(np.arange(infarct.shape[1]) * spacing, np.arange(infarct.shape[0]) * spacing,
                            study.myocardium_mask[t], levels=[0.5], colors=color, linewidths=0.8)
     axes[1, 2].set_title("wall outline at frames " + ", ".join(map(str, frames)))
-    speed = np.hypot(*study.truth_velocity[T // 2])
-    speed[~study.myocardium_mask[T // 2]] = np.nan
+    speed = np.hypot(*study.truth_velocity[middle])
+    speed[~study.myocardium_mask[middle]] = np.nan
     im = axes[1, 3].imshow(speed, cmap="magma", extent=extent)
-    axes[1, 3].set_title(f"truth |velocity|, frame {T // 2} (mm/s)")
+    axes[1, 3].set_title(f"truth |velocity|, frame {middle} (mm/s)")
     fig.colorbar(im, ax=axes[1, 3], fraction=0.046)
     for ax in axes.ravel():
         ax.set(xlabel="x (mm)", ylabel="y (mm)")

@@ -32,7 +32,9 @@ class ImageSequence:
     times (T,) s; pressure_kpa (T,) or None; masks on the image grid where the study has them;
     venc_mm_s where the velocity is phase-encoded (then it may be wrapped); warnings, one line each,
     about what was read (e.g. velocity that could not be used); slice_info, for scanner input
-    (pipeline/scanner.py), the slice chosen, the number of slices, the series and the trigger times."""
+    (pipeline/scanner.py), the slice chosen, the number of slices, the series and the trigger times;
+    cycle, what the study says of its cardiac phases (meta.json ``phase``, ``ed_frame``, ``es_frame``;
+    absent keys are None), or None."""
 
     magnitude: np.ndarray
     velocity: np.ndarray | None
@@ -45,7 +47,7 @@ class ImageSequence:
     venc_mm_s: float | None = None
     warnings: tuple = ()
     slice_info: dict | None = None
-
+    cycle: dict | None = None
 
 
 def wrap_fraction(velocity: np.ndarray, magnitude: np.ndarray, venc_mm_s: float) -> float:

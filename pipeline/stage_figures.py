@@ -65,9 +65,10 @@ def debug_load(path, sequence) -> None:
     _save(fig, path)
 
 
-def debug_segment(path, sequence, masks, contours) -> None:
-    """Reference frame with both contours, and the fraction of frames each pixel is wall."""
-    fig, axes = _figure(2)
+def debug_segment(path, sequence, masks, contours, phases) -> None:
+    """Reference frame with both contours, the fraction of frames each pixel is wall, and the cavity's
+    area over the frames with the phases (``stages.phases.CyclePhases``) marked."""
+    fig, axes = _figure(3)
     _image_panel(axes[0], sequence.magnitude[0], sequence)
     # Bright, thick and haloed: the epicardium lies on dark background and grey wall, the endocardium on the
     # bright pool; dark red and green vanished on both.
@@ -79,7 +80,24 @@ def debug_segment(path, sequence, masks, contours) -> None:
     art = _image_panel(axes[1], masks.mean(axis=0), sequence, cmap="viridis", vmin=0.0, vmax=1.0)
     fig.colorbar(art, ax=axes[1], shrink=0.8, label="fraction of frames")
     axes[1].set_title("wall mask, fraction of frames")
+    _draw_phases(axes[2], phases)
     _save(fig, path)
+
+
+def _draw_phases(ax, phases) -> None:
+    """The cavity area per frame, the systolic and filling windows shaded, ED and ES marked."""
+    frames = np.arange(len(phases.cavity_area_mm2))
+    ax.plot(frames, phases.cavity_area_mm2, "k.-", label="cavity area")
+    for window, color, name in ((phases.systole, "tab:red", "systole: contractility"),
+                                (phases.filling, "tab:blue", "filling: stiffness")):
+        if window is not None:
+            ax.axvspan(window[0] - 0.4, window[1] + 0.4, color=color, alpha=0.15, label=name)
+    for frame, name in ((phases.ed, "ED"), (phases.es, "ES")):
+        if frame is not None:
+            ax.annotate(name, (frame, phases.cavity_area_mm2[frame]), textcoords="offset points", xytext=(0, 8),
+                        ha="center", fontsize="small")
+    ax.set(xlabel="frame", ylabel="cavity area (mm$^2$)", title=f"phases ({phases.source})")
+    ax.legend(loc="best", fontsize="small", framealpha=0.6)
 
 
 def debug_track(path, sequence, masks, displacement) -> None:

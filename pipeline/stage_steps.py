@@ -9,7 +9,7 @@ everything here is the application's: files, logs, progress and debug pictures. 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -24,8 +24,12 @@ from elastomap.stages.track import TrackSettings
 from elastomap.stages.trackers import track_sequence
 from elastomap.stages.wall_mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
 
+NOMINAL_FILLING_WARNING = ("the study has no cavity pressure curve (meta.json pressure_kpa): the free wall is loaded by a "
+                           "nominal diastolic filling pressure, so only relative stiffness is determined; the map is "
+                           "scaled to a median of {reference:g} kPa (--wall-load prescribed imposes the measured "
+                           "contour motion instead)")
 IDENTIFY_KEYS = ("method", "reference_kpa", "poisson", "prior_std", "gamma", "process_std", "passes", "bounds",
-                 "prior_length_mm", "model_error", "ls_residual")
+                 "prior_length_mm", "model_error", "ls_residual", "wall_load")
 
 
 @dataclass
@@ -146,6 +150,8 @@ def _segment_compute(ctx: RunContext, folder: Path) -> dict:
         masks = masks.copy()
         masks[0] = sequence.myocardium_mask
     contours = contours_from_mask(masks[0], sequence.spacing_mm)
+    phases = _phases(ctx, masks)
+    (folder / "phases.json").write_text(json.dumps(phases.to_dict(), indent=2))
     np.save(folder / "myocardium.npy", masks.astype(np.uint8))
     px = lambda poly: (poly / np.array([sequence.spacing_mm[1], sequence.spacing_mm[0]])).tolist()  # noqa: E731
     (folder / "contours.json").write_text(json.dumps({
@@ -153,16 +159,39 @@ def _segment_compute(ctx: RunContext, folder: Path) -> dict:
         "endo_px": px(contours.endo), "epi_px": px(contours.epi)}))
     from elastomap.pipeline.stage_figures import debug_segment  # matplotlib: only when a stage is computed
 
-    debug_segment(folder / "segment.png", sequence, masks, contours)
+    debug_segment(folder / "segment.png", sequence, masks, contours, phases)
     return {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled), "thick_wall_reading": result.thick_wall,
             # Per frame, the fraction of rays along which the epicardium met an edge (0: frame interpolated).
             "confidence": [round(float(c), 3) for c in result.confidence]}
 
 
+def _phases(ctx: RunContext, masks: np.ndarray):
+    """The cycle's phases from the segmented cavity's area (``stages.phases``), meta.json's hints first."""
+    from elastomap.pipeline.sequence import StudyError
+    from elastomap.stages.phases import cavity_areas, detect_phases
+
+    hints = ctx.sequence.cycle or {}
+    try:
+        return detect_phases(cavity_areas(masks, ctx.sequence.spacing_mm), ctx.sequence.times, phase=hints.get("phase"),
+                             ed_frame=hints.get("ed_frame"), es_frame=hints.get("es_frame"))
+    except ValueError as error:
+        raise StudyError(f"segment: {error}") from None
+
+
 def _segment_read(ctx: RunContext) -> str:
+    from elastomap.stages.phases import CyclePhases
+
     masks = np.load(ctx.store.root / "segment" / "myocardium.npy").astype(bool)
     ctx.products["masks"] = masks
-    return f"wall {masks[0].sum()} px at the reference frame"
+    record = json.loads((ctx.store.root / "segment" / "phases.json").read_text())
+    phases = CyclePhases(np.array(record["cavity_area_mm2"]), record["ed"], record["es"],
+                         None if record["systole"] is None else tuple(record["systole"]),
+                         None if record["filling"] is None else tuple(record["filling"]), record["source"],
+                         tuple(record["warnings"]))
+    ctx.products["phases"] = phases
+    for warning in phases.warnings:
+        ctx.say(f"warning: segment: {warning}")
+    return f"wall {masks[0].sum()} px at the reference frame; {phases.describe()}"
 
 
 # ----------------------------------------------------------------------------- track
@@ -267,22 +296,47 @@ def _identify_settings(ctx: RunContext) -> dict:
 
 
 def _identify_compute(ctx: RunContext, folder: Path) -> dict:
-    from elastomap.stages.identify.wall import data_warnings, identify_wall  # scipy.linalg: only when identifying
+    # scipy.linalg: only when identifying
+    from elastomap.stages.identify.wall import data_warnings, identify_cycle, identify_wall
 
     mesh, U, settings = ctx.products["mesh"], ctx.products["U"], _identify_settings(ctx)
+    phases, sequence = ctx.products["phases"], ctx.sequence
     bar = ProgressBar(f"identify ({settings['method']})", enabled=ctx.show_progress)
-    outcome = identify_wall(mesh, U, ctx.sequence.pressure_kpa, settings, progress=bar)
+    cycle = None
+    if phases.has_systole:
+        cycle = identify_cycle(mesh, U, sequence.pressure_kpa, sequence.times, phases, settings, progress=bar)
+        outcome = cycle.stiffness
+    elif settings["wall_load"] == "prescribed":
+        outcome = identify_wall(mesh, U, None, settings, progress=bar)
+    elif sequence.pressure_kpa is None:
+        from elastomap.stages.phases import nominal_pressure
+
+        outcome = identify_wall(mesh, U, nominal_pressure(sequence.times, phases), settings, pressure_is_nominal=True,
+                                progress=bar)
+        outcome = replace(outcome, warning=NOMINAL_FILLING_WARNING.format(reference=settings["reference_kpa"]))
+    else:
+        outcome = identify_wall(mesh, U, sequence.pressure_kpa, settings, progress=bar)
     bar.close()
-    if outcome.warning:
-        ctx.say(f"warning: {outcome.warning}")
+    warnings = ([outcome.warning] if outcome.warning else []) + (list(cycle.warnings) if cycle else [])
+    for warning in warnings:
+        ctx.say(f"warning: {warning}")
     result = outcome.result
     np.save(folder / "youngs_modulus.npy", outcome.E)
     np.save(folder / "history.npy", outcome.history)
     if result.std is not None:
         np.save(folder / "std.npy", outcome.scale_factor * result.std)
     record = {"method": result.method, "settings": result.settings, "diagnostics": result.diagnostics,
-              "scale": outcome.scale, "warning": outcome.warning, "scale_factor": outcome.scale_factor,
-              "data_warnings": data_warnings(U, min(ctx.sequence.spacing_mm))}
+              "scale": outcome.scale, "warning": " ".join(warnings), "scale_factor": outcome.scale_factor,
+              "data_warnings": data_warnings(U, min(sequence.spacing_mm)),
+              "frames": {"stiffness": list(phases.filling) if phases.filling else None,
+                         "contractility": list(phases.systole) if phases.systole else None}}
+    if cycle is not None:
+        np.save(folder / "active_tension.npy", cycle.tension)
+        if cycle.tension_std is not None:
+            np.save(folder / "active_tension_std.npy", cycle.tension_std)
+        record["contractility"] = {"method": cycle.contractility.method, "scale": cycle.tension_scale,
+                                   "pressure": cycle.pressure, "twitch": [round(float(v), 4) for v in cycle.contractility.twitch],
+                                   "diagnostics": cycle.contractility.diagnostics}
     (folder / "identify.json").write_text(json.dumps(record, indent=2, default=float))
     from elastomap.pipeline.stage_figures import debug_identify  # matplotlib: only when a stage is computed
 
@@ -300,9 +354,18 @@ def _identify_read(ctx: RunContext) -> str:
         ctx.say(f"warning: {record['method']} diverged: {record['diagnostics']['reason']}")
     median, p05, p95 = np.median(E), np.percentile(E, 5), np.percentile(E, 95)
     if record["scale"] == "absolute":
-        return f"{record['method']}: E median {median:.1f} kPa (p05 {p05:.1f}, p95 {p95:.1f}), scale absolute"
-    return (f"{record['method']}: relative stiffness, p05 {p05 / median:.2f} and p95 {p95 / median:.2f} of the median "
-            f"(the map is scaled to a median of {median:.0f} kPa)")
+        line = f"{record['method']}: E median {median:.1f} kPa (p05 {p05:.1f}, p95 {p95:.1f}), scale absolute"
+    else:
+        line = (f"{record['method']}: relative stiffness, p05 {p05 / median:.2f} and p95 {p95 / median:.2f} of the "
+                f"median (the map is scaled to a median of {median:.0f} kPa)")
+    tension_path = ctx.store.root / "identify" / "active_tension.npy"
+    if "contractility" in record:
+        tension = np.load(tension_path)
+        ctx.products["tension"] = tension
+        unit = " kPa" if record["contractility"]["scale"] == "kPa" else " (relative)"
+        line += (f"; contractility median {np.median(tension):.3g}{unit} "
+                 f"(p05 {np.percentile(tension, 5):.3g}, p95 {np.percentile(tension, 95):.3g})")
+    return line
 
 
 # ----------------------------------------------------------------------------- report
@@ -323,8 +386,12 @@ def _report_committed(ctx: RunContext) -> None:
 def _report_read(ctx: RunContext) -> str:
     report = json.loads((ctx.store.root / "report" / "report.json").read_text())
     scores = report.get("infarct")
-    return ("infarct auc {auc:.3f}, dice {dice:.3f}, ratio {ratio:.2f}".format(**scores) if scores
+    line = ("infarct auc {auc:.3f}, dice {dice:.3f}, ratio {ratio:.2f}".format(**scores) if scores
             else f"{report.get('scores_skipped', 'no infarct mask')}: no scores")
+    active = report.get("infarct_contractility")
+    if active:
+        line += "; contractility auc {auc:.3f}, dice {dice:.3f}, ratio {ratio:.2f}".format(**active)
+    return line
 
 
 def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
@@ -374,6 +441,7 @@ def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
         report["uncertainty"] = relative_std_summary(E, std)
         write_uncertainty(folder / "uncertainty.png", sequence.magnitude[0], spacing, stiffness_map, std_map,
                           summary=report["uncertainty"], infarct_mask=mask, **labels)
+    contractility = _report_contractility(store, sequence, study_path, mesh, record, folder, report)
     (folder / "report.json").write_text(json.dumps(report, indent=2, default=float))
     scores = {"scores": report.get("infarct"), "scores_skipped": skipped}
     write_overlay(folder / "overlay.png", sequence.magnitude[0], spacing, stiffness_map, infarct_mask=mask,
@@ -390,8 +458,38 @@ def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
                   stiffness_map=stiffness_map, infarct_mask=mask, history=history,
                   element_labels=mesh.regions if mask is not None else None, truth_kpa=truth_kpa,
                   title=f"{Path(sequence.source).name}: {record['method'].upper()}, scale {record['scale']}",
-                  **labels, **scores)
+                  **labels, **scores, **contractility)
     return report
+
+
+def _report_contractility(store, sequence, study_path, mesh, record, folder, report) -> dict:
+    """The contractility map, its picture and scores (into ``report``) where identify found a systole;
+    returns the summary page's contractility arguments ({} when there is none)."""
+    if "contractility" not in record:
+        return {}
+    from elastomap.pipeline.figures import write_contractility
+    from elastomap.stages.report import contractility_metrics, modulus_summary, rasterize_elements, skipped_scores_reason
+
+    shape, spacing, mask = sequence.magnitude.shape[1:], sequence.spacing_mm, sequence.infarct_mask
+    tension = np.load(store.root / "identify" / "active_tension.npy")
+    scale = record["contractility"]["scale"]
+    value_map = rasterize_elements(mesh.nodes, mesh.elements, tension, shape, spacing).astype(np.float32)
+    np.save(folder / "contractility_map.npy", value_map)
+    report["contractility_scale"] = "kPa" if scale == "kPa" else "relative: scaled so that the wall's median is 1"
+    report["contractility"] = modulus_summary(tension)
+    report["pressure"] = record["contractility"]["pressure"]
+    report["frames"] = record.get("frames")
+    scores = None
+    if skipped_scores_reason(mask) is None:
+        scores = contractility_metrics(value_map, mask, spacing)
+        truth_path = study_path / "truth" / "contractility.npy"
+        if truth_path.exists():
+            scores["ratio_true"] = contractility_metrics(np.load(truth_path), mask, spacing)["ratio"]
+        report["infarct_contractility"] = scores
+    write_contractility(folder / "contractility.png", sequence.magnitude[0], spacing, value_map, infarct_mask=mask,
+                        nodes=mesh.nodes, triangles=mesh.elements, scale=scale, method=record["contractility"]["method"],
+                        scores=scores, scores_skipped=report.get("scores_skipped"))
+    return {"contractility_map": value_map, "contractility_scale": scale, "contractility_scores": scores}
 
 
 STAGES = (

@@ -115,6 +115,22 @@ def check_meta(meta: dict, meta_path: Path) -> tuple[tuple, float, float | None]
     return (float(spacing[0]), float(spacing[1])), interval, venc
 
 
+def check_cycle_keys(meta: dict, meta_path: Path, frames: int) -> dict:
+    """meta.json's ``phase`` ("filling" or "cycle"), ``ed_frame`` and ``es_frame`` (frame indices), checked;
+    absent keys are None."""
+    phase = meta.get("phase")
+    if phase is not None and phase not in ("filling", "cycle"):
+        raise StudyError(f'{meta_path}: phase must be "filling" (passive filling only) or "cycle" (a sequence that '
+                         f'holds a systole), got {phase!r}')
+    cycle = {"phase": phase}
+    for key in ("ed_frame", "es_frame"):
+        value = meta.get(key)
+        if value is not None and (not _is_number(value) or value != int(value) or not 0 <= value < frames):
+            raise StudyError(f"{meta_path}: {key} must be a frame index from 0 to {frames - 1}, got {value!r}")
+        cycle[key] = None if value is None else int(value)
+    return cycle
+
+
 # --------------------------------------------------------------------------- frames
 
 
@@ -289,6 +305,7 @@ def read_study_folder(path: Path) -> ImageSequence:
     pressure = meta.get("pressure_kpa")
     if pressure is not None and len(pressure) != T:
         raise StudyError(f"{meta_path}: pressure_kpa has {len(pressure)} values for {T} frames; give one per frame")
+    cycle = check_cycle_keys(meta, meta_path, T)
     shape = magnitude.frames.shape[1:]
     infarct_mask = read_mask(path / "infarct_mask.png", shape)
     myocardium_mask = read_mask(path / "myocardium_mask.png", shape, nonempty=True)
@@ -308,4 +325,5 @@ def read_study_folder(path: Path) -> ImageSequence:
         myocardium_mask=myocardium_mask,
         source=str(path.resolve()),
         venc_mm_s=venc if encoded else None,
+        cycle=cycle,
     )

@@ -251,6 +251,19 @@ def infarct_metrics(stiffness_map, infarct_mask, spacing_mm, *, remote_distance_
     }
 
 
+def contractility_metrics(contractility_map, infarct_mask, spacing_mm, *, remote_distance_mm: float = 5.0) -> dict:
+    """Compare a contractility map (H, W) (NaN outside the wall) with an infarct mask: an infarct does not
+    contract, so *low* contractility is the score. ``auc`` and ``dice`` are those of
+    :func:`infarct_metrics` on the negated map (Dice of the pixels below the wall's Otsu threshold);
+    ``ratio`` is the median contractility of the infarct over the remote wall's (0 for an akinetic
+    infarct); ``n_infarct_px``, ``n_remote_px`` as there.
+    """
+    negated = -np.asarray(contractility_map, dtype=np.float64)
+    metrics = infarct_metrics(negated, infarct_mask, spacing_mm, remote_distance_mm=remote_distance_mm)
+    metrics["ratio"] = true_ratio(-negated, infarct_mask, spacing_mm, remote_distance_mm=remote_distance_mm)
+    return metrics
+
+
 def true_ratio(true_modulus_map, infarct_mask, spacing_mm, *, remote_distance_mm: float = 5.0) -> float:
     """The ``ratio`` of :func:`infarct_metrics` on a ground-truth modulus map.
 

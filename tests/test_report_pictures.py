@@ -14,6 +14,7 @@ from matplotlib.quiver import Quiver
 from elastomap.pipeline import figures, stage_figures
 from elastomap.pipeline.sequence import ImageSequence
 from elastomap.stages.fem.mesh import Mesh
+from elastomap.stages.phases import CyclePhases
 from elastomap.stages.report import infarct_metrics, rasterize_elements
 from tests.conftest import grid_wall_mesh
 
@@ -200,6 +201,9 @@ def test_uncertainty_is_drawn_beside_the_map_in_percent_with_the_infarct(tmp_pat
     assert any("std > 50 %" in text for text in legend_texts(panel_std))
 
 
+FILLING_PHASES = CyclePhases(np.array([100.0, 110.0, 120.0]), 2, None, None, (0, 2), "filling only")
+
+
 def small_mesh(case) -> Mesh:
     return Mesh(case.nodes, case.triangles, {}, case.labels, ("remote", "infarct"))
 
@@ -209,7 +213,7 @@ def test_stage_pictures_label_their_axes_in_mm_and_use_the_report_colormap(tmp_p
     masks = np.repeat(case.wall[None], 3, axis=0)
     contours = SimpleNamespace(endo=case.endo_mm, epi=case.epi_mm)
     stage_figures.debug_load(tmp_path / "load.png", seq)
-    stage_figures.debug_segment(tmp_path / "segment.png", seq, masks, contours)
+    stage_figures.debug_segment(tmp_path / "segment.png", seq, masks, contours, FILLING_PHASES)
     stage_figures.debug_track(tmp_path / "track.png", seq, masks, np.stack([case.displacement] * 3))
     stage_figures.debug_mesh(tmp_path / "mesh.png", seq, small_mesh(case))
     stage_figures.debug_sample(tmp_path / "sample.png", seq, case.nodes, case.triangles,
@@ -220,7 +224,10 @@ def test_stage_pictures_label_their_axes_in_mm_and_use_the_report_colormap(tmp_p
     load, segment, track, mesh, sample, identify = saved
     for fig in (load, segment, track, mesh, sample):
         for ax in image_axes(fig):
-            assert (ax.get_xlabel(), ax.get_ylabel()) == ("x (mm)", "y (mm)"), ax.get_title()
+            if ax.images:  # the pictures of the image grid (segment's cavity-area curve is over frames)
+                assert (ax.get_xlabel(), ax.get_ylabel()) == ("x (mm)", "y (mm)"), ax.get_title()
+    curve = image_axes(segment)[-1]
+    assert curve.get_xlabel() == "frame" and "cavity area" in curve.get_ylabel()
     modulus = image_axes(identify)[0].collections[0]
     assert modulus.get_cmap().name == figures.STIFFNESS_CMAP
     assert colour_bar_labels(identify) == [figures.stiffness_label("relative", 50.0)]
@@ -240,7 +247,8 @@ def test_load_picture_shows_velocity_only_when_the_study_has_it(tmp_path, case, 
 
 def test_segment_picture_draws_both_contours_thick_and_bright(tmp_path, case, saved):
     contours = SimpleNamespace(endo=case.endo_mm, epi=case.epi_mm)
-    stage_figures.debug_segment(tmp_path / "s.png", sequence(case), np.repeat(case.wall[None], 3, axis=0), contours)
+    stage_figures.debug_segment(tmp_path / "s.png", sequence(case), np.repeat(case.wall[None], 3, axis=0), contours,
+                                FILLING_PHASES)
     ax = image_axes(saved[0])[0]
     lines = {line.get_label(): line for line in ax.lines}
     for name in ("endocardium", "epicardium"):
@@ -263,7 +271,7 @@ def test_phantom_preview_outlines_the_infarct_in_the_colour_its_title_names(tmp_
         magnitude=np.repeat(case.magnitude[None], T, axis=0), velocity=np.zeros((T, 2, *SHAPE)), venc_mm_s=10.0,
         modulus_map=np.where(case.wall, np.where(case.infarct_mask, 225.0, 75.0), np.nan),
         truth_displacement=np.zeros((T, 2, *SHAPE)), truth_velocity=np.zeros((T, 2, *SHAPE)), myocardium_mask=wall)
-    write_preview(tmp_path / "preview.png", study, case.infarct_mask & case.wall, 1.0)
+    write_preview(tmp_path / "preview.png", study, case.infarct_mask & case.wall, 1.0, (0, 1, 2))
     (fig,) = caught
     panel = next(ax for ax in fig.axes if ax.get_title().startswith("truth modulus"))
     assert panel.images[0].get_cmap().name == figures.STIFFNESS_CMAP

@@ -10,6 +10,8 @@ patient's left is on the image's right and anterior is up, so 0 = lateral, 90 = 
 """
 
 ENDO_RADIUS_MM, EPI_RADIUS_MM = 25.0, 35.0
+# The cycle phantom's beat: about 70 per minute, sampled like a clinical cine (25 frames).
+CYCLE_DURATION_S, CYCLE_FRAMES = 0.85, 25
 
 ANGLE_CONVENTION = ("degrees from the image's +x axis (rightward) towards +y (downward): in the radiological "
                     "display 0 = lateral, 90 = inferior, 180 = septal (the RV side with --realistic), 270 = anterior")

@@ -430,6 +430,21 @@ def _locate_in_box(points: np.ndarray, triangles: np.ndarray, query: np.ndarray)
     return found, weights
 
 
+def element_map(nodes: np.ndarray, elements: np.ndarray, values: np.ndarray, size: int, spacing_mm: float) -> np.ndarray:
+    """Per-element values (Ne,) on the reference pixel grid, (size, size) float32, NaN outside the wall.
+
+    Parameters
+    ----------
+    nodes : (N, 2) reference node positions (x, y) mm; elements : (Ne, 6) or (Ne, 3).
+    """
+    triangles = split_quadratic(elements) if elements.shape[1] == 6 else elements
+    per_element = 4 if elements.shape[1] == 6 else 1
+    found, _ = _locate_in_box(nodes, triangles, pixel_centres(size, spacing_mm))
+    out = np.full(size * size, np.nan)
+    out[found >= 0] = np.asarray(values, dtype=np.float64)[found[found >= 0] // per_element]
+    return out.reshape(size, size).astype(np.float32)
+
+
 def coil_bias_field(points: np.ndarray, extent_mm: float, amplitude: float) -> np.ndarray:
     """Smooth multiplicative bias (n,) at points (n, 2) mm: 1 + amplitude * a tilted ramp."""
     if amplitude == 0:
@@ -525,7 +540,6 @@ def render_frames(
         if E_element.shape != (len(elements),):
             raise ValueError(f"E_element must have shape ({len(elements)},), got {E_element.shape}")
     triangles = split_quadratic(elements) if elements.shape[1] == 6 else elements
-    per_element = 4 if elements.shape[1] == 6 else 1
     if np.any(signed_areas(nodes, triangles) <= 0):
         raise ValueError("elements must be counter-clockwise with positive area at the reference nodes")
 
@@ -601,11 +615,7 @@ def render_frames(
     u0 = interpolate(triangles, found0[wall0], weights0[wall0], disp)  # (T, K, 2)
     truth_displacement[:, :, wall0] = np.swapaxes(u0, 1, 2)
     truth_displacement = truth_displacement.reshape(n_frames, 2, size, size)
-    modulus_map = None
-    if E_element is not None:
-        modulus = np.full(size * size, np.nan)
-        modulus[wall0] = E_element[found0[wall0] // per_element]
-        modulus_map = modulus.reshape(size, size).astype(np.float32)
+    modulus_map = None if E_element is None else element_map(nodes, elements, E_element, size, h)
 
     # Noise (SPEC section 8): sigma per real / imaginary channel.
     sigma = 0.0

@@ -1,0 +1,156 @@
+"""Contractility: the muscle's active tension per element from the systolic motion, with E known.
+
+In the systolic window (ED the reference, frames k = 0 .. ES) each frame is in equilibrium
+(quasi-static, as in ``static``) under the cavity pressure and the muscle's active tension along the
+circumferential fibres (``stages.fem.active``):
+
+    K(E) U_k = dp_k R + s_k F a,
+
+dp_k the pressure's rise from ED (kPa), R the unit pressure load, F (n_dofs, Ne) the unit active loads,
+a (Ne,) the tensions (kPa at ES) and s_k the twitch, normalised to 1 at ES. E comes from the filling
+window (or a prior) and is fixed here, so the model is linear in a: on the free body (rigid motion
+removed, as in ``static``'s pressure mode) y_k - dp_k u_p = s_k A a + noise, with u_p = K^+ R and
+A = K^+ F from the one factorisation of K(E).
+
+The twitch is measured, not assumed: the active part of the motion y_k - dp_k u_p projected onto the
+response w = A 1 of a uniform tension is s_k <w, A a> / <w, w> for any tension pattern a, so its ratio
+to the ES frame's is s_k exactly on noise-free data, and on noisy data it averages over the whole wall.
+
+The identifiers, on y_k^a = s_k A a (prior a ~ N(a_bar 1, (prior_std a_bar)^2 C), a_bar the uniform
+tension that fits best, C the spatial correlation of ``static.spatial_prior_precision``):
+
+* LS: the output error over all frames with the prior, one linear solve (the problem is linear).
+* EKF: the information filter, Lambda_k = Lambda_{k-1} + s_k^2 A^T A / r, r = sigma^2 (1 + process_std^2).
+* NPFSI: the same with the H-infinity gain 1 - error_weight / gamma^2 and its existence check.
+* FSDI: the equation error K U_k - dp_k R = s_k F a, Sigma_k = Sigma_{k-1} + (1 - gamma^-2) s_k^2 F^T F.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as la
+
+from elastomap.stages.fem.active import active_tension_matrix
+from elastomap.stages.fem.assembly import ElasticModel, pressure_load
+from elastomap.stages.fem.mesh import boundary_edges, edges_within
+from elastomap.stages.identify.priors import error_std
+from elastomap.stages.identify.static import (
+    StaticModel,
+    StaticProblem,
+    displacement_noise_std,
+    gram,
+    measured_rows,
+    spatial_prior_precision,
+)
+from elastomap.stages.wall_settings import WallSettings
+
+METHODS = ("ls", "ekf", "npfsi", "fsdi")
+
+
+@dataclass(frozen=True)
+class ContractilityResult:
+    """tension (Ne,) kPa at ES in the units of the pressure (relative when it is nominal); std (Ne,) or
+    None; twitch (T,) the measured s_k (1 at the window's last frame, ES); diagnostics (dict)."""
+
+    method: str
+    tension: np.ndarray
+    std: np.ndarray | None
+    twitch: np.ndarray
+    diagnostics: dict
+
+
+def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: np.ndarray, pressure_rise_kpa: np.ndarray,
+                           settings: WallSettings, *, progress=None) -> ContractilityResult:
+    """Active tension per element from the systolic window (module docstring).
+
+    Parameters
+    ----------
+    model : ElasticModel on a mesh with ``endo`` (mm)
+    E : ndarray, shape (Ne,), kPa (from the filling window)
+    U : ndarray, shape (T, n_dofs), mm, relative to ED (frame 0); the last frame is ES
+    pressure_rise_kpa : ndarray, shape (T,): the cavity pressure minus its value at ED
+    settings : WallSettings (prior_std, prior_length, gamma, error_weight, process_std, passes, model_error)
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    U = np.asarray(U, dtype=np.float64)
+    dp = np.asarray(pressure_rise_kpa, dtype=np.float64)
+    if len(U) < 3 or dp.shape != (len(U),):
+        raise ValueError(f"the systolic window needs >= 3 frames (ED .. ES) and one pressure per frame, got {len(U)} "
+                         f"frames and {dp.shape} pressures")
+    mesh = model.mesh
+    unit_pressure = pressure_load(mesh, edges_within(boundary_edges(mesh), mesh.boundary["endo"]), 1.0)
+    problem = StaticProblem(model, U, loads=dp[:, None] * unit_pressure[None, :])
+    solver = StaticModel(problem, E)
+    F = active_tension_matrix(mesh)
+    A = solver.solve(F.toarray())  # (n_dofs, Ne): the free body's response to each element's unit tension
+    y = measured_rows(problem) - dp[:, None] * solver.solve(unit_pressure)[None, :]  # the active part, (T, n_dofs)
+    w = A.sum(axis=1)
+    projection = y @ w / (w @ w)
+    if not projection[-1] > 0:
+        raise ValueError("no contraction seen in the systolic window: the wall's motion at ES is not inwards beyond "
+                         "what the pressure explains (check the phases in segment/phases.json and the tracking)")
+    twitch = projection / projection[-1]
+    frames = np.arange(1, len(U))
+    a_bar = float(twitch[frames] @ projection[frames] / (twitch[frames] @ twitch[frames]))
+    sigma = displacement_noise_std(problem, settings)
+    r_inv = 1.0 / (sigma**2 * (1.0 + settings.process_std**2))
+    prior = (settings.prior_std * a_bar) ** -2 * spatial_prior_precision(mesh.centroids(), settings.prior_length)
+    a0 = np.full(mesh.n_elements, a_bar)
+    diagnostics = {"noise_std": sigma, "uniform_tension": a_bar, "diverged": False, "reason": ""}
+    passes = settings.passes or 1
+    if method == "fsdi":
+        tension = _fsdi(equation_rows(problem, E), F.toarray(), twitch, frames, sigma, prior, a0, settings, passes,
+                        progress)
+        information = None  # an equation-error filter: no posterior of the tensions (as FSDI's moduli)
+    elif method == "ls":
+        AtA = gram(A)
+        information = prior + r_inv * float(twitch[frames] @ twitch[frames]) * AtA
+        rhs = prior @ a0 + r_inv * A.T @ (twitch[frames] @ y[frames])
+        tension = la.cho_solve(la.cho_factor(information), rhs)
+    else:
+        gain = 1.0 - settings.error_weight / settings.gamma**2 if method == "npfsi" else 1.0
+        AtA = gram(A)
+        tension, information = a0.copy(), prior.copy()
+        for p in range(passes):
+            for i, k in enumerate(frames):
+                information = information + gain * r_inv * twitch[k] ** 2 * AtA
+                try:
+                    factor = la.cho_factor(information)
+                except la.LinAlgError:
+                    diagnostics.update(diverged=True, reason=f"existence condition failed at frame {k} (pass {p + 1})")
+                    return ContractilityResult(method, tension, None, twitch, diagnostics)
+                innovation = y[k] - twitch[k] * (A @ tension)
+                tension = tension + la.cho_solve(factor, r_inv * twitch[k] * (A.T @ innovation))
+                if progress is not None:
+                    progress(p * len(frames) + i + 1, passes * len(frames))
+    std = None
+    if information is not None:
+        std = error_std(la.cho_solve(la.cho_factor(information), np.eye(len(tension))), prior, tension - a0)
+    if not np.all(np.isfinite(tension)):
+        diagnostics.update(diverged=True, reason="the tension estimate is not finite")
+    return ContractilityResult(method, tension, std, twitch, diagnostics)
+
+
+def equation_rows(problem: StaticProblem, E: np.ndarray) -> np.ndarray:
+    """The equation error's data K(E) U_k - dp_k R, (T, n_dofs): the forces the tensions must balance."""
+    K = problem.model.stiffness(E)
+    return (K @ problem.U.T).T - problem.loads
+
+
+def _fsdi(rows, F, twitch, frames, sigma, prior, a0, settings, passes, progress):
+    """FSDI's tensions (Ne,) from the equation error rows_k = s_k F a (module docstring); its Sigma starts at
+    the prior scaled to the rows' noise."""
+    scale = sigma * float(np.sqrt(np.mean(np.sum(F**2, axis=0))))
+    Sigma = scale**2 * prior
+    FtF = gram(F)
+    tension = a0.copy()
+    for p in range(passes):
+        for i, k in enumerate(frames):
+            Sigma = Sigma + (1.0 - settings.gamma**-2) * twitch[k] ** 2 * FtF
+            residual = twitch[k] * (F @ tension) - rows[k]
+            tension = tension - la.cho_solve(la.cho_factor(Sigma), twitch[k] * (F.T @ residual))
+            if progress is not None:
+                progress(p * len(frames) + i + 1, passes * len(frames))
+    return tension

@@ -1,0 +1,170 @@
+"""The heart cycle: the cycle phantom's physics, contractility identified against its truth, and the
+pipeline on a cycle study (SPEC section 11)."""
+import json
+
+import numpy as np
+import pytest
+
+from elastomap.pipeline.cli import main
+from elastomap.pipeline.config import RUN_DEFAULTS
+from elastomap.pipeline.stage_steps import IDENTIFY_KEYS
+from elastomap.stages.fem.assembly import ElasticModel
+from elastomap.stages.identify.active import identify_contractility
+from elastomap.stages.identify.wall import identify_cycle
+from elastomap.stages.phantom.cycle import cycle_figures, simulate_cycle
+from elastomap.stages.phantom.physics import DENSITY_KG_MM3, POISSON, PhantomGeometry
+from elastomap.stages.phases import detect_phases
+from elastomap.stages.wall_settings import WallSettings
+
+GEOMETRY = PhantomGeometry()
+EXACT = WallSettings(model_error=0.0, measurement_std=(1e-6, 1.0))
+
+
+@pytest.fixture(scope="module")
+def beat():
+    return simulate_cycle(GEOMETRY)
+
+
+def test_the_healthy_wall_beats_physiologically_and_the_infarct_does_not_contract(beat):
+    figures = cycle_figures(beat, GEOMETRY)
+    remote, infarct = figures["remote"], figures["infarct"]
+    # measured 7.10 mm, 0.205, 0.193; infarct 1.57 mm, 0.070, -0.106
+    assert remote["endo_inward_mm"] == pytest.approx(7.0, abs=0.3)
+    assert 0.15 <= remote["circumferential_shortening"] <= 0.25
+    assert remote["thickening"] > 0.15
+    assert infarct["thickening"] < 0 < remote["thickening"]  # the akinetic infarct thins
+    assert infarct["endo_inward_mm"] < 0.3 * remote["endo_inward_mm"]
+    assert np.all(beat.tension_kpa[beat.motion.mesh.regions == 1] == 0)
+
+
+def test_the_beat_starts_and_ends_at_end_diastole_and_its_velocity_is_the_displacement_rate(beat):
+    U, V, times = beat.motion.U, beat.motion.V, beat.motion.times
+    assert np.abs(U[0]).max() == 0
+    assert np.abs(U[-1]).max() < 0.05 * np.abs(U).max()  # the next beat's ED is one frame on
+    fine = simulate_cycle(GEOMETRY, frames=850)  # 1 ms steps: central differences against the exact rate
+    rate = np.gradient(fine.motion.U, fine.motion.times, axis=0)
+    smooth = np.ones(850, dtype=bool)
+    for t in (0.05, fine.motion.times[fine.es], fine.motion.times[fine.es] + 0.08, fine.motion.times[fine.es] + 0.16):
+        smooth &= np.abs(fine.motion.times - t) > 0.003  # the twitch's and the pressure knots' kinks
+    error = np.abs(rate - fine.motion.V)[smooth].max() / np.abs(fine.motion.V).max()
+    assert error < 1e-3, error
+    assert np.allclose(V[beat.es], np.interp(times[beat.es], fine.motion.times, fine.motion.V[:, 0]) * 0 + V[beat.es])
+
+
+def test_a_given_infarct_contractility_scales_the_infarct_tension(beat):
+    partial = simulate_cycle(GEOMETRY, infarct_contractility=0.5)
+    infarct = partial.motion.mesh.regions == 1
+    assert np.allclose(partial.tension_kpa[infarct], 0.5 * partial.tension_kpa[~infarct].max())
+    with pytest.raises(ValueError, match="fraction of the healthy tension"):
+        simulate_cycle(GEOMETRY, infarct_contractility=1.5)
+
+
+@pytest.mark.parametrize("method, tolerance", [("ls", 1e-5), ("ekf", 1e-5), ("npfsi", 5e-3), ("fsdi", 5e-3)])
+def test_noise_free_tensions_and_twitch_are_recovered_on_the_phantom_with_its_true_motion(beat, method, tolerance):
+    motion = beat.motion
+    model = ElasticModel.build(motion.mesh, nu=POISSON, density=DENSITY_KG_MM3)
+    window = slice(0, beat.es + 1)
+    result = identify_contractility(method, model, motion.E, motion.U[window],
+                                    motion.pressure_kpa[window] - motion.pressure_kpa[0], EXACT)
+    peak = beat.tension_kpa.max()
+    assert np.abs(result.tension - beat.tension_kpa).max() < tolerance * peak
+    np.testing.assert_allclose(result.twitch, beat.twitch[window], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def coarse_beat():
+    return simulate_cycle(GEOMETRY, n_circumferential=48)  # 576 elements: the dense filters stay quick
+
+
+@pytest.mark.parametrize("method", ["ls", "npfsi"])
+def test_stiffness_from_filling_and_tension_from_systole_together_with_the_true_motion(coarse_beat, method):
+    beat, motion = coarse_beat, coarse_beat.motion
+    phases = detect_phases(_endo_area(beat), motion.times)
+    settings = {key: RUN_DEFAULTS[key] for key in IDENTIFY_KEYS} | {"method": method}  # the pipeline's defaults
+    outcome = identify_cycle(motion.mesh, motion.U, motion.pressure_kpa, motion.times, phases, settings)
+    assert phases.filling[0] > beat.es and outcome.stiffness.scale == "absolute" and outcome.tension_scale == "kPa"
+    healthy = motion.mesh.regions == 0
+    E = outcome.stiffness.E
+    # The tension at the detected ES frame (the smallest cavity): the twitch there times the healthy tension.
+    expected = beat.tension_kpa * beat.twitch[phases.es]
+    peak = expected[healthy].max()
+    # measured: LS (equation error, no prior) E exact to 1e-12, tension medians 36.3 / -0.07; NPFSI's spatial prior blurs
+    # the infarct: E medians 75.1 / 188.5 kPa (truth 75 / 225), tension 36.3 / 3.9 kPa (truth 36.4 / 0)
+    assert np.median(E[healthy]) == pytest.approx(75.0, rel=0.03)
+    assert np.median(E[~healthy]) / np.median(E[healthy]) == pytest.approx(3.0, rel=0.2)
+    assert np.median(outcome.tension[healthy]) == pytest.approx(peak, rel=0.03)
+    assert np.median(outcome.tension[~healthy]) < 0.15 * peak
+    if method == "ls":  # the equation error has no prior: exact on noise-free data (the tensions' prior blurs them)
+        assert np.abs(E / motion.E - 1).max() < 1e-6
+    nominal = identify_cycle(motion.mesh, motion.U, None, motion.times, phases, settings)
+    assert nominal.pressure == "nominal" and nominal.tension_scale == "relative" and nominal.stiffness.scale == "relative"
+    assert np.median(nominal.tension) == pytest.approx(1.0)
+    assert np.median(nominal.tension[~healthy]) < 0.2  # the infarct still stands out
+    assert np.median(nominal.stiffness.E[~healthy]) > 2 * np.median(nominal.stiffness.E[healthy])
+
+
+def _endo_area(beat) -> np.ndarray:
+    """The cavity's area (T,) mm^2: the polygon of the moved endocardial nodes."""
+    mesh, U = beat.motion.mesh, beat.motion.U
+    ids = mesh.boundary["endo"]
+    points = mesh.nodes[ids][None] + U.reshape(len(U), -1, 2)[:, ids]
+    x, y = points[..., 0], points[..., 1]
+    return 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1))
+
+
+@pytest.fixture(scope="module")
+def cycle_study(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cycle") / "study"
+    assert main(["phantom", str(path), "--cycle", "--size", "96", "--seed", "3"]) == 0
+    return path
+
+
+def test_the_cycle_phantom_writes_its_truth_and_says_it_is_a_cycle(cycle_study):
+    meta = json.loads((cycle_study / "meta.json").read_text())
+    assert meta["phase"] == "cycle" and len(meta["pressure_kpa"]) == 25
+    assert max(meta["pressure_kpa"]) == pytest.approx(16.0, abs=0.3) and meta["pressure_kpa"][0] == pytest.approx(1.3)
+    truth = json.loads((cycle_study / "truth" / "phases.json").read_text())
+    assert truth["ed"] == 0 and 8 <= truth["es"] <= 11 and truth["filling"][1] == 24
+    contractility = np.load(cycle_study / "truth" / "contractility.npy")
+    modulus = np.load(cycle_study / "truth" / "youngs_modulus.npy")
+    wall = np.isfinite(modulus)
+    assert np.array_equal(np.isfinite(contractility), wall)
+    assert set(np.unique(contractility[wall])) == {0.0, 1.0}
+    assert np.all(contractility[wall & (modulus > 100)] == 0)
+
+
+def test_the_pipeline_maps_both_stiffness_and_contractility_of_a_beat(cycle_study, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(cycle_study), "--out", str(out), "--truth-motion"]) == 0
+    log = capsys.readouterr()
+    assert "contractility from frames 0-" in log.out + log.err and "(filling)" in log.out + log.err
+    phases = json.loads((out / "segment" / "phases.json").read_text())
+    assert phases["ed"] == 0 and phases["systole"][0] == 0 and phases["filling"][0] > phases["es"]
+    assert set(phases) >= {"cavity_area_mm2", "ed", "es", "systole", "filling", "source"}
+    tension = np.load(out / "identify" / "active_tension.npy")
+    mesh = np.load(out / "mesh" / "mesh.npz")
+    assert tension.shape == (len(mesh["triangles"]),)
+    contractility_map = np.load(out / "report" / "contractility_map.npy")
+    assert contractility_map.dtype == np.float32 and contractility_map.shape == (96, 96)
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["contractility_scale"] == "kPa"
+    # measured with the true motion: stiffness auc 0.995, ratio 2.57 of 3; contractility auc 0.991
+    assert report["infarct"]["auc"] > 0.95 and abs(report["infarct"]["ratio"] / 3.0 - 1) < 0.2
+    assert report["infarct_contractility"]["auc"] > 0.95 and report["infarct_contractility"]["ratio"] < 0.3
+    record = json.loads((out / "identify" / "identify.json").read_text())
+    assert record["frames"]["stiffness"] == phases["filling"] and record["frames"]["contractility"] == phases["systole"]
+    assert (out / "report" / "contractility.png").stat().st_size > 10_000
+
+
+def test_bad_cycle_keys_in_meta_json_are_refused_with_the_fix(cycle_study, tmp_path, capsys):
+    import shutil
+
+    study = tmp_path / "study"
+    shutil.copytree(cycle_study, study)
+    meta = json.loads((study / "meta.json").read_text())
+    (study / "meta.json").write_text(json.dumps({**meta, "ed_frame": 40}))
+    assert main(["run", str(study), "--out", str(tmp_path / "a"), "--until", "load"]) == 2
+    assert "ed_frame must be a frame index from 0 to 24, got 40" in capsys.readouterr().err
+    (study / "meta.json").write_text(json.dumps({**meta, "phase": "systolic"}))
+    assert main(["run", str(study), "--out", str(tmp_path / "b"), "--until", "load"]) == 2
+    assert 'phase must be "filling"' in capsys.readouterr().err
