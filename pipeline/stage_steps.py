@@ -330,13 +330,17 @@ def _identify_compute(ctx: RunContext, folder: Path) -> dict:
               "data_warnings": data_warnings(U, min(sequence.spacing_mm)),
               "frames": {"stiffness": list(phases.filling) if phases.filling else None,
                          "contractility": list(phases.systole) if phases.systole else None}}
-    if cycle is not None:
+    if cycle is not None and cycle.tension is not None:
         np.save(folder / "active_tension.npy", cycle.tension)
         if cycle.tension_std is not None:
             np.save(folder / "active_tension_std.npy", cycle.tension_std)
         record["contractility"] = {"method": cycle.contractility.method, "scale": cycle.tension_scale,
                                    "pressure": cycle.pressure, "twitch": [round(float(v), 4) for v in cycle.contractility.twitch],
                                    "diagnostics": cycle.contractility.diagnostics}
+    elif cycle is not None:
+        record["contractility_skipped"] = cycle.warnings[-1]
+    if outcome.load_scale != 1.0:
+        record["nominal_load_scale"] = outcome.load_scale
     (folder / "identify.json").write_text(json.dumps(record, indent=2, default=float))
     from elastomap.pipeline.stage_figures import debug_identify  # matplotlib: only when a stage is computed
 
@@ -466,6 +470,8 @@ def _report_contractility(store, sequence, study_path, mesh, record, folder, rep
     """The contractility map, its picture and scores (into ``report``) where identify found a systole;
     returns the summary page's contractility arguments ({} when there is none)."""
     if "contractility" not in record:
+        if "contractility_skipped" in record:
+            report["contractility_skipped"] = record["contractility_skipped"]
         return {}
     from elastomap.pipeline.figures import write_contractility
     from elastomap.stages.report import contractility_metrics, modulus_summary, rasterize_elements, skipped_scores_reason

@@ -424,7 +424,7 @@ def phantom_as_dicom(folder):
 def test_run_on_magnitude_only_dicom_picks_the_flow_tracker_records_the_slice_and_gives_a_relative_map(tmp_path, capsys):
     dicom = phantom_as_dicom(tmp_path / "dicom")
     out = tmp_path / "out"
-    assert main(["run", str(dicom), "--out", str(out), "--method", "ls"]) == 0
+    assert main(["run", str(dicom), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "tracking with --tracker flow" in printed and "slice 1 (0-based, of 0..1)" in printed
     study = json.loads((out / "load" / "study.json").read_text())

@@ -48,6 +48,10 @@ from elastomap.stages.wall_settings import WallSettings
 METHODS = ("ls", "ekf", "npfsi", "fsdi")
 
 
+class NoContraction(ValueError):
+    """The systolic window's motion shows no contraction to identify (the message says what to check)."""
+
+
 @dataclass(frozen=True)
 class ContractilityResult:
     """tension (Ne,) kPa at ES in the units of the pressure (relative when it is nominal); std (Ne,) or
@@ -89,12 +93,12 @@ def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: n
     w = A.sum(axis=1)
     projection = y @ w / (w @ w)
     if not projection[-1] > 0:
-        raise ValueError("no contraction seen in the systolic window: the wall's motion at ES is not inwards beyond "
+        raise NoContraction("no contraction seen in the systolic window: the wall's motion at ES is not inwards beyond "
                          "what the pressure explains (check the phases in segment/phases.json and the tracking)")
     twitch = projection / projection[-1]
     frames = np.arange(1, len(U))
     a_bar = float(twitch[frames] @ projection[frames] / (twitch[frames] @ twitch[frames]))
-    sigma = displacement_noise_std(problem, settings)
+    sigma = displacement_noise_std(problem, settings, courses=np.column_stack([dp, twitch])[frames])
     r_inv = 1.0 / (sigma**2 * (1.0 + settings.process_std**2))
     prior = (settings.prior_std * a_bar) ** -2 * spatial_prior_precision(mesh.centroids(), settings.prior_length)
     a0 = np.full(mesh.n_elements, a_bar)

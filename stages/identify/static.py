@@ -224,19 +224,48 @@ def measured_rows(problem: StaticProblem) -> np.ndarray:
     return problem.U[:, StaticModel(problem, np.ones(problem.n_elements)).rows]
 
 
-def displacement_noise_std(problem: StaticProblem, settings: WallSettings) -> float:
-    """sigma_U: given, or the larger of the white noise (4th temporal differences) and the model
-    error floor ``model_error`` x the rms measured displacement.
+def load_shape_noise_std(series: np.ndarray, courses: np.ndarray) -> float | None:
+    """Noise std of a measured series (T, m) whose true part is a combination of the load courses (T, r).
 
-    Tracked displacement is an integral of velocity, so its error drifts smoothly and the 4th
-    differences see little of it; and a coarse mesh cannot represent the motion exactly. A
-    filter told the data are better than that fits the error with wild moduli.
+    A linear wall in quasi-static equilibrium moves, at every dof, as the loads do: U_k = sum_j c_j(k) u_j
+    for load time courses c_j (the cavity pressure's rise, the twitch), whatever the moduli. What a
+    per-dof least-squares fit on those courses leaves is noise and model error: sigma^2 = |residual|^2 /
+    (m (T - r)). Unlike the 4th temporal differences, it sees the smooth drift of a displacement
+    integrated from noisy velocity (a random walk). None when the frames do not outnumber the courses.
+    """
+    series = np.asarray(series, dtype=np.float64)
+    courses = np.asarray(courses, dtype=np.float64).reshape(len(series), -1)
+    T, r = courses.shape
+    if T <= r:
+        return None
+    coefficients, *_ = np.linalg.lstsq(courses, series, rcond=None)
+    residual = series - courses @ coefficients
+    return float(np.sqrt(np.sum(residual**2) / (series.shape[1] * (T - r))))
+
+
+def displacement_noise_std(problem: StaticProblem, settings: WallSettings, courses: np.ndarray | None = None) -> float:
+    """sigma_U: given, or the larger of the data's noise and the model error floor ``model_error`` x the
+    rms measured displacement.
+
+    The data's noise: with a known load, what the load's time course leaves unexplained
+    (``load_shape_noise_std``; ``courses`` (T, r) over the problem's frames, default the loads' own
+    course); without one, the white noise of the 4th temporal differences. Tracked displacement is an
+    integral of velocity, so its error drifts smoothly and the 4th differences see little of it; and a
+    coarse mesh cannot represent the motion exactly. A filter told the data are better than that fits
+    the error with wild moduli.
     """
     if settings.measurement_std is not None:
         return float(settings.measurement_std[0])
     series = measured_rows(problem)[problem.frames]
     rms = float(np.sqrt(np.mean(series**2))) or 1.0
-    estimate = estimate_noise_std(series) if len(series) >= 6 else 0.0
+    estimate = None
+    if courses is None and problem.loads is not None:
+        loads = problem.loads[problem.frames]
+        courses = np.linalg.svd(loads, full_matrices=False)[0][:, :1]  # one load shape (the pressure): its course
+    if courses is not None:
+        estimate = load_shape_noise_std(series, courses)
+    if estimate is None:
+        estimate = estimate_noise_std(series) if len(series) >= 6 else 0.0
     return max(estimate, settings.model_error * rms, 1e-6 * rms)
 
 

@@ -6,17 +6,20 @@ scaled to a median of ``reference_kpa`` and flagged ``"relative"``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.fem.mesh import Mesh
 from elastomap.stages.identify.settings import IdentificationResult
-from elastomap.stages.identify.static import identify_static, pressure_problem
+from elastomap.stages.identify.static import StaticModel, identify_static, measured_rows, pressure_problem
 from elastomap.stages.wall_settings import WallSettings
 
 MYOCARDIUM_DENSITY_KG_MM3 = 1.05e-6
+# A fit whose rms misfit exceeds twice the noise it assumed is refitted at its misfit: white noise of the
+# assumed size leaves a misfit of about that size (a little less: the moduli absorb some).
+MISFIT_LIMIT = 2.0
 # The measurement noise is estimated from 4th temporal differences (problem.estimate_noise_std): 6 frames at least.
 MIN_NOISE_FRAMES = 6
 RELATIVE_WARNING = ("the study has no cavity pressure curve (meta.json pressure_kpa): only relative stiffness "
@@ -29,7 +32,8 @@ NOMINAL_WARNING = ("the study has no cavity pressure curve (meta.json pressure_k
 @dataclass(frozen=True)
 class WallIdentification:
     """E (Ne,) kPa and history (iterations, Ne) kPa after scaling; the identifier's own result;
-    ``scale`` "absolute" or "relative" and the factor applied; a warning for the user or ''."""
+    ``scale`` "absolute" or "relative" and the factor applied; a warning for the user or ''; ``load_scale``,
+    the factor a nominal pressure was scaled by (``nominal_load_scale``; 1 for the study's own)."""
 
     E: np.ndarray
     history: np.ndarray
@@ -37,6 +41,7 @@ class WallIdentification:
     scale: str
     scale_factor: float
     warning: str
+    load_scale: float = 1.0
 
 
 def identifier_settings(settings: dict) -> WallSettings:
@@ -92,15 +97,59 @@ def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, se
         is loaded by it, and the map's scale is relative.
     """
     model = ElasticModel.build(mesh, nu=settings["poisson"], density=MYOCARDIUM_DENSITY_KG_MM3)
+    load_scale = 1.0
+    if pressure_kpa is not None and pressure_is_nominal:
+        load_scale = nominal_load_scale(model, U, pressure_kpa, settings["reference_kpa"])
+        pressure_kpa = load_scale * np.asarray(pressure_kpa, dtype=np.float64)
     problem = pressure_problem(model, U, pressure_kpa)
-    result = identify_static(settings["method"], problem, identifier_settings(settings), progress=progress)
+    wall_settings = identifier_settings(settings)
+    result = identify_static(settings["method"], problem, wall_settings, progress=progress)
+    assumed, misfit = result.diagnostics.get("noise_std"), output_misfit(problem, result.E)
+    if assumed and np.isfinite(misfit) and misfit > MISFIT_LIMIT * assumed:
+        # The model cannot come near the data at the noise it assumed (model error: plane strain, through-plane
+        # motion, a nominal load's shape): identified again at the noise its own misfit shows (the
+        # discrepancy principle), so that the prior, not the misfit, shapes what the data cannot decide.
+        result = identify_static(settings["method"], problem, replace(wall_settings, measurement_std=(misfit, 1.0)),
+                                 progress=progress)
+        result.diagnostics.update(noise_std_assumed_first=assumed, misfit_first=misfit)
+    median = float(np.median(result.E))
+    if not median > 0 and not result.diagnostics.get("diverged"):
+        # No modulus field has a non-positive median: a failed estimate, reported as such, not a map.
+        result.diagnostics.update(diverged=True, reason=(
+            f"the moduli's median is {median:.3g} kPa, not positive: the estimate failed (the equation-error LS is "
+            "biased by noise in the tracked displacement; --ls-residual output or the filters fit the displacement)"))
     if problem.mode == "pressure" and not pressure_is_nominal:
         return WallIdentification(result.E, result.history, result, "absolute", 1.0, "")
-    median = float(np.median(result.E))
     factor = settings["reference_kpa"] / median if np.isfinite(median) and median > 0 else 1.0
     # A nominal load's caller says so itself (NOMINAL_WARNING covers both maps).
     warning = "" if pressure_is_nominal else RELATIVE_WARNING.format(reference=settings["reference_kpa"])
-    return WallIdentification(factor * result.E, factor * result.history, result, "relative", factor, warning)
+    return WallIdentification(factor * result.E, factor * result.history, result, "relative", factor, warning, load_scale)
+
+
+def output_misfit(problem, E: np.ndarray) -> float:
+    """Rms difference (mm) of the measured rows and the model's displacement at E over the problem's frames."""
+    if not np.all(np.isfinite(E)) or np.any(E <= 0):
+        return float("nan")
+    model = StaticModel(problem, E)
+    y = measured_rows(problem)
+    residual = [y[k] - model.displacement(k)[model.rows] for k in problem.frames]
+    return float(np.sqrt(np.mean(np.square(residual))))
+
+
+def nominal_load_scale(model: ElasticModel, U: np.ndarray, pressure_kpa: np.ndarray, reference_kpa: float) -> float:
+    """The factor c that a nominal pressure (T,) is scaled by so that a uniform wall of ``reference_kpa``
+    explains the displacement U (T, 2N) best: c = <y, h> / <h, h>, h the uniform wall's response.
+
+    A nominal load knows its shape, not its size; left unscaled, the identifiers' prior (centred on the
+    reference modulus) would pull against the data's own scale, and a map that is only relative would
+    carry that tug as spread. 1 where the response does not correlate positively with the data.
+    """
+    problem = pressure_problem(model, U, pressure_kpa)
+    uniform = StaticModel(problem, np.full(model.mesh.n_elements, float(reference_kpa)))
+    y = measured_rows(problem)[problem.frames]
+    h = np.array([uniform.displacement(k)[uniform.rows] for k in problem.frames])
+    c = float(np.sum(y * h) / np.sum(h * h)) if np.sum(h * h) > 0 else 0.0
+    return c if c > 0 else 1.0
 
 
 @dataclass(frozen=True)
@@ -108,7 +157,8 @@ class CycleIdentification:
     """Both maps of a sequence that holds a systole: ``stiffness`` (WallIdentification, from the filling
     window), ``tension`` (Ne,) (kPa at ES, or relative with median 1: ``tension_scale``), its ``tension_std``
     (Ne,) or None, the contractility identifier's ``contractility`` (ContractilityResult), the ``pressure``
-    source ("study" or "nominal") and the user's ``warnings``."""
+    source ("study" or "nominal") and the user's ``warnings``. Where the systole shows no contraction the
+    tension, its std and the contractility result are None, ``tension_scale`` "none", and a warning says why."""
 
     stiffness: WallIdentification
     tension: np.ndarray
@@ -131,7 +181,7 @@ def identify_cycle(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, t
     pressure_kpa : ndarray (T,) or None (then ``phases.nominal_pressure`` loads the free body)
     phases : ``stages.phases.CyclePhases`` with a systole
     """
-    from elastomap.stages.identify.active import identify_contractility
+    from elastomap.stages.identify.active import NoContraction, identify_contractility
     from elastomap.stages.phases import nominal_pressure
 
     if not phases.has_systole:
@@ -156,9 +206,14 @@ def identify_cycle(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, t
         warnings.append(f"no filling window: the stiffness is the prior's {settings['reference_kpa']:g} kPa everywhere, "
                         "and the contractility is identified with it")
     ed, es = phases.systole
-    method = settings["method"]
-    contractility = identify_contractility(method, model, E_model, U[ed:es + 1] - U[ed], pressure[ed:es + 1] - pressure[ed],
-                                           identifier_settings(settings), progress=progress)
+    pressure = stiffness.load_scale * pressure  # a nominal pressure at the size the filling window gave it
+    try:
+        contractility = identify_contractility(settings["method"], model, E_model, U[ed:es + 1] - U[ed],
+                                               pressure[ed:es + 1] - pressure[ed], identifier_settings(settings),
+                                               progress=progress)
+    except NoContraction as error:
+        warnings.append(f"no contractility map: {error}")
+        return CycleIdentification(stiffness, None, None, "none", None, "nominal" if nominal else "study", tuple(warnings))
     tension, std, scale = contractility.tension, contractility.std, "kPa"
     if stiffness.scale == "relative":  # E known only up to a factor: so are the tensions
         median = float(np.median(tension))
