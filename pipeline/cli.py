@@ -7,7 +7,7 @@ import sys
 
 from elastomap.pipeline.config import RUN_DEFAULTS, STAGE_NAMES, load_config, merge_settings
 from elastomap.stages.names import METHODS, NOISE_KINDS
-from elastomap.stages.phantom.anatomy import ANGLE_CONVENTION, CYCLE_DURATION_S, CYCLE_FRAMES, ENDO_RADIUS_MM, EPI_RADIUS_MM
+from elastomap.stages.phantom.anatomy import ANGLE_CONVENTION, CYCLE_FRAMES, ENDO_RADIUS_MM, EPI_RADIUS_MM
 
 
 def _row_col(text: str) -> list[float]:
@@ -334,15 +334,12 @@ def phantom(args) -> int:
     from elastomap.pipeline.progress import ProgressBar
 
     bar = ProgressBar("writing frames", enabled=sys.stderr.isatty())
-    frames = args.frames if args.frames is not None else (CYCLE_FRAMES if args.cycle else 20)
-    interval = args.frame_interval if args.frame_interval is not None else (
-        CYCLE_DURATION_S / frames if args.cycle else 0.04)
     times = make_phantom(
         args.out,
         size=args.size,
         spacing=args.spacing,
-        frames=frames,
-        frame_interval_s=interval,
+        frames=args.frames,
+        frame_interval_s=args.frame_interval,
         cycle=args.cycle,
         infarct_contractility=args.infarct_contractility,
         infarct_center_deg=args.infarct_center_deg,
@@ -361,6 +358,7 @@ def phantom(args) -> int:
     )
     bar.close()
     total = sum(times.values())
+    frames = args.frames or (CYCLE_FRAMES if args.cycle else 20)
     print(f"wrote {args.out} ({args.size}x{args.size}, {frames} frames{', one beat' if args.cycle else ''}) in {total:.1f} s")
     if args.verbose:
         print("  " + ", ".join(f"{name} {seconds:.2f} s" for name, seconds in times.items()))

@@ -11,6 +11,7 @@ import imageio.v3 as iio
 import numpy as np
 
 from elastomap.pipeline.artifacts import make_folder
+from elastomap.stages.phantom.anatomy import CYCLE_DURATION_S, CYCLE_FRAMES
 from elastomap.stages.phantom.physics import (
     DENSITY_KG_MM3,
     ENDO_RADIUS_MM,
@@ -47,8 +48,8 @@ def make_phantom(
     *,
     size: int = 112,
     spacing: float = 1.0,
-    frames: int = 20,
-    frame_interval_s: float = 0.04,
+    frames: int | None = None,
+    frame_interval_s: float | None = None,
     infarct_center_deg: float = 45.0,
     infarct_width_deg: float = 80.0,
     infarct_ratio: float = 3.0,
@@ -71,12 +72,17 @@ def make_phantom(
     wall for a hypertrophic ventricle). ``cycle``: an ED-triggered beat (``stages.phantom.cycle``:
     contraction, relaxation, filling back to ED) instead of passive filling from rest, the infarct
     contracting with ``infarct_contractility`` times the healthy tension (``frames`` then spans the
-    beat, ``frame_interval_s`` x ``frames`` its duration). ``progress(done, total)`` is called as the
+    beat, ``frame_interval_s`` x ``frames`` its duration; by default 25 frames over 0.85 s, and 20
+    frames 40 ms apart for filling). ``progress(done, total)`` is called as the
     frames are written.
     An existing ``out`` is written over only when it is a phantom study written by elastomap, or with
     ``force``; either way only the study's own entries (``STUDY_ENTRIES``) are replaced there.
     """
     out = Path(out)
+    # Passive filling: 20 frames 40 ms apart; a beat: CYCLE_FRAMES over CYCLE_DURATION_S, as a clinical cine.
+    frames = frames if frames is not None else (CYCLE_FRAMES if cycle else 20)
+    if frame_interval_s is None:
+        frame_interval_s = CYCLE_DURATION_S / frames if cycle else 0.04
     if infarct_contractility and not cycle:
         raise ValueError("--infarct-contractility needs --cycle: a passive filling phantom does not contract")
     check_destination(out, force=force)

@@ -110,10 +110,12 @@ def detect_phases(cavity_area_mm2: np.ndarray, times_s: np.ndarray, *, ed_frame:
     if phase == "filling":
         return CyclePhases(area, T - 1, None, None, (0, T - 1), "meta.json")
     given = ed_frame is not None and es_frame is not None
-    # A 3-frame running median keeps one frame's segmentation slip from being read as ED or ES.
+    # A 3-frame running median keeps one frame's segmentation slip from being read as ED or ES; a
+    # [1, 2, 1] / 4 average after it breaks the ties the median leaves on a flat minimum.
     steady = area.copy()
     if T >= 3:
         steady[1:-1] = np.median(np.stack([area[:-2], area[1:-1], area[2:]]), axis=0)
+        steady[1:-1] = 0.25 * steady[:-2] + 0.5 * steady[1:-1] + 0.25 * steady[2:]
     es = int(es_frame) if es_frame is not None else int(np.argmin(steady))
     if ed_frame is not None:
         ed = int(ed_frame)
