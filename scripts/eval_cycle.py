@@ -55,11 +55,14 @@ def run_one(job: tuple) -> dict:
     start = time.perf_counter()
     run_pipeline(path, out, log=None, **RUNS[run])
     report = json.loads((out / "report" / "report.json").read_text())
-    stiffness, active = report["infarct"], report["infarct_contractility"]
+    stiffness = report["infarct"]
+    # No contractility map (no contraction seen in the tracked systole): FAILED, as NaN scores.
+    active = report.get("infarct_contractility") or {"auc": float("nan"), "ratio": float("nan"), "ratio_true": None}
     return {"study": name, "run": run, "seconds": time.perf_counter() - start,
             "stiffness_auc": stiffness["auc"], "stiffness_ratio": stiffness["ratio"], "ratio_true": stiffness["ratio_true"],
             "contractility_auc": active["auc"], "contractility_ratio": active["ratio"],
-            "contractility_ratio_true": active.get("ratio_true"), "frames": report.get("frames")}
+            "contractility_ratio_true": active.get("ratio_true"), "frames": report.get("frames"),
+            "contractility_skipped": report.get("contractility_skipped")}
 
 
 def verdicts(rows: list[dict]) -> list[str]:
@@ -73,8 +76,9 @@ def verdicts(rows: list[dict]) -> list[str]:
                      f"of {r['ratio_true']:.2f}; contractility auc {r['contractility_auc']:.3f}: {'ok' if ok else 'MISSED'}")
     flow = [r for r in rows if r["run"] == "flow"]
     if flow:
-        s, c = np.median([r["stiffness_auc"] for r in flow]), np.median([r["contractility_auc"] for r in flow])
-        ok = s >= 0.85 and c >= 0.90
+        s = np.median([r["stiffness_auc"] for r in flow])
+        c = np.median([np.nan_to_num(r["contractility_auc"], nan=0.0) for r in flow])  # no map: the worst score, 0
+        ok = s >= 0.85 and c >= 0.90  # a NaN (no contractility map) median fails, as it should
         lines.append(f"flow (magnitude only), medians: stiffness auc {s:.3f} (target 0.85), contractility auc {c:.3f} "
                      f"(target 0.90): {'ok' if ok else 'MISSED'}")
     return lines
@@ -89,8 +93,9 @@ def markdown_table(rows: list[dict]) -> str:
         for run in runs:
             r = next(r for r in rows if r["study"] == study and r["run"] == run)
             cells += [f"{r['stiffness_auc']:.3f} / {r['stiffness_ratio']:.2f}",
-                      f"{r['contractility_auc']:.3f} / {r['contractility_ratio']:.2f}"]
-        true = next(r for r in rows if r["study"] == study)
+                      "FAILED (no contraction seen)" if r["contractility_skipped"]
+                      else f"{r['contractility_auc']:.3f} / {r['contractility_ratio']:.2f}"]
+        true = next(r for r in rows if r["study"] == study and r["run"] == "truth")
         lines.append(f"| {study} (true {true['ratio_true']:.1f} / {true['contractility_ratio_true']:.1f}) | "
                      + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

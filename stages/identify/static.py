@@ -243,13 +243,56 @@ def load_shape_noise_std(series: np.ndarray, courses: np.ndarray) -> float | Non
     return float(np.sqrt(np.sum(residual**2) / (series.shape[1] * (T - r))))
 
 
+def load_shape_residual(series: np.ndarray, courses: np.ndarray) -> np.ndarray:
+    """What a per-dof least-squares fit of ``series`` (T, m) on the load ``courses`` (T, r) leaves, (T, m)."""
+    courses = np.asarray(courses, dtype=np.float64).reshape(len(series), -1)
+    coefficients, *_ = np.linalg.lstsq(courses, series, rcond=None)
+    return series - courses @ coefficients
+
+
+CORRELATION_BIN_MM = 2.0
+MAX_CORRELATION_NODES = 800
+
+
+def correlated_count(residual: np.ndarray, nodes: np.ndarray) -> float:
+    """How many nodes' errors move together: the mean over nodes of sum_j rho(|x_i - x_j|), >= 1.
+
+    ``residual`` (T, 2N) interleaved, the error's samples (``load_shape_residual``); ``nodes`` (N, 2) mm.
+    rho is the error's empirical correlation binned by distance (CORRELATION_BIN_MM), cut at its first
+    non-positive bin. Correlated errors carry fewer independent measurements than dofs: an image tracker
+    whose patches span centimetres errs alike over them (the DIS flow on a cycle phantom: 0.6 at 12 mm),
+    and treating such errors as white overstates the data's information by about this count (the
+    effective sample size of spatial statistics). At most MAX_CORRELATION_NODES nodes (an even subset)
+    enter the estimate.
+    """
+    r = np.asarray(residual, dtype=np.float64).reshape(len(residual), -1, 2)
+    nodes = np.asarray(nodes, dtype=np.float64)
+    step = max(1, int(np.ceil(len(nodes) / MAX_CORRELATION_NODES)))
+    r, nodes = r[:, ::step], nodes[::step]
+    variance = float(np.mean(np.sum(r**2, axis=2)))
+    if not variance > 0:
+        return 1.0
+    covariance = np.einsum("tic,tjc->ij", r, r) / len(r)
+    distance = np.hypot(*(nodes[:, None, :] - nodes[None, :, :]).transpose(2, 0, 1))
+    bins = (distance / CORRELATION_BIN_MM).astype(int)
+    others = ~np.eye(len(nodes), dtype=bool)  # a node's own error counts once, as 1
+    counts = np.bincount(bins[others], minlength=bins.max() + 1)
+    rho = np.bincount(bins[others], weights=covariance[others], minlength=bins.max() + 1) / np.maximum(counts, 1) / variance
+    falls = (rho <= 0) & (counts > 0)  # the first bin with pairs whose errors no longer agree
+    cut = int(np.argmax(falls)) if np.any(falls) else len(rho)
+    rho[cut:] = 0.0
+    return float(max(1.0, 1.0 + np.mean(np.where(others, rho[bins], 0.0).sum(axis=1))))
+
+
 def displacement_noise_std(problem: StaticProblem, settings: WallSettings, courses: np.ndarray | None = None) -> float:
     """sigma_U: given, or the larger of the data's noise and the model error floor ``model_error`` x the
     rms measured displacement.
 
     The data's noise: with a known load, what the load's time course leaves unexplained
     (``load_shape_noise_std``; ``courses`` (T, r) over the problem's frames, default the loads' own
-    course); without one, the white noise of the 4th temporal differences. Tracked displacement is an
+    course), raised by the square root of the number of nodes whose errors move together
+    (``correlated_count``: correlated errors are fewer measurements); without a load, the white noise
+    of the 4th temporal differences. Tracked displacement is an
     integral of velocity, so its error drifts smoothly and the 4th differences see little of it; and a
     coarse mesh cannot represent the motion exactly. A filter told the data are better than that fits
     the error with wild moduli.
@@ -264,6 +307,9 @@ def displacement_noise_std(problem: StaticProblem, settings: WallSettings, cours
         courses = np.linalg.svd(loads, full_matrices=False)[0][:, :1]  # one load shape (the pressure): its course
     if courses is not None:
         estimate = load_shape_noise_std(series, courses)
+        if estimate is not None and problem.mode == "pressure":
+            residual = load_shape_residual(series, courses)
+            estimate *= np.sqrt(correlated_count(residual, problem.model.mesh.nodes))
     if estimate is None:
         estimate = estimate_noise_std(series) if len(series) >= 6 else 0.0
     return max(estimate, settings.model_error * rms, 1e-6 * rms)

@@ -5,7 +5,7 @@ follows the Wiggers-like curve of ``phases.wiggers_pressure``: 1.3 kPa at ED (10
 isovolumic rise, 16 kPa at peak ejection (120 mmHg), 13 kPa at end-systole (ES), the isovolumic fall
 to 0.5 kPa (4 mmHg) in early diastole, and the slow rise back to the ED pressure through filling. The muscle's
 active tension (``stages.fem.active``: an active stress T_e c (x) c along the circumferential fibres)
-follows a twitch s(t) (``twitch``) that makes the healthy wall's cavity behave as a heart's: constant
+follows a twitch s(t) (``twitch``) that makes the cavity behave as a heart's: its volume constant
 through isovolumic contraction (the first 50 ms, while the pressure rises to the aortic diastolic),
 shrinking smoothly through ejection to ES (where s = 1), constant again through the 80 ms of isovolumic
 relaxation while the pressure falls, then relaxing (s = cos^2, rapid filling) until the tension has
@@ -54,32 +54,57 @@ ENDO_INWARD_MM = 7.0
 ISOVOLUMIC_CONTRACTION_S = 0.05  # 40-60 ms in health
 
 
-def twitch(times_s, es_s, pressure_rise_kpa, pressure_rate, inward_per_kpa, endo_inward_mm, *,
+def polygon_area(points: np.ndarray) -> np.ndarray:
+    """Area (...,) of closed polygons (..., K, 2) (x, y), counter-clockwise positive (shoelace)."""
+    x, y = points[..., 0], points[..., 1]
+    return 0.5 * np.sum(x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y, axis=-1)
+
+
+def twitch(times_s, es_s, pressure_rise_kpa, pressure_rate, endo, unit_pressure, unit_twitch, *,
            isovolumic_contraction_s, isovolumic_relaxation_s, relaxation_s):
     """The normalised active tension s (T,) and ds/dt (T,) 1/s of the beat (module docstring).
 
-    From ED to the end of isovolumic relaxation s is what keeps the healthy endocardium on a
-    physiological path given the pressure's outward push: still for ``isovolumic_contraction_s``, inward
-    by endo_inward_mm (1 - cos) / 2 until ES (s(ES) = 1), still again through ``isovolumic_relaxation_s``
-    while the pressure falls; then it decays as cos^2 to 0 at ``relaxation_s`` after ES (rapid filling).
-    ``pressure_rise_kpa`` (T,) is p - p_ED and ``pressure_rate`` its rate (kPa/s); ``inward_per_kpa`` the
-    healthy endocardium's inward motion (mm, negative: outward) per kPa of pressure.
+    From ED to the end of isovolumic relaxation s is what keeps the cavity on a physiological path
+    given the pressure's outward push: its area constant for ``isovolumic_contraction_s``, shrinking
+    (1 - cos) / 2 to its ES area until ES (s(ES) = 1), constant again through ``isovolumic_relaxation_s``
+    while the pressure falls (the valves are closed: a non-contracting wall that recoils is matched by
+    the rest); then s decays as cos^2 to 0 at ``relaxation_s`` after ES (rapid filling). The area is the
+    endocardial polygon's, exactly: the nodes move affinely in s, so the area is quadratic in s.
+
+    Parameters
+    ----------
+    pressure_rise_kpa, pressure_rate : (T,) p - p_ED (kPa) and its rate (kPa/s)
+    endo : (K, 2) reference endocardial polygon (x, y) mm, counter-clockwise
+    unit_pressure, unit_twitch : (K, 2) its nodes' displacement per kPa of pressure and at s = 1
     """
     t = np.asarray(times_s, dtype=np.float64)
+    es = int(np.argmin(np.abs(t - es_s)))
+
+    def area(s, rise):
+        return polygon_area(endo + rise * unit_pressure + s * unit_twitch)
+
+    ed_area, es_area = area(0.0, 0.0), area(1.0, pressure_rise_kpa[es])
     ejection = es_s - isovolumic_contraction_s
     phase = np.clip((t - isovolumic_contraction_s) / ejection, 0.0, 1.0)
-    target = endo_inward_mm * 0.5 * (1 - np.cos(np.pi * phase))
+    target = ed_area + (es_area - ed_area) * 0.5 * (1 - np.cos(np.pi * phase))
     moving = (t > isovolumic_contraction_s) & (t < es_s)
-    target_rate = np.where(moving, endo_inward_mm * 0.5 * np.pi / ejection * np.sin(np.pi * phase), 0.0)
-    # The tension's share of the inward motion: the target plus what the pressure pushes outwards.
-    peak = endo_inward_mm - inward_per_kpa * pressure_rise_kpa[np.argmin(np.abs(t - es_s))]
-    s = (target - inward_per_kpa * pressure_rise_kpa) / peak
-    ds = (target_rate - inward_per_kpa * pressure_rate) / peak
+    target_rate = np.where(moving, (es_area - ed_area) * 0.5 * np.pi / ejection * np.sin(np.pi * phase), 0.0)
+    s, ds = np.zeros_like(t), np.zeros_like(t)
+    for k, rise in enumerate(pressure_rise_kpa):
+        # area(s) = a2 s^2 + a1 s + a0 at this pressure: the root next to the linear one.
+        a0, a_plus, a_minus = area(0.0, rise), area(1.0, rise), area(-1.0, rise)
+        a2, a1 = 0.5 * (a_plus + a_minus) - a0, 0.5 * (a_plus - a_minus)
+        linear = (target[k] - a0) / a1
+        if abs(a2) > 1e-12:
+            root = np.sqrt(max(a1**2 - 4 * a2 * (a0 - target[k]), 0.0))
+            candidates = np.array([(-a1 + root) / (2 * a2), (-a1 - root) / (2 * a2)])
+            s[k] = candidates[np.argmin(np.abs(candidates - linear))]
+        else:
+            s[k] = linear
+        by_pressure = 0.5 * (area(s[k], rise + 1e-3) - area(s[k], rise - 1e-3)) / 1e-3  # exact: area is quadratic
+        ds[k] = (target_rate[k] - by_pressure * pressure_rate[k]) / (2 * a2 * s[k] + a1)
     opening = es_s + isovolumic_relaxation_s
-    if np.any(t >= opening):
-        held = float(np.interp(opening, t, s))  # the tension at mitral opening, s of the held cavity there
-    else:
-        held = float(s[-1])
+    held = float(np.interp(opening, t, s)) if np.any(t >= opening) else float(s[-1])  # s at mitral opening
     decay = relaxation_s - isovolumic_relaxation_s
     after = t > opening
     x = np.clip((t[after] - opening) / decay, 0.0, 1.0)
@@ -137,15 +162,16 @@ def simulate_cycle(geometry: PhantomGeometry, *, frames: int = CYCLE_FRAMES, dur
     p, dp = wiggers_pressure(times, duration_s)
     radial = _radial(mesh, geometry, endo)
     remote = _remote(geometry, mesh.nodes[endo])
-    inward_p = -(radial @ U_p)[remote].mean()  # healthy endocardium's inward motion, mm per kPa of pressure
-    inward_a = -(radial @ U_a)[remote].mean()  # and per kPa of tension
-    if not inward_a > 0:
+    # The healthy endocardium's inward motion (mm) per kPa of pressure and of tension: the amplitude's criterion.
+    remote_p, remote_a = -(radial @ U_p)[remote].mean(), -(radial @ U_a)[remote].mean()
+    if not remote_a > 0:
         raise ValueError("the active tension does not move the healthy wall inwards: check the ring's geometry")
-    s, ds = twitch(times, es_s, p - p[0], dp, inward_p, endo_inward_mm,
+    default_tension = (endo_inward_mm - remote_p * (p[es] - p[0])) / remote_a
+    nodal = lambda u: u.reshape(-1, 2)[endo]  # noqa: E731
+    s, ds = twitch(times, es_s, p - p[0], dp, mesh.nodes[endo], nodal(U_p), default_tension * nodal(U_a),
                    isovolumic_contraction_s=ISOVOLUMIC_CONTRACTION_S * scale,
                    isovolumic_relaxation_s=ISOVOLUMIC_RELAXATION_S * scale, relaxation_s=RELAXATION_S * scale)
-    if tension_kpa is None:
-        tension_kpa = (endo_inward_mm - inward_p * (p[es] - p[0])) / inward_a
+    tension_kpa = default_tension if tension_kpa is None else tension_kpa
     U = (p - p[0])[:, None] * U_p[None] + (tension_kpa * s)[:, None] * U_a[None]
     V = dp[:, None] * U_p[None] + (tension_kpa * ds)[:, None] * U_a[None]
     motion = PhantomMotion(mesh, E, times, p, U, V, supports)
