@@ -129,8 +129,14 @@ def _segment_settings(ctx: RunContext) -> dict:
     return {**asdict(_segmenter(ctx)), "use_mask": ctx.settings["use_mask"], "lv_center": ctx.settings["lv_center"]}
 
 
+# The segment folder's layout: 2 added phases.json. A folder of an older layout has another key, so a run
+# over it recomputes the stage (and those after it) rather than trust files it lacks.
+SEGMENT_LAYOUT = 2
+
+
 def _segment_key(ctx: RunContext) -> str:
-    return fingerprint("segment", ctx.keys["load"], asdict(_segmenter(ctx)), ctx.settings["use_mask"], ctx.settings["lv_center"])
+    return fingerprint("segment", ctx.keys["load"], asdict(_segmenter(ctx)), ctx.settings["use_mask"], ctx.settings["lv_center"],
+                       SEGMENT_LAYOUT)
 
 
 def _segment_compute(ctx: RunContext, folder: Path) -> dict:
@@ -483,6 +489,12 @@ def _report_contractility(store, sequence, study_path, mesh, record, folder, rep
     np.save(folder / "contractility_map.npy", value_map)
     report["contractility_scale"] = "kPa" if scale == "kPa" else "relative: scaled so that the wall's median is 1"
     report["contractility"] = modulus_summary(tension)
+    std_path = store.root / "identify" / "active_tension_std.npy"
+    if std_path.exists():
+        # The tension's rms error against the wall's median tension (an infarct's own tension is near 0).
+        std = np.load(std_path)
+        report["contractility_uncertainty"] = {"median_std": float(np.median(std)),
+                                               "median_std_over_wall_median": float(np.median(std) / abs(np.median(tension)))}
     report["pressure"] = record["contractility"]["pressure"]
     report["frames"] = record.get("frames")
     scores = None

@@ -5,12 +5,12 @@ follows the Wiggers-like curve of ``phases.wiggers_pressure``: 1.3 kPa at ED (10
 isovolumic rise, 16 kPa at peak ejection (120 mmHg), 13 kPa at end-systole (ES), the isovolumic fall
 to 0.5 kPa (4 mmHg) in early diastole, and the slow rise back to the ED pressure through filling. The muscle's
 active tension (``stages.fem.active``: an active stress T_e c (x) c along the circumferential fibres)
-follows a twitch s(t) (``twitch``) that makes the cavity behave as a heart's: its volume constant
+follows a twitch s(t) (``twitch``) that makes the cavity behave as a heart's: its area constant
 through isovolumic contraction (the first 50 ms, while the pressure rises to the aortic diastolic),
-shrinking smoothly through ejection to ES (where s = 1), constant again through the 80 ms of isovolumic
-relaxation while the pressure falls, then relaxing (s = cos^2, rapid filling) until the tension has
-vanished (``phases.RELAXATION_S`` after ES), 0 through the rest of filling. Healthy tissue contracts with amplitude ``tension_kpa``
-(its tension at ES); the infarct (stiffer, ``PhantomGeometry.infarct_ratio``) with
+shrinking smoothly through ejection to ES (where s = 1), constant again through the 80 ms of
+isovolumic relaxation while the pressure falls, then relaxing (s = cos^2, rapid filling) until the
+tension has vanished (``phases.RELAXATION_S`` after ES), 0 through the rest of filling. Healthy tissue
+contracts with amplitude ``tension_kpa`` (its tension at ES); the infarct (stiffer, ``PhantomGeometry.infarct_ratio``) with
 ``infarct_contractility`` times it (0: akinetic).
 
 Small-strain device: the linear FEM core, linearised about the ED geometry, with the displacement
@@ -22,10 +22,10 @@ unless given, so that the healthy wall's endocardium moves inwards by ``endo_inw
 (5-8 mm in health). Figures of the default ring (25/35 mm, E 75 kPa, nu 0.47), measured by
 ``cycle_figures``: healthy tension 55 kPa; remote wall: endocardial inward motion 7.1 mm, mid-wall
 circumferential shortening 20 %, wall thickening 19 %; the akinetic infarct (ratio 3): pulled 1.6 mm
-inwards by its neighbours while it thins by 11 % (dyskinetic thinning); filling (0.5 to 1.2 kPa)
-moves the healthy endocardium outwards by about 0.6 mm. Thickening stays below the 30-50 % of a real heart because a
-nearly incompressible wall in plane strain keeps its in-plane area: the extra thickening that the
-long axis's shortening gives a real heart is outside a 2-D plane-strain model.
+inwards by its neighbours while it thins by 11 % (dyskinetic thinning); the filling window (from
+160 ms after ES) moves the healthy endocardium outwards by about 0.4 mm. Thickening stays below the
+30-50 % of a real heart because a nearly incompressible wall in plane strain keeps its in-plane area:
+the extra thickening that the long axis's shortening gives a real heart is outside a 2-D model.
 """
 from __future__ import annotations
 
