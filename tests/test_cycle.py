@@ -168,3 +168,22 @@ def test_bad_cycle_keys_in_meta_json_are_refused_with_the_fix(cycle_study, tmp_p
     (study / "meta.json").write_text(json.dumps({**meta, "phase": "systolic"}))
     assert main(["run", str(study), "--out", str(tmp_path / "b"), "--until", "load"]) == 2
     assert 'phase must be "filling"' in capsys.readouterr().err
+
+
+def test_a_failed_stiffness_leaves_the_contractility_to_the_prior_modulus_and_says_so(coarse_beat, monkeypatch):
+    import elastomap.stages.identify.wall as wall
+    from elastomap.stages.identify.settings import IdentificationResult
+
+    motion = coarse_beat.motion
+    phases = detect_phases(_endo_area(coarse_beat), motion.times)
+    failed_E = np.full(motion.mesh.n_elements, -1.0)
+    failed = wall.WallIdentification(failed_E, failed_E[None], IdentificationResult(
+        "ls", failed_E, failed_E[None], {"diverged": True, "reason": "the moduli's median is -1 kPa"}, {}),
+        "absolute", 1.0, "")
+    monkeypatch.setattr(wall, "identify_wall", lambda *args, **kwargs: failed)
+    settings = {key: RUN_DEFAULTS[key] for key in IDENTIFY_KEYS}
+    outcome = identify_cycle(motion.mesh, motion.U, motion.pressure_kpa, motion.times, phases, settings)
+    assert any("stiffness estimate failed" in w and "median is -1 kPa" in w for w in outcome.warnings)
+    healthy = motion.mesh.regions == 0
+    assert np.all(np.isfinite(outcome.tension))
+    assert np.median(outcome.tension[~healthy]) < 0.5 * np.median(outcome.tension[healthy])  # the infarct still pulls less

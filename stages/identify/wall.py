@@ -205,6 +205,11 @@ def identify_cycle(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, t
         stiffness = WallIdentification(E_model, E_model[None, :], result, "relative", 1.0, "")
         warnings.append(f"no filling window: the stiffness is the prior's {settings['reference_kpa']:g} kPa everywhere, "
                         "and the contractility is identified with it")
+    if stiffness.result.diagnostics.get("diverged") or not np.all(E_model > 0):
+        # A failed or non-positive stiffness cannot carry the systole's equilibrium (K(E) must be positive).
+        warnings.append(f"the stiffness estimate failed ({stiffness.result.diagnostics.get('reason') or 'moduli <= 0'}): "
+                        f"the contractility is identified with the prior's {settings['reference_kpa']:g} kPa everywhere")
+        E_model = np.full(mesh.n_elements, float(settings["reference_kpa"]))  # fits the scaled nominal load
     ed, es = phases.systole
     pressure = stiffness.load_scale * pressure  # a nominal pressure at the size the filling window gave it
     try:
