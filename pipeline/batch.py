@@ -32,7 +32,7 @@ from elastomap.pipeline.config import RUN_DEFAULTS, merge_settings
 # Read once, when a thread pool starts: they must be set before numpy (OpenBLAS, MKL) or cv2 is imported.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
 COLUMNS = ("study", "slice", "status", "error", "method", "auc", "dice", "ratio", "ratio_true", "median_kpa", "scale",
-           "seconds", "ran", "out")
+           "contractility_auc", "contractility_ratio", "seconds", "ran", "out")
 # The pipeline's own errors carry a message written for the user; anything else also names its type.
 PIPELINE_ERRORS = (ValueError, FileNotFoundError, RuntimeError)
 
@@ -124,10 +124,13 @@ def run_task(task: Task, settings: dict) -> dict:
 
 def report_row(report: dict) -> dict:
     """The cohort columns of a run's ``report/report.json``; the scores are None where it has none
-    (no infarct mask, or an empty one: ``scores_skipped`` says which, ``infarct`` is absent or null)."""
+    (no infarct mask, or an empty one: ``scores_skipped`` says which, ``infarct`` is absent or null;
+    no systole: no contractility)."""
     infarct = report.get("infarct") or {}
+    active = report.get("infarct_contractility") or {}  # a sequence with a systole and a mask (SPEC section 11)
     return {"method": report["method"], "scale": report["scale"], "median_kpa": report["E_kpa"]["median"],
-            **{key: infarct.get(key) for key in ("auc", "dice", "ratio", "ratio_true")}}
+            **{key: infarct.get(key) for key in ("auc", "dice", "ratio", "ratio_true")},
+            "contractility_auc": active.get("auc"), "contractility_ratio": active.get("ratio")}
 
 
 def thread_environment(threads_per_worker: int) -> dict[str, str]:

@@ -167,6 +167,7 @@ def _segment_compute(ctx: RunContext, folder: Path) -> dict:
 
     debug_segment(folder / "segment.png", sequence, masks, contours, phases)
     return {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled), "thick_wall_reading": result.thick_wall,
+            "ed": phases.ed, "es": phases.es, "systole": phases.systole, "filling": phases.filling,
             # Per frame, the fraction of rays along which the epicardium met an edge (0: frame interpolated).
             "confidence": [round(float(c), 3) for c in result.confidence]}
 
@@ -351,7 +352,10 @@ def _identify_compute(ctx: RunContext, folder: Path) -> dict:
     from elastomap.pipeline.stage_figures import debug_identify  # matplotlib: only when a stage is computed
 
     debug_identify(folder / "identify.png", mesh, outcome)
-    return {"median_kpa": float(np.median(outcome.E)), "scale": outcome.scale, "diverged": bool(result.diagnostics["diverged"])}
+    summary = {"median_kpa": float(np.median(outcome.E)), "scale": outcome.scale, "diverged": bool(result.diagnostics["diverged"])}
+    if "contractility" in record:
+        summary.update(contractility_median=float(np.median(cycle.tension)), contractility_scale=cycle.tension_scale)
+    return summary
 
 
 def _identify_read(ctx: RunContext) -> str:

@@ -83,7 +83,7 @@ def test_the_table_is_written_as_csv_and_json_with_a_row_per_study_and_the_figur
         table = list(csv.DictReader(handle))
     assert [row["status"] for row in table] == ["ok", "failed", "ok"]
     assert {"study", "slice", "status", "error", "method", "auc", "dice", "ratio", "ratio_true", "median_kpa",
-            "scale", "seconds"} <= set(table[0])
+            "scale", "contractility_auc", "contractility_ratio", "seconds"} <= set(table[0])
     assert float(table[0]["auc"]) == pytest.approx(rows[0]["auc"]) and table[1]["auc"] == ""
     assert json.loads((root / "cohort.json").read_text()) == rows
     picture = iio.imread(root / "cohort.png")
