@@ -405,6 +405,7 @@ def _report_read(ctx: RunContext) -> str:
     active = report.get("infarct_contractility")
     if active:
         line += "; contractility auc {auc:.3f}, dice {dice:.3f}, ratio {ratio:.2f}".format(**active)
+        line += " (low systolic motion alone: auc {auc:.3f})".format(**report["infarct_systolic_motion"])
     return line
 
 
@@ -508,10 +509,24 @@ def _report_contractility(store, sequence, study_path, mesh, record, folder, rep
         if truth_path.exists():
             scores["ratio_true"] = contractility_metrics(np.load(truth_path), mask, spacing)["ratio"]
         report["infarct_contractility"] = scores
+        report["infarct_systolic_motion"] = systolic_motion_scores(store, mask, spacing, record["frames"]["contractility"])
     write_contractility(folder / "contractility.png", sequence.magnitude[0], spacing, value_map, infarct_mask=mask,
                         nodes=mesh.nodes, triangles=mesh.elements, scale=scale, method=record["contractility"]["method"],
                         scores=scores, scores_skipped=report.get("scores_skipped"))
     return {"contractility_map": value_map, "contractility_scale": scale, "contractility_scores": scores}
+
+
+def systolic_motion_scores(store, mask, spacing, systole) -> dict:
+    """The model-free baseline beside the contractility map: the scores of *low* tracked motion |u| (mm)
+    at end-systole in the reference wall (``infarct_metrics`` on -|u|; ratio of the |u| medians), which
+    says how much of the infarct the motion alone shows, before any mechanics."""
+    from elastomap.stages.report import contractility_metrics
+
+    displacement = np.load(store.root / "track" / "displacement.npy", mmap_mode="r")
+    wall = np.load(store.root / "segment" / "myocardium.npy", mmap_mode="r")[0].astype(bool)
+    ed, es = systole
+    motion = np.hypot(*(np.asarray(displacement[es]) - np.asarray(displacement[ed])))
+    return contractility_metrics(np.where(wall, motion, np.nan), mask, spacing)
 
 
 STAGES = (

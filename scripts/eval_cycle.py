@@ -7,7 +7,8 @@ infarct positions, widths and stiffness ratios, SNR 15-25 dB, with and without t
 surroundings, one with a partly contracting infarct. Each runs with the velocity tracker (phase-contrast
 magnitude and velocity) and magnitude only (``--tracker flow``), and once with the phantom's true
 motion (``--truth-motion``), which separates tracking error from identification error. The default
-method (NPFSI) throughout. Printed per study: both maps' auc / ratio against the truth.
+method (NPFSI) throughout. Printed per study: both maps' auc / ratio against the truth, and the auc of
+the model-free baseline, low tracked motion at end-systole (``report.json`` ``infarct_systolic_motion``).
 
 Targets (issue 19): velocity tracker stiffness auc >= 0.95 and contractility auc >= 0.95 on every study,
 the stiffness ratio within 20 % of the truth; magnitude only stiffness auc >= 0.85 and contractility
@@ -62,7 +63,8 @@ def run_one(job: tuple) -> dict:
             "stiffness_auc": stiffness["auc"], "stiffness_ratio": stiffness["ratio"], "ratio_true": stiffness["ratio_true"],
             "contractility_auc": active["auc"], "contractility_ratio": active["ratio"],
             "contractility_ratio_true": active.get("ratio_true"), "frames": report.get("frames"),
-            "contractility_skipped": report.get("contractility_skipped")}
+            "contractility_skipped": report.get("contractility_skipped"),
+            "motion_auc": (report.get("infarct_systolic_motion") or {}).get("auc", float("nan"))}
 
 
 def verdicts(rows: list[dict]) -> list[str]:
@@ -86,8 +88,9 @@ def verdicts(rows: list[dict]) -> list[str]:
 
 def markdown_table(rows: list[dict]) -> str:
     runs = list(RUNS)
-    head = "| study | " + " | ".join(f"{run}: stiffness auc / ratio | {run}: contractility auc / ratio" for run in runs) + " |"
-    lines = [head, "|---" * (2 * len(runs) + 1) + "|"]
+    head = ("| study | " + " | ".join(f"{run}: stiffness auc / ratio | {run}: contractility auc / ratio" for run in runs)
+            + " | low systolic motion alone: auc (velocity / flow) |")
+    lines = [head, "|---" * (2 * len(runs) + 2) + "|"]
     for study in PHANTOMS:
         cells = []
         for run in runs:
@@ -95,6 +98,8 @@ def markdown_table(rows: list[dict]) -> str:
             cells += [f"{r['stiffness_auc']:.3f} / {r['stiffness_ratio']:.2f}",
                       "FAILED (no contraction seen)" if r["contractility_skipped"]
                       else f"{r['contractility_auc']:.3f} / {r['contractility_ratio']:.2f}"]
+        motion = [next(r for r in rows if r["study"] == study and r["run"] == run)["motion_auc"] for run in ("velocity", "flow")]
+        cells.append(f"{motion[0]:.3f} / {motion[1]:.3f}")
         true = next(r for r in rows if r["study"] == study and r["run"] == "truth")
         lines.append(f"| {study} (true {true['ratio_true']:.1f} / {true['contractility_ratio_true']:.1f}) | "
                      + " | ".join(cells) + " |")
@@ -112,7 +117,8 @@ def main() -> int:
     # Each study's velocity run first renders it; the other runs of that study wait for it in a second wave.
     first = [(name, "velocity", work) for name in PHANTOMS]
     rest = [(name, run, work) for name in PHANTOMS for run in RUNS if run != "velocity"]
-    header = f"{'study':<38}{'run':<10}{'stiff auc':>10}{'ratio':>7}{'true':>6}{'contr auc':>10}{'ratio':>7}{'s':>7}"
+    header = (f"{'study':<38}{'run':<10}{'stiff auc':>10}{'ratio':>7}{'true':>6}{'contr auc':>10}{'ratio':>7}"
+              f"{'|u| auc':>9}{'s':>7}")
     print(header)
     print("-" * len(header))
     rows = []
@@ -122,7 +128,7 @@ def main() -> int:
                 rows.append(row)
                 print(f"{row['study']:<38}{row['run']:<10}{row['stiffness_auc']:10.3f}{row['stiffness_ratio']:7.2f}"
                       f"{row['ratio_true']:6.2f}{row['contractility_auc']:10.3f}{row['contractility_ratio']:7.2f}"
-                      f"{row['seconds']:7.1f}", flush=True)
+                      f"{row['motion_auc']:9.3f}{row['seconds']:7.1f}", flush=True)
     print()
     lines = verdicts(rows)
     print("\n".join(lines))

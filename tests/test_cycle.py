@@ -151,6 +151,7 @@ def test_the_pipeline_maps_both_stiffness_and_contractility_of_a_beat(cycle_stud
     # measured with the true motion: stiffness auc 0.995, ratio 2.57 of 3; contractility auc 0.991
     assert report["infarct"]["auc"] > 0.95 and abs(report["infarct"]["ratio"] / 3.0 - 1) < 0.2
     assert report["infarct_contractility"]["auc"] > 0.95 and report["infarct_contractility"]["ratio"] < 0.3
+    assert report["infarct_systolic_motion"]["auc"] > 0.9  # the model-free baseline: the akinetic infarct moves less
     record = json.loads((out / "identify" / "identify.json").read_text())
     assert record["frames"]["stiffness"] == phases["filling"] and record["frames"]["contractility"] == phases["systole"]
     assert (out / "report" / "contractility.png").stat().st_size > 10_000
