@@ -115,11 +115,21 @@ def run_task(task: Task, settings: dict) -> dict:
         if settings["until"] == "report":
             row.update(report_row(json.loads((Path(task.out) / "report" / "report.json").read_text())))
     except PIPELINE_ERRORS as error:
-        row.update(status="failed", error=str(error))
+        row.update(status=failed_status(task), error=str(error))
     except Exception as error:  # isolation: one study's bug must not stop the cohort
         row.update(status="failed", error=f"{type(error).__name__}: {error}")
     row["seconds"] = time.perf_counter() - start
     return {column: row.get(column) for column in COLUMNS}
+
+
+def failed_status(task: Task) -> str:
+    """"skipped" for a slice of a stack whose wall the segment stage could not find (the LV not on this
+    slice, or its wall too thin to mesh: beyond the apex or the base), "failed" otherwise."""
+    out = Path(task.out)
+    loaded = (out / "load" / "stage.json").exists()
+    if task.slice is not None and loaded and not (out / "segment" / "stage.json").exists():
+        return "skipped"
+    return "failed"
 
 
 def report_row(report: dict) -> dict:
@@ -221,20 +231,64 @@ def run_batch(studies, root, *, workers: int | None = None, scheduler: str | Non
     RuntimeError
         The scheduler cannot be reached.
     """
-    from distributed import Client, as_completed
-
     log = log or (lambda line: None)
     settings = merge_settings(RUN_DEFAULTS, None, settings)
-    if scheduler is not None and workers is not None:
-        raise ValueError("workers sizes a local cluster: give workers or scheduler, not both")
-    for name, value in (("workers", workers), ("threads_per_worker", threads_per_worker)):
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    check_cluster_options(workers, scheduler, threads_per_worker)
     root = Path(root)
     if all_slices and (settings.get("slice") is not None or settings.get("slice_location_mm") is not None):
         raise ValueError("--all-slices runs every slice: leave out --slice and --slice-location")
     tasks = plan_tasks(studies, root, all_slices=all_slices, series=settings.get("series"))
     make_folder(root, "cohort folder")  # before any worker starts: an unusable ROOT is a bad argument
+    rows = run_tasks(tasks, settings, workers=workers, scheduler=scheduler, log=log,
+                     threads_per_worker=threads_per_worker, verbose=verbose)
+    write_cohort(rows, root)
+    log(summary_line(rows, root / "cohort.csv", "cohort.json, cohort.png"))
+    return rows
+
+
+def run_stack(study, out, *, workers: int | None = None, scheduler: str | None = None, settings: dict | None = None,
+              log=print, threads_per_worker: int = 1, verbose: bool = False) -> list[dict]:
+    """``elastomap run STACK --all-slices``: every slice of a DICOM or NIfTI stack into ``out/slice-KK/``
+    (KK its 0-based index, two digits), as Dask tasks like ``run_batch``'s; ``out/slices.csv``,
+    ``slices.json`` and ``slices.png`` hold a row per slice. A slice whose wall is not found (beyond the
+    apex or the base) is ``"skipped"`` with the reason, not a failure of the run."""
+    log = log or (lambda line: None)
+    settings = merge_settings(RUN_DEFAULTS, None, settings)
+    check_cluster_options(workers, scheduler, threads_per_worker)
+    if settings.get("slice") is not None or settings.get("slice_location_mm") is not None:
+        raise ValueError("--all-slices runs every slice: leave out --slice and --slice-location")
+    study, out = str(Path(study).absolute()), Path(out).absolute()
+    tasks = [Task(study, f"slice-{k:02d}", k, str(out / f"slice-{k:02d}"))
+             for k in range(count_slices(study, series=settings.get("series")))]
+    make_folder(out, "output folder")
+    rows = run_tasks(tasks, settings, workers=workers, scheduler=scheduler, log=log,
+                     threads_per_worker=threads_per_worker, verbose=verbose)
+    write_cohort(rows, out, name="slices")
+    log(summary_line(rows, out / "slices.csv", "slices.json, slices.png"))
+    return rows
+
+
+def check_cluster_options(workers, scheduler, threads_per_worker) -> None:
+    """ValueError for ``workers`` with ``scheduler``, or a count that is not a positive integer."""
+    if scheduler is not None and workers is not None:
+        raise ValueError("workers sizes a local cluster: give workers or scheduler, not both")
+    for name, value in (("workers", workers), ("threads_per_worker", threads_per_worker)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def summary_line(rows: list[dict], table: Path, others: str) -> str:
+    """The last line of a batch or stack: how many tasks were ok, skipped and failed, and where the table is."""
+    counts = {status: sum(row["status"] == status for row in rows) for status in ("ok", "skipped", "failed")}
+    skipped = f", {counts['skipped']} skipped" if counts["skipped"] else ""
+    return f"{counts['ok']} ok{skipped}, {counts['failed']} failed: {table}, {others}"
+
+
+def run_tasks(tasks: list[Task], settings: dict, *, workers: int | None, scheduler: str | None, log,
+              threads_per_worker: int, verbose: bool) -> list[dict]:
+    """The tasks on a local Dask cluster (``workers`` processes) or an existing ``scheduler``'s workers;
+    the rows in task order, each task isolated (a lost worker fails its task only)."""
+    from distributed import Client, as_completed
 
     cluster = None
     if scheduler is None:
@@ -267,9 +321,6 @@ def run_batch(studies, root, *, workers: int | None = None, scheduler: str | Non
         client.close()
         if cluster is not None:
             cluster.close()
-    write_cohort(rows, root)
-    failed = sum(row["status"] != "ok" for row in rows)
-    log(f"{len(rows) - failed} ok, {failed} failed: {root / 'cohort.csv'}, cohort.json, cohort.png")
     return rows
 
 
@@ -297,19 +348,19 @@ def progress_line(done: int, total: int, task: Task, row: dict) -> str:
     return f"[{done:>{width}}/{total}] {task.label:<20} {row['status']:<6} {seconds:>8}  {detail}"
 
 
-def write_cohort(rows: list[dict], root: Path) -> None:
-    """``cohort.csv`` and ``cohort.json`` (one row per task, columns ``COLUMNS``) and ``cohort.png``."""
-    with open(root / "cohort.csv", "w", newline="", encoding="utf-8") as handle:
+def write_cohort(rows: list[dict], root: Path, name: str = "cohort") -> None:
+    """``NAME.csv`` and ``NAME.json`` (one row per task, columns ``COLUMNS``) and ``NAME.png`` in ``root``."""
+    with open(root / f"{name}.csv", "w", newline="", encoding="utf-8") as handle:
         writer = csv.DictWriter(handle, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows({key: "" if value is None else value for key, value in row.items()} for row in rows)
-    (root / "cohort.json").write_text(json.dumps(rows, indent=2, default=float) + "\n", encoding="utf-8")
-    write_cohort_figure(root / "cohort.png", rows)
+    (root / f"{name}.json").write_text(json.dumps(rows, indent=2, default=float) + "\n", encoding="utf-8")
+    write_cohort_figure(root / f"{name}.png", rows)
 
 
 def write_cohort_figure(path: Path, rows: list[dict]) -> None:
     """Strip plots (points over a box) of AUC, stiffness ratio and median E across the ok rows, and the
-    counts of ok and failed tasks."""
+    counts of ok, skipped and failed tasks."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -343,11 +394,12 @@ def write_cohort_figure(path: Path, rows: list[dict]) -> None:
         ax.set_xlim(-0.6, 0.6)
         ax.set_xticks([])
         ax.set_xlabel(f"n = {len(values)}, median {np.median(values):.3g}", fontsize=12)
-    failed = len(rows) - len(ok)
-    bars = axes[3].bar(["ok", "failed"], [len(ok), failed], color=["tab:green", "tab:red"])
+    skipped = sum(row["status"] == "skipped" for row in rows)
+    failed = len(rows) - len(ok) - skipped
+    bars = axes[3].bar(["ok", "skipped", "failed"], [len(ok), skipped, failed], color=["tab:green", "tab:orange", "tab:red"])
     axes[3].bar_label(bars, fontsize=13)
     axes[3].set_title("tasks", fontsize=13)
-    axes[3].set_ylim(0, max(len(ok), failed, 1) * 1.2)
+    axes[3].set_ylim(0, max(len(ok), skipped, failed, 1) * 1.2)
     axes[3].yaxis.get_major_locator().set_params(integer=True)
     axes[3].tick_params(labelsize=12)
     fig.suptitle(f"cohort: {len(rows)} task{'s' * (len(rows) != 1)}, {len(ok)} ok, {failed} failed", fontsize=14)

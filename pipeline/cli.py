@@ -136,6 +136,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("study", help="a study folder (meta.json, magnitude/, optional velocity_x/ velocity_y/: see README), "
                      "a DICOM folder, or a NIfTI cine (.nii / .nii.gz)")
     run.add_argument("--out", required=True, help="output folder (one subfolder per stage)")
+    run.add_argument("--all-slices", action="store_true",
+                     help="every slice of a DICOM or NIfTI stack, into OUT/slice-KK/ (slices where the wall is not "
+                     "found are skipped with the reason); OUT/slices.csv holds a row per slice")
+    run.add_argument("--workers", type=int, help="with --all-slices: worker processes (default: one per core)")
     add_run_settings(run)
 
     stage = commands.add_parser("stage", help="run one stage on the artifacts of an earlier run, for debugging")
@@ -262,6 +266,14 @@ def dispatch(args) -> int:
         return bench_rect(args)
     if args.command == "phantom":
         return phantom(args)
+    if args.command == "run" and args.all_slices:
+        from elastomap.pipeline.batch import run_stack
+
+        rows = run_stack(args.study, args.out, workers=args.workers, settings=run_settings(args),
+                         log=None if args.quiet else print, verbose=args.verbose)
+        return 0 if any(row["status"] == "ok" for row in rows) and all(row["status"] != "failed" for row in rows) else 1
+    if args.command == "run" and args.workers is not None:
+        raise ValueError("--workers sizes the parallel slices of --all-slices: add --all-slices, or leave --workers out")
     if args.command == "run":
         from elastomap.pipeline.run import run_pipeline
 

@@ -189,3 +189,42 @@ def test_all_slices_of_a_nifti_cine_run_one_task_per_slice_each_reading_its_own(
     for k in range(3):
         info = json.loads((tmp_path / "root" / "cine" / f"slice-{k}" / "load" / "study.json").read_text())
         assert info["slice"]["index"] == k and info["slice"]["count"] == 3
+
+
+@pytest.mark.slow
+def test_run_all_slices_maps_a_stack_into_two_digit_slice_folders_with_a_table(studies, tmp_path, cluster):
+    import nibabel as nib
+    import numpy as np
+
+    from elastomap.pipeline.batch import run_stack
+
+    frames = np.stack([iio.imread(f) for f in sorted((studies[0] / "magnitude").glob("*.png"))], axis=-1).astype(float)
+    volume = np.stack([frames, frames], axis=2).transpose(1, 0, 2, 3).astype(np.float32)  # (x, y, z, t)
+    image = nib.Nifti1Image(volume, np.diag([1.4, 1.4, 8.0, 1.0]))
+    image.header.set_xyzt_units("mm", "sec")
+    image.header["pixdim"][4] = 0.04
+    nib.save(image, tmp_path / "stack.nii.gz")
+    out = tmp_path / "out"
+    lines = []
+    rows = run_stack(tmp_path / "stack.nii.gz", out, scheduler=cluster.scheduler_address,
+                     settings={"until": "segment", "tracker": "flow"}, log=lines.append)
+    assert [(row["study"], row["slice"], row["status"]) for row in rows] == [("slice-00", 0, "ok"), ("slice-01", 1, "ok")]
+    assert (out / "slice-01" / "segment" / "phases.json").exists()
+    with open(out / "slices.csv", newline="") as handle:
+        assert [row["status"] for row in csv.DictReader(handle)] == ["ok", "ok"]
+    assert lines[-1].startswith("2 ok, 0 failed") and (out / "slices.png").exists()
+    with pytest.raises(ValueError, match="leave out --slice"):
+        run_stack(tmp_path / "stack.nii.gz", out, settings={"slice": 1}, log=None)
+    assert main(["run", str(studies[0]), "--out", str(tmp_path / "x"), "--workers", "2"]) == 2
+
+
+def test_a_slice_whose_wall_is_not_found_is_skipped_and_any_other_failure_is_a_failure(tmp_path):
+    from elastomap.pipeline.batch import failed_status
+
+    for stage in ("load",):
+        (tmp_path / "run" / stage).mkdir(parents=True)
+        (tmp_path / "run" / stage / "stage.json").write_text("{}")
+    stack_slice = Task("stack.nii.gz", "slice-03", 3, str(tmp_path / "run"))
+    assert failed_status(stack_slice) == "skipped"  # read, but no wall to segment: beyond the apex or the base
+    assert failed_status(Task("study", "study", None, str(tmp_path / "run"))) == "failed"  # a study on its own
+    assert failed_status(Task("stack.nii.gz", "slice-04", 4, str(tmp_path / "unread"))) == "failed"  # not even read
