@@ -258,7 +258,7 @@ def run_stack(study, out, *, workers: int | None = None, scheduler: str | None =
     if settings.get("slice") is not None or settings.get("slice_location_mm") is not None:
         raise ValueError("--all-slices runs every slice: leave out --slice and --slice-location")
     study, out = str(Path(study).absolute()), Path(out).absolute()
-    tasks = [Task(study, f"slice-{k:02d}", k, str(out / f"slice-{k:02d}"))
+    tasks = [Task(study, study_name(study), k, str(out / f"slice-{k:02d}"))
              for k in range(count_slices(study, series=settings.get("series")))]
     make_folder(out, "output folder")
     rows = run_tasks(tasks, settings, workers=workers, scheduler=scheduler, log=log,

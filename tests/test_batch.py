@@ -208,7 +208,7 @@ def test_run_all_slices_maps_a_stack_into_two_digit_slice_folders_with_a_table(s
     lines = []
     rows = run_stack(tmp_path / "stack.nii.gz", out, scheduler=cluster.scheduler_address,
                      settings={"until": "segment", "tracker": "flow"}, log=lines.append)
-    assert [(row["study"], row["slice"], row["status"]) for row in rows] == [("slice-00", 0, "ok"), ("slice-01", 1, "ok")]
+    assert [(row["study"], row["slice"], row["status"]) for row in rows] == [("stack", 0, "ok"), ("stack", 1, "ok")]
     assert (out / "slice-01" / "segment" / "phases.json").exists()
     with open(out / "slices.csv", newline="") as handle:
         assert [row["status"] for row in csv.DictReader(handle)] == ["ok", "ok"]

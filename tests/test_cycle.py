@@ -188,3 +188,18 @@ def test_a_failed_stiffness_leaves_the_contractility_to_the_prior_modulus_and_sa
     healthy = motion.mesh.regions == 0
     assert np.all(np.isfinite(outcome.tension))
     assert np.median(outcome.tension[~healthy]) < 0.5 * np.median(outcome.tension[healthy])  # the infarct still pulls less
+
+
+def test_without_a_filling_window_the_contractility_uses_the_prior_modulus_and_the_maps_are_relative(coarse_beat):
+    from elastomap.stages.phases import CyclePhases
+
+    motion = coarse_beat.motion
+    area = _endo_area(coarse_beat)
+    phases = CyclePhases(area, 0, coarse_beat.es, (0, coarse_beat.es), None, "meta.json")  # a cine cut after ES
+    settings = {key: RUN_DEFAULTS[key] for key in IDENTIFY_KEYS}
+    outcome = identify_cycle(motion.mesh, motion.U, motion.pressure_kpa, motion.times, phases, settings)
+    assert any("no filling window" in w for w in outcome.warnings)
+    assert outcome.stiffness.scale == "relative" and outcome.tension_scale == "relative"
+    assert outcome.stiffness.result.settings["theta0"] == settings["reference_kpa"]  # what the debug picture labels
+    healthy = motion.mesh.regions == 0
+    assert np.median(outcome.tension[~healthy]) < 0.5 * np.median(outcome.tension[healthy])

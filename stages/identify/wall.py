@@ -201,7 +201,7 @@ def identify_cycle(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, t
     else:
         E_model = np.full(mesh.n_elements, float(settings["reference_kpa"]))
         result = IdentificationResult(settings["method"], E_model, E_model[None, :],
-                                      {"diverged": False, "reason": ""}, {})
+                                      {"diverged": False, "reason": ""}, identifier_settings(settings).to_dict())
         stiffness = WallIdentification(E_model, E_model[None, :], result, "relative", 1.0, "")
         warnings.append(f"no filling window: the stiffness is the prior's {settings['reference_kpa']:g} kPa everywhere, "
                         "and the contractility is identified with it")
