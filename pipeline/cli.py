@@ -140,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="every slice of a DICOM or NIfTI stack, into OUT/slice-KK/ (slices where the wall is not "
                      "found are skipped with the reason); OUT/slices.csv holds a row per slice")
     run.add_argument("--workers", type=int, help="with --all-slices: worker processes (default: one per core)")
+    run.add_argument("--rv-insertion-deg", type=float,
+                     help=f"with --all-slices: the anterior RV insertion of every slice, degrees ({ANGLE_CONVENTION}); "
+                     "default: found per slice from the RV blood pool beside the septum")
     add_run_settings(run)
 
     stage = commands.add_parser("stage", help="run one stage on the artifacts of an earlier run, for debugging")
@@ -267,13 +270,18 @@ def dispatch(args) -> int:
     if args.command == "phantom":
         return phantom(args)
     if args.command == "run" and args.all_slices:
+        from pathlib import Path
+
+        from elastomap.pipeline.aha import write_aha
         from elastomap.pipeline.batch import run_stack
 
-        rows = run_stack(args.study, args.out, workers=args.workers, settings=run_settings(args),
-                         log=None if args.quiet else print, verbose=args.verbose)
+        log = None if args.quiet else print
+        rows = run_stack(args.study, args.out, workers=args.workers, settings=run_settings(args), log=log,
+                         verbose=args.verbose)
+        write_aha(Path(args.out), rv_insertion_deg=args.rv_insertion_deg, log=log)
         return 0 if any(row["status"] == "ok" for row in rows) and all(row["status"] != "failed" for row in rows) else 1
-    if args.command == "run" and args.workers is not None:
-        raise ValueError("--workers sizes the parallel slices of --all-slices: add --all-slices, or leave --workers out")
+    if args.command == "run" and (args.workers is not None or args.rv_insertion_deg is not None):
+        raise ValueError("--workers and --rv-insertion-deg go with --all-slices: add it, or leave them out")
     if args.command == "run":
         from elastomap.pipeline.run import run_pipeline
 

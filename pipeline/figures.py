@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from matplotlib import colors, patheffects
+from matplotlib import colormaps, colors, patheffects
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.cm import ScalarMappable
 from matplotlib.figure import Figure
@@ -572,3 +572,47 @@ def write_uncertainty(path, magnitude, spacing_mm, stiffness_map, std_map, *, su
                  f"{100 * summary['poorly_identified_fraction']:.0f} % of the elements poorly identified "
                  f"(std > {threshold_pct:.0f} % of E)")
     return _save(fig, path, OVERLAY_DPI)
+
+
+# The bull's-eye's rings (inner, outer radius) and each segment's first angle (deg, counter-clockwise from
+# the right, the standard display: anterior up, septum left): 6 x 60 deg basal and mid, 4 x 90 deg apical.
+BULLSEYE_RINGS = {"basal": (2.0, 3.0), "mid": (1.0, 2.0), "apical": (0.25, 1.0)}
+BULLSEYE_START = {1: 60, 2: 120, 3: 180, 4: 240, 5: 300, 6: 0, 7: 60, 8: 120, 9: 180, 10: 240, 11: 300, 12: 0,
+                  13: 45, 14: 135, 15: 225, 16: 315}
+
+
+def write_bullseye(path, rows: list[dict], *, stiffness_scale: str = "absolute", reference_kpa: float = 75.0) -> Path:
+    """The AHA 16-segment bull's-eye of the segment medians (``pipeline.aha`` rows): stiffness and, where the
+    slices hold a systole, contractility; empty segments grey, poorly identified ones hatched."""
+    from matplotlib.patches import Wedge
+
+    maps = [("stiffness_median", stiffness_label(stiffness_scale, reference_kpa), STIFFNESS_CMAP)]
+    if any(row["contractility_median"] is not None for row in rows):
+        maps.append(("contractility_median", "contractility (per-slice median 1)", CONTRACTILITY_CMAP))
+    fig = Figure(figsize=(6.5 * len(maps), 6.0), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(maps)))
+    for ax, (key, label, cmap_name) in zip(axes, maps):
+        values = [row[key] for row in rows if row[key] is not None]
+        norm = colors.Normalize(min(values), max(values)) if values else colors.Normalize(0, 1)
+        cmap = colormaps[cmap_name]
+        for row in rows:
+            inner, outer = BULLSEYE_RINGS[row["level"]]
+            width = 90 if row["level"] == "apical" else 60
+            start = BULLSEYE_START[row["segment"]]
+            value = row[key]
+            face = "0.8" if value is None else cmap(norm(value))
+            ax.add_patch(Wedge((0, 0), outer, start, start + width, width=outer - inner, facecolor=face,
+                               edgecolor="black", linewidth=1.0, hatch="//" if row["poorly_identified"] else None))
+            middle = np.radians(start + width / 2)
+            radius = 0.5 * (inner + outer)
+            ax.text(radius * np.cos(middle), radius * np.sin(middle), str(row["segment"]), ha="center", va="center",
+                    fontsize=10, path_effects=CONTOUR_HALO, color="white")
+        ax.set(xlim=(-3.2, 3.2), ylim=(-3.2, 3.2), aspect="equal")
+        ax.axis("off")
+        ax.text(0, 3.15, "anterior", ha="center", va="bottom")
+        ax.text(-3.15, 0, "septal", ha="right", va="center", rotation=90)
+        fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, shrink=0.8, label=label)
+        ax.set_title(label.split(" (")[0] + " per AHA segment", fontsize="medium", pad=18)
+    fig.suptitle("segment medians; grey: no element, hatched: poorly identified", fontsize="small")
+    return _save(fig, path, OVERLAY_DPI)
+

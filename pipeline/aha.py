@@ -1,0 +1,152 @@
+"""``OUT/aha/``: the maps of a short-axis stack's slices gathered into the AHA's 16 segments (SPEC section 12).
+
+After ``elastomap run STACK --all-slices`` each mapped slice's elements are assigned to a segment
+(``stages.aha``: their direction from the cavity's centre, measured from that slice's anterior RV
+insertion, and the slice's level from its position along the long axis), and every segment's elements,
+over the slices of its level, give the median and the interquartile range of stiffness and
+contractility, their uncertainty (the median of the elements' std), the numbers of elements and slices,
+and a flag where the segment is poorly identified. Written: ``segments.csv``, ``aha.json`` (also the
+insertion angles and level of every slice) and ``bullseye.png``.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from elastomap.stages.aha import (
+    DEFAULT_ANTERIOR_INSERTION_DEG,
+    SEGMENT_NAMES,
+    Insertions,
+    anterior_direction_deg,
+    levels_of,
+    rv_insertions,
+    segment_of,
+)
+
+COLUMNS = ("segment", "name", "level", "stiffness_median", "stiffness_iqr", "stiffness_std", "contractility_median",
+           "contractility_iqr", "contractility_std", "n_elements", "n_slices", "poorly_identified")
+# A segment is poorly identified with fewer elements than a 3 mm mesh puts in a third of a 60-degree arc of a
+# thin wall, or where its elements' std exceeds half their median.
+MIN_ELEMENTS = 5
+POORLY_IDENTIFIED_STD = 0.5
+# The septum turns little along a short-axis stack (the LV's long axis is nearly its normal): a slice whose
+# anterior insertion lies farther than this from the stack's mean found another structure.
+MAX_INSERTION_SPREAD_DEG = 45.0
+
+
+def _angle_between(a_deg: float, b_deg: float) -> float:
+    return float(abs(np.degrees(np.angle(np.exp(1j * np.radians(a_deg - b_deg))))))
+
+
+def slice_record(folder: Path) -> dict | None:
+    """What one slice folder contributes: position, ED cavity area, element angles and values; None when
+    the slice has no stiffness map."""
+    from elastomap.pipeline.stage_steps import load_mesh
+
+    if not (folder / "identify" / "youngs_modulus.npy").exists():
+        return None
+    mesh = load_mesh(folder / "mesh" / "mesh.npz")
+    study = json.loads((folder / "load" / "study.json").read_text())
+    phases = json.loads((folder / "segment" / "phases.json").read_text())
+    ed = phases["ed"] if phases["ed"] is not None else 0
+    center = mesh.nodes[mesh.boundary["endo"]].mean(axis=0)
+    d = mesh.centroids() - center
+    optional = {name: np.load(folder / "identify" / f"{name}.npy") if (folder / "identify" / f"{name}.npy").exists()
+                else None for name in ("std", "active_tension", "active_tension_std")}
+    location = (study.get("slice") or {}).get("location_mm")
+    return {"folder": folder, "position_mm": float(location) if location is not None else 0.0,
+            "anterior_deg": anterior_direction_deg((study.get("slice") or {}).get("orientation")),
+            "cavity_mm2": float(phases["cavity_area_mm2"][ed]), "spacing": study["spacing_mm"],
+            "angles": np.mod(np.degrees(np.arctan2(d[:, 1], d[:, 0])), 360.0),
+            "E": np.load(folder / "identify" / "youngs_modulus.npy"), "E_std": optional["std"],
+            "tension": optional["active_tension"], "tension_std": optional["active_tension_std"]}
+
+
+def insertion_of(record: dict, given_deg: float | None) -> Insertions | None:
+    """The slice's RV insertions: given (the septum in the radiological display's sense), found in the
+    image, or None."""
+    if given_deg is not None:
+        return Insertions(float(given_deg), None, "given")
+    folder = record["folder"]
+    magnitude = np.load(folder / "load" / "magnitude.npy", mmap_mode="r")[0]
+    wall = np.load(folder / "segment" / "myocardium.npy", mmap_mode="r")[0].astype(bool)
+    return rv_insertions(np.asarray(magnitude), wall, record["spacing"], anterior_deg=record["anterior_deg"])
+
+
+def _summary(values: list, stds: list) -> tuple:
+    if not values:
+        return None, None, None
+    v = np.concatenate(values)
+    s = np.concatenate(stds) if stds and all(x is not None for x in stds) else None
+    return (float(np.median(v)), float(np.subtract(*np.percentile(v, [75, 25]))),
+            None if s is None else float(np.median(s)))
+
+
+def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> dict | None:
+    """``out/aha/`` from the ``out/slice-KK/`` folders of a stack run; None (and nothing written) when no
+    slice has a map. Slices whose insertion is not found take the median of the others' (or, where no
+    slice shows the RV, the radiological display's, ``DEFAULT_ANTERIOR_INSERTION_DEG``, with a warning)."""
+    say = log or (lambda line: None)
+    records = [r for r in (slice_record(folder) for folder in sorted(Path(out).glob("slice-*"))) if r is not None]
+    if not records:
+        return None
+    levels = levels_of([r["position_mm"] for r in records], [r["cavity_mm2"] for r in records])
+    insertions = [insertion_of(r, rv_insertion_deg) for r in records]
+    found = [i for i in insertions if i is not None]
+    if found:  # a slice without its own, or with an outlying one, takes the others' circular mean and majority sense
+        mean = float(np.degrees(np.angle(np.mean(np.exp(1j * np.radians([i.anterior_deg for i in found])))))) % 360
+        sense = 1 if sum(i.septum_sense for i in found) > 0 else -1
+        fallback = Insertions(mean, None, "the other slices' mean", sense)
+        insertions = [None if i is not None and (i.septum_sense != sense or _angle_between(i.anterior_deg, mean)
+                                                 > MAX_INSERTION_SPREAD_DEG) else i for i in insertions]
+    else:
+        fallback = Insertions(DEFAULT_ANTERIOR_INSERTION_DEG, None, "default")
+        say(f"warning: aha: the right ventricle was not found on any slice: segment 1 placed at the radiological "
+            f"display's {DEFAULT_ANTERIOR_INSERTION_DEG:g} degrees; give --rv-insertion-deg if it is elsewhere")
+    pooled = {number: {"E": [], "E_std": [], "a": [], "a_std": [], "slices": set()} for number in SEGMENT_NAMES}
+    per_slice = []
+    for record, level, insertion in zip(records, levels, insertions):
+        insertion = insertion or fallback
+        numbers = segment_of(record["angles"], level, insertion.anterior_deg, insertion.septum_sense)
+        per_slice.append({"slice": record["folder"].name, "position_mm": record["position_mm"], "level": level,
+                          "anterior_insertion_deg": round(insertion.anterior_deg, 1),
+                          "inferior_insertion_deg": None if insertion.inferior_deg is None else round(insertion.inferior_deg, 1),
+                          "septum_sense": insertion.septum_sense, "insertion_source": insertion.source})
+        for number in np.unique(numbers):
+            where = numbers == number
+            entry = pooled[int(number)]
+            entry["slices"].add(record["folder"].name)
+            entry["E"].append(record["E"][where])
+            entry["E_std"].append(None if record["E_std"] is None else record["E_std"][where])
+            if record["tension"] is not None:
+                entry["a"].append(record["tension"][where])
+                entry["a_std"].append(None if record["tension_std"] is None else record["tension_std"][where])
+    rows = []
+    for number, entry in pooled.items():
+        e_med, e_iqr, e_std = _summary(entry["E"], entry["E_std"])
+        a_med, a_iqr, a_std = _summary(entry["a"], entry["a_std"])
+        n = int(sum(len(v) for v in entry["E"]))
+        poorly = n < MIN_ELEMENTS or (e_std is not None and e_med and e_std > POORLY_IDENTIFIED_STD * abs(e_med))
+        rows.append({"segment": number, "name": SEGMENT_NAMES[number], "level": SEGMENT_NAMES[number].split()[0],
+                     "stiffness_median": e_med, "stiffness_iqr": e_iqr, "stiffness_std": e_std,
+                     "contractility_median": a_med, "contractility_iqr": a_iqr, "contractility_std": a_std,
+                     "n_elements": n, "n_slices": len(entry["slices"]), "poorly_identified": bool(poorly)})
+    folder = Path(out) / "aha"
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "segments.csv", "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows({key: "" if value is None else value for key, value in row.items()} for row in rows)
+    record = {"segments": rows, "slices": per_slice,
+              "stiffness_scale": json.loads((records[0]["folder"] / "identify" / "identify.json").read_text())["scale"]}
+    (folder / "aha.json").write_text(json.dumps(record, indent=2, default=float) + "\n")
+    from elastomap.pipeline.figures import write_bullseye
+
+    write_bullseye(folder / "bullseye.png", rows, stiffness_scale=record["stiffness_scale"])
+    filled = sum(row["n_elements"] > 0 for row in rows)
+    say(f"aha: {filled} of 16 segments filled from {len(records)} slice(s): {folder / 'segments.csv'}, aha.json, "
+        "bullseye.png")
+    return record

@@ -1,0 +1,114 @@
+"""The AHA segments (``stages.aha``): numbering from the RV insertion, levels along the long axis, the RV
+found beside the septum on a realistic phantom, and the stack's ``OUT/aha/`` files."""
+import numpy as np
+import pytest
+
+from elastomap.stages.aha import SEGMENT_NAMES, anterior_direction_deg, levels_of, rv_insertions, segment_of
+from elastomap.stages.phantom.anatomy import wall_region
+
+DIRECTIONS = np.array([270.0, 210.0, 150.0, 90.0, 30.0, 330.0])  # the six mid-ventricular segments' centres
+
+
+def test_segments_follow_the_aha_order_from_the_anterior_insertion_in_the_radiological_display():
+    mid = segment_of(DIRECTIONS, "mid", 240.0)
+    assert list(mid) == [7, 8, 9, 10, 11, 12]
+    assert [SEGMENT_NAMES[n].split()[1] for n in mid] == [wall_region(a) for a in DIRECTIONS]  # the phantom's names
+    assert list(segment_of(DIRECTIONS, "basal", 240.0)) == [1, 2, 3, 4, 5, 6]
+    # Apex: four 90-degree segments, the septal one centred on the septum (180 here).
+    assert list(segment_of(np.array([270.0, 180.0, 90.0, 0.0]), "apical", 240.0)) == [13, 14, 15, 16]
+    # A mirrored image runs the other way round: the same anatomy, the same numbers.
+    assert list(segment_of(np.mod(-DIRECTIONS, 360), "mid", np.mod(-240.0, 360), septum_sense=+1)) == [7, 8, 9, 10, 11, 12]
+    with pytest.raises(ValueError, match="level must be one of"):
+        segment_of(DIRECTIONS, "septal", 240.0)
+
+
+def test_levels_are_thirds_of_the_stack_with_the_base_at_the_larger_cavity():
+    positions = np.arange(9) * 10.0
+    areas = np.linspace(2500, 500, 9)  # the cavity narrows towards the apex
+    assert levels_of(positions, areas) == ["basal"] * 3 + ["mid"] * 3 + ["apical"] * 3
+    assert levels_of(positions, areas[::-1]) == ["apical"] * 3 + ["mid"] * 3 + ["basal"] * 3
+    assert levels_of([5.0], [900.0]) == ["mid"]
+
+
+def test_the_anterior_direction_comes_from_the_dicom_orientation():
+    assert anterior_direction_deg([1, 0, 0, 0, 1, 0]) == pytest.approx(270.0)  # rows along x, columns along y: up
+    assert anterior_direction_deg([1, 0, 0, 0, -1, 0]) == pytest.approx(90.0)  # flipped vertically
+    assert anterior_direction_deg(None) == 270.0
+
+
+@pytest.fixture(scope="module")
+def realistic(tmp_path_factory):
+    import imageio.v3 as iio
+
+    from elastomap.pipeline.phantom import make_phantom
+
+    path = tmp_path_factory.mktemp("rv") / "study"
+    make_phantom(path, frames=3, realistic=True, seed=8)
+    magnitude = iio.imread(sorted((path / "magnitude").glob("*.png"))[0]).astype(float)
+    return magnitude, iio.imread(path / "myocardium_mask.png") > 0
+
+
+def test_the_rv_is_found_beside_the_septum_and_its_anterior_insertion_numbers_the_segments(realistic):
+    magnitude, wall = realistic
+    found = rv_insertions(magnitude, wall, (1.0, 1.0))
+    # The phantom's RV lies against the septal side (180 degrees), the anterior insertion above it.
+    assert found is not None and found.source == "image" and found.septum_sense == -1
+    assert 200 <= found.anterior_deg <= 260 and 100 <= found.inferior_deg <= 160, found
+    assert list(segment_of(DIRECTIONS, "mid", found.anterior_deg, found.septum_sense)) == [7, 8, 9, 10, 11, 12]
+
+
+def ring_image(rv_from_deg=None, rv_to_deg=None):
+    """A synthetic slice (1 mm pixels): bright LV pool r < 20 mm, grey wall to 30 mm, dark around; with
+    angles, a bright RV crescent 30-45 mm out between them."""
+    yy, xx = np.mgrid[:128, :128] - 64.0
+    r, angle = np.hypot(xx, yy), np.mod(np.degrees(np.arctan2(yy, xx)), 360)
+    image = np.where(r < 20, 1.0, np.where(r < 30, 0.4, 0.1))
+    wall = (r >= 20) & (r < 30)
+    if rv_from_deg is not None:
+        image[(r >= 30.5) & (r < 45) & (angle >= rv_from_deg) & (angle <= rv_to_deg)] = 0.95
+    return image, wall
+
+
+def test_a_bright_crescent_against_the_wall_is_the_rv_and_a_thin_bright_band_is_not():
+    image, wall = ring_image(120, 240)
+    found = rv_insertions(image, wall, (1.0, 1.0))
+    assert found.anterior_deg == pytest.approx(240, abs=3) and found.inferior_deg == pytest.approx(120, abs=3)
+    plain, wall = ring_image()
+    assert rv_insertions(plain, wall, (1.0, 1.0)) is None
+    fat = plain.copy()
+    yy, xx = np.mgrid[:128, :128] - 64.0
+    fat[(np.hypot(xx, yy) >= 30) & (np.hypot(xx, yy) < 32)] = 0.9  # epicardial fat: bright, 2 mm
+    assert rv_insertions(fat, wall, (1.0, 1.0)) is None
+
+
+@pytest.mark.slow
+def test_a_stack_run_writes_the_segments_table_and_the_bullseye(tmp_path):
+    import csv
+    import json
+
+    import imageio.v3 as iio
+    import nibabel as nib
+
+    from elastomap.pipeline.cli import main
+    from elastomap.pipeline.phantom import make_phantom
+
+    study = tmp_path / "study"
+    make_phantom(study, size=72, spacing=1.4, frames=10, realistic=True, seed=9)
+    frames = np.stack([iio.imread(f) for f in sorted((study / "magnitude").glob("*.png"))], axis=-1).astype(float)
+    volume = np.stack([frames] * 3, axis=2).transpose(1, 0, 2, 3).astype(np.float32)  # (x, y, z, t)
+    image = nib.Nifti1Image(volume, np.diag([1.4, 1.4, 8.0, 1.0]))
+    image.header.set_xyzt_units("mm", "sec")
+    image.header["pixdim"][4] = 0.04
+    nib.save(image, tmp_path / "stack.nii.gz")
+    out = tmp_path / "out"
+    assert main(["run", str(tmp_path / "stack.nii.gz"), "--all-slices", "--out", str(out), "--workers", "2", "-q"]) == 0
+    with open(out / "aha" / "segments.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(row["segment"]) for row in rows] == list(range(1, 17))
+    assert {"level", "stiffness_median", "stiffness_iqr", "contractility_median", "n_elements", "n_slices",
+            "poorly_identified"} <= set(rows[0])
+    record = json.loads((out / "aha" / "aha.json").read_text())
+    assert [s["level"] for s in record["slices"]] == ["apical", "mid", "basal"]  # equal cavities: the far end basal
+    assert all(s["insertion_source"] == "image" for s in record["slices"])  # the RV drawn beside the septum
+    assert all(float(row["stiffness_median"]) > 0 for row in rows)  # each level's slice fills its segments
+    assert (out / "aha" / "bullseye.png").stat().st_size > 10_000
