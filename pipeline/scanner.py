@@ -899,8 +899,10 @@ def load_dicom(path: Path, *, slice_index=None, slice_location_mm=None, venc=Non
         "location_mm": chosen.location_mm, "slice_location_tag": members[0].slice_location, "trigger_times_ms": trigger,
         "files": [im.name for im in members[:1]] + ([f"... {T - 1} more"] if T > 1 else []),
         "velocity_series": [c[0].label for c in components if c is not None] if velocity is not None else [],
-        # ImageOrientationPatient: direction cosines (LPS) of increasing column, then of increasing row.
-        "orientation": None if first.orientation is None else [float(v) for v in first.orientation],
+        # The slice's geometry (LPS, mm): ImageOrientationPatient, the direction cosines of increasing column
+        # then of increasing row, and ImagePositionPatient, the centre of its first pixel.
+        "orientation": None if members[0].orientation is None else [float(v) for v in members[0].orientation],
+        "position": None if members[0].position is None else [float(v) for v in members[0].position],
     }
     return ImageSequence(
         magnitude=magnitude_frames, velocity=None if velocity is None else velocity.astype(np.float32),

@@ -448,6 +448,7 @@ def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
             report["infarct"]["ratio_true"] = true_ratio(truth_map, mask, spacing)
     else:
         report["scores_skipped"] = skipped
+    std_map = None
     std_path = store.root / "identify" / "std.npy"
     if std_path.exists():
         std = np.load(std_path)
@@ -457,6 +458,10 @@ def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
         write_uncertainty(folder / "uncertainty.png", sequence.magnitude[0], spacing, stiffness_map, std_map,
                           summary=report["uncertainty"], infarct_mask=mask, **labels)
     contractility = _report_contractility(store, sequence, study_path, mesh, record, folder, report)
+    from elastomap.pipeline.nifti_maps import write_report_niftis  # nibabel: only where a DICOM slice has geometry
+
+    report["nifti"] = write_report_niftis(folder, sequence.slice_info, spacing, {
+        "stiffness_map": stiffness_map, "std_map": std_map, "contractility_map": contractility.get("contractility_map")})
     (folder / "report.json").write_text(json.dumps(report, indent=2, default=float))
     scores = {"scores": report.get("infarct"), "scores_skipped": skipped}
     write_overlay(folder / "overlay.png", sequence.magnitude[0], spacing, stiffness_map, infarct_mask=mask,
