@@ -6,7 +6,8 @@ insertion, and the slice's level from its position along the long axis), and eve
 over the slices of its level, give the median and the interquartile range of stiffness and
 contractility, their uncertainty (the median of the elements' std), the numbers of elements and slices,
 and a flag where the segment is poorly identified. Written: ``segments.csv``, ``aha.json`` (also the
-insertion angles and level of every slice) and ``bullseye.png``.
+insertion angles and level of every slice), ``bullseye.png`` and, for a DICOM stack, the maps as volumes in
+the scanner's geometry (``stiffness_map.nii.gz``, ``contractility_map.nii.gz``; ``nifti_maps``).
 """
 from __future__ import annotations
 
@@ -146,7 +147,11 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> 
     from elastomap.pipeline.figures import write_bullseye
 
     write_bullseye(folder / "bullseye.png", rows, stiffness_scale=record["stiffness_scale"])
+    from elastomap.pipeline.nifti_maps import write_stack_niftis
+
+    record["nifti"] = write_stack_niftis(folder, sorted(Path(out).glob("slice-*")))
+    (folder / "aha.json").write_text(json.dumps(record, indent=2, default=float) + "\n")
     filled = sum(row["n_elements"] > 0 for row in rows)
     say(f"aha: {filled} of 16 segments filled from {len(records)} slice(s): {folder / 'segments.csv'}, aha.json, "
-        "bullseye.png")
+        "bullseye.png" + "".join(f", {name}" for name in record["nifti"]))
     return record

@@ -82,26 +82,29 @@ def test_a_bright_crescent_against_the_wall_is_the_rv_and_a_thin_bright_band_is_
 
 
 @pytest.mark.slow
-def test_a_stack_run_writes_the_segments_table_and_the_bullseye(tmp_path):
+def test_a_stack_run_writes_the_segments_table_the_bullseye_and_the_volumes_in_the_scanner_geometry(tmp_path):
     import csv
     import json
 
     import imageio.v3 as iio
     import nibabel as nib
+    import pydicom
 
     from elastomap.pipeline.cli import main
     from elastomap.pipeline.phantom import make_phantom
+    from tests.test_scanner import write_dicom
 
     study = tmp_path / "study"
     make_phantom(study, size=72, spacing=1.4, frames=10, realistic=True, seed=9)
-    frames = np.stack([iio.imread(f) for f in sorted((study / "magnitude").glob("*.png"))], axis=-1).astype(float)
-    volume = np.stack([frames] * 3, axis=2).transpose(1, 0, 2, 3).astype(np.float32)  # (x, y, z, t)
-    image = nib.Nifti1Image(volume, np.diag([1.4, 1.4, 8.0, 1.0]))
-    image.header.set_xyzt_units("mm", "sec")
-    image.header["pixdim"][4] = 0.04
-    nib.save(image, tmp_path / "stack.nii.gz")
+    dicom = tmp_path / "dicom"
+    dicom.mkdir()
+    uid = pydicom.uid.generate_uid()
+    for k in range(3):  # three slices 8 mm apart, the phantom's frames in each
+        for t, file in enumerate(sorted((study / "magnitude").glob("*.png"))):
+            write_dicom(dicom / f"s{k}t{t}.dcm", iio.imread(file).astype(np.uint16), series_uid=uid,
+                        instance=1 + t + 10 * k, trigger=20.0 + 40.0 * t, z=8.0 * k, spacing=(1.4, 1.4))
     out = tmp_path / "out"
-    assert main(["run", str(tmp_path / "stack.nii.gz"), "--all-slices", "--out", str(out), "--workers", "2", "-q"]) == 0
+    assert main(["run", str(dicom), "--all-slices", "--out", str(out), "--workers", "2", "-q"]) == 0
     with open(out / "aha" / "segments.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
     assert [int(row["segment"]) for row in rows] == list(range(1, 17))
@@ -112,3 +115,11 @@ def test_a_stack_run_writes_the_segments_table_and_the_bullseye(tmp_path):
     assert all(s["insertion_source"] == "image" for s in record["slices"])  # the RV drawn beside the septum
     assert all(float(row["stiffness_median"]) > 0 for row in rows)  # each level's slice fills its segments
     assert (out / "aha" / "bullseye.png").stat().st_size > 10_000
+    # The stack's stiffness as one volume: slice k is slice-k's map, 8 mm apart along z.
+    volume = nib.load(out / "aha" / "stiffness_map.nii.gz")
+    assert volume.shape == (72, 72, 3)
+    np.testing.assert_allclose(volume.affine[:3, 2], [0.0, 0.0, 8.0], atol=1e-6)
+    for k in range(3):
+        own = np.load(out / f"slice-{k:02d}" / "report" / "stiffness_map.npy")
+        np.testing.assert_array_equal(np.nan_to_num(np.asarray(volume.dataobj)[:, :, k].T, nan=-1),
+                                      np.nan_to_num(own, nan=-1))
