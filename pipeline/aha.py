@@ -42,6 +42,12 @@ def _angle_between(a_deg: float, b_deg: float) -> float:
     return float(abs(np.degrees(np.angle(np.exp(1j * np.radians(a_deg - b_deg))))))
 
 
+def slice_folders(out: Path) -> list[Path]:
+    """The ``slice-K`` folders of a stack run, in slice order (``slice-2`` before ``slice-10``)."""
+    folders = [f for f in Path(out).glob("slice-*") if f.is_dir() and f.name[6:].isdigit()]
+    return sorted(folders, key=lambda f: int(f.name[6:]))
+
+
 def slice_record(folder: Path) -> dict | None:
     """What one slice folder contributes: position, ED cavity area, element angles and values; None when
     the slice has no stiffness map."""
@@ -91,7 +97,7 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> 
     slice has a map. Slices whose insertion is not found take the median of the others' (or, where no
     slice shows the RV, the radiological display's, ``DEFAULT_ANTERIOR_INSERTION_DEG``, with a warning)."""
     say = log or (lambda line: None)
-    records = [r for r in (slice_record(folder) for folder in sorted(Path(out).glob("slice-*"))) if r is not None]
+    records = [r for r in (slice_record(folder) for folder in slice_folders(out)) if r is not None]
     if not records:
         return None
     levels = levels_of([r["position_mm"] for r in records], [r["cavity_mm2"] for r in records])
@@ -149,7 +155,7 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> 
     write_bullseye(folder / "bullseye.png", rows, stiffness_scale=record["stiffness_scale"])
     from elastomap.pipeline.nifti_maps import write_stack_niftis
 
-    record["nifti"] = write_stack_niftis(folder, sorted(Path(out).glob("slice-*")))
+    record["nifti"] = write_stack_niftis(folder, slice_folders(out))
     (folder / "aha.json").write_text(json.dumps(record, indent=2, default=float) + "\n")
     filled = sum(row["n_elements"] > 0 for row in rows)
     say(f"aha: {filled} of 16 segments filled from {len(records)} slice(s): {folder / 'segments.csv'}, aha.json, "

@@ -243,7 +243,29 @@ def run_batch(studies, root, *, workers: int | None = None, scheduler: str | Non
                      threads_per_worker=threads_per_worker, verbose=verbose)
     write_cohort(rows, root)
     log(summary_line(rows, root / "cohort.csv", "cohort.json, cohort.png"))
+    if all_slices:
+        write_cohort_segments(root, dict.fromkeys(task.name for task in tasks), log=log)
     return rows
+
+
+def write_cohort_segments(root: Path, names, *, log) -> None:
+    """``ROOT/cohort_segments.csv``: every study's AHA table (``pipeline.aha``, written into ROOT/<study>/aha/), one
+    row per study and segment; nothing where no study has a map."""
+    from elastomap.pipeline.aha import COLUMNS as SEGMENT_COLUMNS
+    from elastomap.pipeline.aha import write_aha
+
+    table = []
+    for name in names:
+        record = write_aha(root / name)
+        if record is not None:
+            table += [{"study": name, **row} for row in record["segments"]]
+    if not table:
+        return
+    with open(root / "cohort_segments.csv", "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=("study", *SEGMENT_COLUMNS))
+        writer.writeheader()
+        writer.writerows({key: "" if value is None else value for key, value in row.items()} for row in table)
+    log(f"AHA segments of {len(table) // 16} stud{'y' if len(table) == 16 else 'ies'}: {root / 'cohort_segments.csv'}")
 
 
 def run_stack(study, out, *, workers: int | None = None, scheduler: str | None = None, settings: dict | None = None,

@@ -123,3 +123,8 @@ def test_a_stack_run_writes_the_segments_table_the_bullseye_and_the_volumes_in_t
         own = np.load(out / f"slice-{k:02d}" / "report" / "stiffness_map.npy")
         np.testing.assert_array_equal(np.nan_to_num(np.asarray(volume.dataobj)[:, :, k].T, nan=-1),
                                       np.nan_to_num(own, nan=-1))
+    # batch --all-slices over the same stack gains each study's segment table.
+    assert main(["batch", str(dicom), "--all-slices", "--out", str(tmp_path / "cohort"), "--workers", "2", "-q"]) == 0
+    with open(tmp_path / "cohort" / "cohort_segments.csv", newline="") as handle:
+        table = list(csv.DictReader(handle))
+    assert [(row["study"], int(row["segment"])) for row in table] == [("dicom", n) for n in range(1, 17)]
