@@ -377,10 +377,10 @@ def write_cohort(rows: list[dict], root: Path, name: str = "cohort") -> None:
         writer.writeheader()
         writer.writerows({key: "" if value is None else value for key, value in row.items()} for row in rows)
     (root / f"{name}.json").write_text(json.dumps(rows, indent=2, default=float) + "\n", encoding="utf-8")
-    write_cohort_figure(root / f"{name}.png", rows)
+    write_cohort_figure(root / f"{name}.png", rows, name)
 
 
-def write_cohort_figure(path: Path, rows: list[dict]) -> None:
+def write_cohort_figure(path: Path, rows: list[dict], title: str = "cohort") -> None:
     """Strip plots (points over a box) of AUC, stiffness ratio and median E across the ok rows, and the
     counts of ok, skipped and failed tasks."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -424,6 +424,7 @@ def write_cohort_figure(path: Path, rows: list[dict]) -> None:
     axes[3].set_ylim(0, max(len(ok), skipped, failed, 1) * 1.2)
     axes[3].yaxis.get_major_locator().set_params(integer=True)
     axes[3].tick_params(labelsize=12)
-    fig.suptitle(f"cohort: {len(rows)} task{'s' * (len(rows) != 1)}, {len(ok)} ok, {failed} failed", fontsize=14)
+    fig.suptitle(f"{title}: {len(rows)} task{'s' * (len(rows) != 1)}, {len(ok)} ok, {skipped} skipped, {failed} failed",
+                 fontsize=14)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
