@@ -26,6 +26,7 @@ from elastomap.stages.aha import (
     rv_insertions,
     segment_of,
 )
+from elastomap.stages.fem.active import ring_center
 
 COLUMNS = ("segment", "name", "level", "stiffness_median", "stiffness_iqr", "stiffness_std", "contractility_median",
            "contractility_iqr", "contractility_std", "n_elements", "n_slices", "poorly_identified")
@@ -59,8 +60,7 @@ def slice_record(folder: Path) -> dict | None:
     study = json.loads((folder / "load" / "study.json").read_text())
     phases = json.loads((folder / "segment" / "phases.json").read_text())
     ed = phases["ed"] if phases["ed"] is not None else 0
-    center = mesh.nodes[mesh.boundary["endo"]].mean(axis=0)
-    d = mesh.centroids() - center
+    d = mesh.centroids() - ring_center(mesh)
     optional = {name: np.load(folder / "identify" / f"{name}.npy") if (folder / "identify" / f"{name}.npy").exists()
                 else None for name in ("std", "active_tension", "active_tension_std")}
     location = (study.get("slice") or {}).get("location_mm")

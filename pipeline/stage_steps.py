@@ -190,11 +190,7 @@ def _segment_read(ctx: RunContext) -> str:
 
     masks = np.load(ctx.store.root / "segment" / "myocardium.npy").astype(bool)
     ctx.products["masks"] = masks
-    record = json.loads((ctx.store.root / "segment" / "phases.json").read_text())
-    phases = CyclePhases(np.array(record["cavity_area_mm2"]), record["ed"], record["es"],
-                         None if record["systole"] is None else tuple(record["systole"]),
-                         None if record["filling"] is None else tuple(record["filling"]), record["source"],
-                         tuple(record["warnings"]))
+    phases = CyclePhases.from_dict(json.loads((ctx.store.root / "segment" / "phases.json").read_text()))
     ctx.products["phases"] = phases
     for warning in phases.warnings:
         ctx.say(f"warning: segment: {warning}")

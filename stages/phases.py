@@ -71,6 +71,14 @@ class CyclePhases:
                 "filling": None if self.filling is None else list(self.filling), "source": self.source,
                 "warnings": list(self.warnings)}
 
+    @classmethod
+    def from_dict(cls, record: dict) -> "CyclePhases":
+        """The phases of ``to_dict``'s record (``segment/phases.json``)."""
+        window = lambda w: None if w is None else tuple(w)  # noqa: E731
+        return cls(np.asarray(record["cavity_area_mm2"], dtype=np.float64), record["ed"], record["es"],
+                   window(record["systole"]), window(record["filling"]), record["source"],
+                   tuple(record.get("warnings", ())))
+
     def describe(self) -> str:
         """One line for the log: which frames feed which map."""
         filling = "none" if self.filling is None else f"frames {self.filling[0]}-{self.filling[1]}"

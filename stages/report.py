@@ -258,9 +258,11 @@ def contractility_metrics(contractility_map, infarct_mask, spacing_mm, *, remote
     ``ratio`` is the median contractility of the infarct over the remote wall's (0 for an akinetic
     infarct); ``n_infarct_px``, ``n_remote_px`` as there.
     """
-    negated = -np.asarray(contractility_map, dtype=np.float64)
-    metrics = infarct_metrics(negated, infarct_mask, spacing_mm, remote_distance_mm=remote_distance_mm)
-    metrics["ratio"] = true_ratio(-negated, infarct_mask, spacing_mm, remote_distance_mm=remote_distance_mm)
+    contractility_map = np.asarray(contractility_map, dtype=np.float64)
+    metrics = infarct_metrics(-contractility_map, infarct_mask, spacing_mm, remote_distance_mm=remote_distance_mm)
+    value_map, infarct = _check_map_and_mask(contractility_map, infarct_mask, "contractility_map")
+    _, in_infarct, remote = _infarct_and_remote(value_map, infarct, spacing_mm, remote_distance_mm, "contractility_map")
+    metrics["ratio"] = _median_ratio(value_map, in_infarct, remote)
     return metrics
 
 

@@ -234,12 +234,10 @@ def load_shape_noise_std(series: np.ndarray, courses: np.ndarray) -> float | Non
     integrated from noisy velocity (a random walk). None when the frames do not outnumber the courses.
     """
     series = np.asarray(series, dtype=np.float64)
-    courses = np.asarray(courses, dtype=np.float64).reshape(len(series), -1)
-    T, r = courses.shape
+    T, r = np.asarray(courses).reshape(len(series), -1).shape
     if T <= r:
         return None
-    coefficients, *_ = np.linalg.lstsq(courses, series, rcond=None)
-    residual = series - courses @ coefficients
+    residual = load_shape_residual(series, courses)
     return float(np.sqrt(np.sum(residual**2) / (series.shape[1] * (T - r))))
 
 
@@ -308,8 +306,8 @@ def displacement_noise_std(problem: StaticProblem, settings: WallSettings, cours
     if courses is not None:
         estimate = load_shape_noise_std(series, courses)
         if estimate is not None and problem.mode == "pressure":
-            residual = load_shape_residual(series, courses)
-            estimate *= np.sqrt(correlated_count(residual, problem.model.mesh.nodes))
+            # The same residual again (one small least-squares fit): its spatial correlation.
+            estimate *= np.sqrt(correlated_count(load_shape_residual(series, courses), problem.model.mesh.nodes))
     if estimate is None:
         estimate = estimate_noise_std(series) if len(series) >= 6 else 0.0
     return max(estimate, settings.model_error * rms, 1e-6 * rms)
@@ -368,6 +366,16 @@ def _output_misfit(problem: StaticProblem, theta: np.ndarray, y: np.ndarray, r_i
             h = model.displacement(k)[model.rows]
         chi2 += r_inv * float((y[k] - h) @ (y[k] - h))
     return F, g, chi2
+
+
+def rms_misfit(problem: StaticProblem, theta: np.ndarray) -> float:
+    """Rms difference (mm) of the measured rows and the model's displacement at theta over the problem's
+    frames (``_output_misfit``'s chi^2 at unit weight); NaN where theta is not a positive, finite field."""
+    if not np.all(np.isfinite(theta)) or np.any(theta <= 0):
+        return float("nan")
+    y = measured_rows(problem)
+    chi2 = _output_misfit(problem, theta, y, 1.0, tangent=False)[2]
+    return float(np.sqrt(chi2 / (len(problem.frames) * y.shape[1])))
 
 
 def identify_static_output_ls(problem: StaticProblem, settings: WallSettings, *, progress=None) -> IdentificationResult:

@@ -13,7 +13,7 @@ import numpy as np
 from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.fem.mesh import Mesh
 from elastomap.stages.identify.settings import IdentificationResult
-from elastomap.stages.identify.static import StaticModel, identify_static, measured_rows, pressure_problem
+from elastomap.stages.identify.static import StaticModel, identify_static, measured_rows, pressure_problem, rms_misfit
 from elastomap.stages.wall_settings import WallSettings
 
 MYOCARDIUM_DENSITY_KG_MM3 = 1.05e-6
@@ -104,7 +104,7 @@ def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, se
     problem = pressure_problem(model, U, pressure_kpa)
     wall_settings = identifier_settings(settings)
     result = identify_static(settings["method"], problem, wall_settings, progress=progress)
-    assumed, misfit = result.diagnostics.get("noise_std"), output_misfit(problem, result.E)
+    assumed, misfit = result.diagnostics.get("noise_std"), rms_misfit(problem, result.E)
     if assumed and np.isfinite(misfit) and misfit > MISFIT_LIMIT * assumed:
         # The model cannot come near the data at the noise it assumed (model error: plane strain, through-plane
         # motion, a nominal load's shape): identified again at the noise its own misfit shows (the
@@ -124,16 +124,6 @@ def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, se
     # A nominal load's caller says so itself (NOMINAL_WARNING covers both maps).
     warning = "" if pressure_is_nominal else RELATIVE_WARNING.format(reference=settings["reference_kpa"])
     return WallIdentification(factor * result.E, factor * result.history, result, "relative", factor, warning, load_scale)
-
-
-def output_misfit(problem, E: np.ndarray) -> float:
-    """Rms difference (mm) of the measured rows and the model's displacement at E over the problem's frames."""
-    if not np.all(np.isfinite(E)) or np.any(E <= 0):
-        return float("nan")
-    model = StaticModel(problem, E)
-    y = measured_rows(problem)
-    residual = [y[k] - model.displacement(k)[model.rows] for k in problem.frames]
-    return float(np.sqrt(np.mean(np.square(residual))))
 
 
 def nominal_load_scale(model: ElasticModel, U: np.ndarray, pressure_kpa: np.ndarray, reference_kpa: float) -> float:
