@@ -368,10 +368,8 @@ def _identify_read(ctx: RunContext) -> str:
     else:
         line = (f"{record['method']}: relative stiffness, p05 {p05 / median:.2f} and p95 {p95 / median:.2f} of the "
                 f"median (the map is scaled to a median of {median:.0f} kPa)")
-    tension_path = ctx.store.root / "identify" / "active_tension.npy"
     if "contractility" in record:
-        tension = np.load(tension_path)
-        ctx.products["tension"] = tension
+        tension = np.load(ctx.store.root / "identify" / "active_tension.npy")
         unit = " kPa" if record["contractility"]["scale"] == "kPa" else " (relative)"
         line += (f"; contractility median {np.median(tension):.3g}{unit} "
                  f"(p05 {np.percentile(tension, 5):.3g}, p95 {np.percentile(tension, 95):.3g})")
