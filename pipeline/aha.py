@@ -149,12 +149,10 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> 
         writer.writerows({key: "" if value is None else value for key, value in row.items()} for row in rows)
     record = {"segments": rows, "slices": per_slice,
               "stiffness_scale": json.loads((records[0]["folder"] / "identify" / "identify.json").read_text())["scale"]}
-    (folder / "aha.json").write_text(json.dumps(record, indent=2, default=float) + "\n")
     from elastomap.pipeline.figures import write_bullseye
-
-    write_bullseye(folder / "bullseye.png", rows, stiffness_scale=record["stiffness_scale"])
     from elastomap.pipeline.nifti_maps import write_stack_niftis
 
+    write_bullseye(folder / "bullseye.png", rows, stiffness_scale=record["stiffness_scale"])
     record["nifti"] = write_stack_niftis(folder, slice_folders(out))
     (folder / "aha.json").write_text(json.dumps(record, indent=2, default=float) + "\n")
     filled = sum(row["n_elements"] > 0 for row in rows)
