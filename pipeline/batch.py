@@ -143,6 +143,14 @@ def report_row(report: dict) -> dict:
             "contractility_auc": active.get("auc"), "contractility_ratio": active.get("ratio")}
 
 
+# Dask starts workers with MALLOC_TRIM_THRESHOLD_=65536 so that long-lived workers holding data give memory
+# back; setting it also freezes glibc's mmap threshold at 128 KiB, so every temporary array of a stage (a
+# 20-frame 256 x 256 field is 21 MB) is mmapped and zero-filled anew: the sample stage ran 2.9x slower in
+# a worker than alone (3.8 s against 1.3 s). Our tasks are compute-bound and short, so temporaries up to
+# glibc's largest mmap threshold (32 MiB on 64-bit) come from the heap, and up to 64 MiB stays for reuse.
+WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(32 * 2**20), "MALLOC_TRIM_THRESHOLD_": str(64 * 2**20)}
+
+
 def thread_environment(threads_per_worker: int) -> dict[str, str]:
     """The environment variables that bound a worker's BLAS/OpenMP/OpenCV pools to ``threads_per_worker``."""
     return {name: str(threads_per_worker) for name in THREAD_VARIABLES}
@@ -163,7 +171,8 @@ def local_cluster(workers: int | None = None, *, threads_per_worker: int = 1):
     """A ``LocalCluster`` of ``workers`` processes (default: one per core), one task at a time each.
 
     Each worker may use ``memory_limit="auto"`` (the machine's memory over the workers) before its
-    nanny restarts it, and ``threads_per_worker`` BLAS/OpenMP/OpenCV threads: the variables are in
+    nanny restarts it, glibc's allocator as ``WORKER_MALLOC`` sets it, and ``threads_per_worker``
+    BLAS/OpenMP/OpenCV threads: the variables are in
     ``distributed.nanny.pre-spawn-environ``, the environment a worker process starts with, so they are
     in place before numpy is imported there (``Nanny(env=...)`` is applied later, after the worker
     has imported its modules). This process's environment is as it was once the cluster is up; a
@@ -173,7 +182,7 @@ def local_cluster(workers: int | None = None, *, threads_per_worker: int = 1):
     from distributed import LocalCluster
 
     limits = thread_environment(threads_per_worker)
-    environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **limits}
+    environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_MALLOC, **limits}
     # A nanny takes each pre-spawn variable from this process's environment where it is set (a
     # shell's OMP_NUM_THREADS, or a value left by an earlier cluster) and from the setting only
     # otherwise, so the limits go in both, while the nannies are created: inside the constructor.

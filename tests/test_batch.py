@@ -228,3 +228,13 @@ def test_a_slice_whose_wall_is_not_found_is_skipped_and_any_other_failure_is_a_f
     assert failed_status(stack_slice) == "skipped"  # read, but no wall to segment: beyond the apex or the base
     assert failed_status(Task("study", "study", None, str(tmp_path / "run"))) == "failed"  # a study on its own
     assert failed_status(Task("stack.nii.gz", "slice-04", 4, str(tmp_path / "unread"))) == "failed"  # not even read
+
+
+@pytest.mark.slow
+def test_workers_start_with_the_allocator_settings_that_keep_numpy_temporaries_on_the_heap(cluster):
+    from elastomap.pipeline.batch import WORKER_MALLOC
+
+    with Client(cluster) as client:
+        environments = client.run(lambda: {name: os.environ.get(name) for name in WORKER_MALLOC})
+        # Dask's own MALLOC_TRIM_THRESHOLD_=65536 would freeze glibc's mmap threshold at 128 KiB.
+        assert all(env == WORKER_MALLOC for env in environments.values()), environments
