@@ -64,6 +64,7 @@ RUN_DEFAULTS: dict = {
     "venc": None,
     "series": None,
     "frame_interval_s": None,
+    "infarct_mask": None,
     # Overrides of the segmenter's settings (stages.segment.SegmentSettings), from a [segment] table.
     "segment": {},
 }
@@ -78,6 +79,7 @@ UNSET_MEANS = {
     "venc": "read from the DICOM headers",
     "series": "the folder's magnitude series",
     "frame_interval_s": "read from the trigger times or the NIfTI header",
+    "infarct_mask": "none (a study folder's infarct_mask.png)",
 }
 
 # Keys whose name in a settings file differs from the settings key (``from`` is a Python keyword).
@@ -174,6 +176,13 @@ def _slice_index(key, value, source):
     return value
 
 
+def _path(key, value, source):
+    # Absolute where it was given: a batch worker may run in another folder.
+    if not isinstance(value, str) or not value.strip():
+        raise _type_error(key, "a file path (text)", value, source)
+    return str(Path(value).expanduser().absolute())
+
+
 def _series(key, value, source):
     # A SeriesNumber may come as a TOML integer; it is matched as text like a SeriesInstanceUID.
     if isinstance(value, int) and not isinstance(value, bool):
@@ -250,6 +259,7 @@ _CHECKS = {
     "venc": _optional(_number(lambda v: v > 0, "a positive velocity encoding in mm/s")),
     "series": _optional(_series),
     "frame_interval_s": _optional(_number(lambda v: v > 0, "a positive frame interval in s")),
+    "infarct_mask": _optional(_path),
     "segment": _segment_overrides,
 }
 

@@ -10,8 +10,7 @@ from elastomap.pipeline.study import read_study_folder
 
 # The settings of the load stage (pipeline/config.py RUN_DEFAULTS): they choose what is read from
 # scanner input (DICOM, NIfTI) and are ignored, with a warning, for a study folder.
-LOAD_OPTIONS = ("slice", "slice_location_mm", "venc", "series", "frame_interval_s")
-
+LOAD_OPTIONS = ("slice", "slice_location_mm", "venc", "series", "frame_interval_s", "infarct_mask")
 
 
 def load_study(path: str | Path, **options) -> ImageSequence:
@@ -21,7 +20,8 @@ def load_study(path: str | Path, **options) -> ImageSequence:
     holding one is NIfTI, and a folder (or file) of DICOM images is DICOM. ``options`` are the load
     settings ``LOAD_OPTIONS`` (None: not given): ``slice`` (index into the sorted stack),
     ``slice_location_mm``, ``venc`` (mm/s, where the headers lack it), ``series`` (SeriesInstanceUID or
-    SeriesNumber) and ``frame_interval_s`` (where the input lacks it).
+    SeriesNumber), ``frame_interval_s`` (where the input lacks it) and ``infarct_mask`` (a NIfTI label
+    volume in the scanner's coordinates, read onto the slice: ``pipeline.infarct_masks``).
 
     Raises
     ------
@@ -39,7 +39,7 @@ def load_study(path: str | Path, **options) -> ImageSequence:
     if not (path / "meta.json").exists():
         kind = scanner_kind(path)
         if kind is not None:
-            return load_scanner_study(path, kind, options)
+            return with_infarct_mask(load_scanner_study(path, kind, options), options.get("infarct_mask"))
         if not (path / "magnitude").is_dir():  # with magnitude/ it is a study folder lacking meta.json: read_meta says so
             raise no_study_error(path)
     sequence = read_study_folder(path)
@@ -50,3 +50,14 @@ def load_study(path: str | Path, **options) -> ImageSequence:
         sequence = replace(sequence, warnings=sequence.warnings + (note,))
     return sequence
 
+
+
+def with_infarct_mask(sequence: ImageSequence, mask_path) -> ImageSequence:
+    """``sequence`` with its infarct mask read from the label volume ``mask_path`` (None: unchanged)."""
+    if mask_path is None:
+        return sequence
+    from elastomap.pipeline.infarct_masks import sample_infarct_mask  # nibabel: only with a mask
+
+    mask, note = sample_infarct_mask(Path(mask_path), sequence.slice_info, sequence.magnitude.shape[1:],
+                                     sequence.spacing_mm)
+    return replace(sequence, infarct_mask=mask, warnings=sequence.warnings + (() if mask is not None else (note,)))

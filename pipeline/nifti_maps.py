@@ -6,6 +6,9 @@ two triplets of ImageOrientationPatient, dr and dc the row and column spacings).
 map as data[i, j, 0] = map[j, i] (i the column, j the row), so its affine is that of (i, j, k) to P, turned
 from LPS to NIfTI's RAS (x and y negated), with the slice normal F_row x F_col as the third axis. A stack's
 volume (after ``run --all-slices``) takes the step between its slices' positions as the third axis.
+
+A NIfTI input's maps go back onto its own voxel grid and affine (the loader's display flips undone, the
+slice at its own k), so that they also compare voxel by voxel with the input.
 """
 from __future__ import annotations
 
@@ -29,29 +32,53 @@ def slice_affine(orientation, position, spacing_mm, thickness_mm: float = 1.0) -
     return np.diag([-1.0, -1.0, 1.0, 1.0]) @ lps
 
 
-def write_map_nifti(path: Path, value_map: np.ndarray, affine: np.ndarray) -> Path:
-    """``value_map`` (H, W) (NaN outside the wall) as a float32 NIfTI (W, H, 1) with ``affine``."""
+def _save(path: Path, data: np.ndarray, affine: np.ndarray, space_unit: str) -> Path:
     import nibabel as nib
 
-    data = np.asarray(value_map, dtype=np.float32).T[:, :, None]
-    image = nib.Nifti1Image(data, affine)
-    image.header.set_xyzt_units("mm")
+    image = nib.Nifti1Image(np.asarray(data, dtype=np.float32), affine)
+    image.header.set_xyzt_units(space_unit if space_unit != "unknown" else "mm")
     nib.save(image, str(path))
     return Path(path)
 
 
+def nifti_voxels(value_map: np.ndarray, slice_info: dict) -> np.ndarray:
+    """A displayed (H, W) map as the NIfTI input's voxel slice (X, Y): the loader's flips undone
+    (``scanner.NiftiLayout.frame``)."""
+    shown = np.asarray(value_map)[::-1 if slice_info["flip_rows"] else 1, ::-1 if slice_info["flip_cols"] else 1]
+    return shown.T
+
+
+def _nifti_input(slice_info: dict | None) -> bool:
+    return bool(slice_info) and slice_info.get("nifti_affine") is not None
+
+
+def _has_dicom_geometry(slice_info: dict | None) -> bool:
+    return bool(slice_info) and slice_info.get("orientation") is not None and slice_info.get("position") is not None
+
+
 def write_report_niftis(folder: Path, slice_info: dict | None, spacing_mm, maps: dict) -> list[str]:
-    """``NAME.nii.gz`` in ``folder`` for each (H, W) map of ``maps`` where the study is a DICOM slice with its
-    geometry; the names written ([] otherwise: a study folder or a NIfTI input has no DICOM geometry here)."""
-    if not slice_info or slice_info.get("orientation") is None or slice_info.get("position") is None:
+    """``NAME.nii.gz`` in ``folder`` for each (H, W) map of ``maps`` where the study is a DICOM or NIfTI slice
+    with its geometry; the names written ([] for a study folder, which has none)."""
+    if _nifti_input(slice_info):
+        affine = np.asarray(slice_info["nifti_affine"], dtype=np.float64) @ _translation_k(slice_info["index"])
+        unit, voxels = slice_info["nifti_space_unit"], lambda value_map: nifti_voxels(value_map, slice_info)
+    elif _has_dicom_geometry(slice_info):
+        affine = slice_affine(slice_info["orientation"], slice_info["position"], spacing_mm)
+        unit, voxels = "mm", lambda value_map: np.asarray(value_map).T
+    else:
         return []
-    affine = slice_affine(slice_info["orientation"], slice_info["position"], spacing_mm)
     written = []
     for name, value_map in maps.items():
         if value_map is not None:
-            write_map_nifti(folder / f"{name}.nii.gz", value_map, affine)
+            _save(folder / f"{name}.nii.gz", voxels(value_map)[:, :, None], affine, unit)
             written.append(f"{name}.nii.gz")
     return written
+
+
+def _translation_k(k: int) -> np.ndarray:
+    shift = np.eye(4)
+    shift[2, 3] = float(k)
+    return shift
 
 
 def stack_affine(orientations: list, positions: list, spacing_mm) -> np.ndarray:
@@ -70,26 +97,28 @@ def stack_affine(orientations: list, positions: list, spacing_mm) -> np.ndarray:
 
 
 def write_stack_niftis(folder: Path, slice_folders: list, names=("stiffness_map", "contractility_map")) -> list[str]:
-    """``folder/NAME.nii.gz``: the volume (W, H, K) of every slice folder's ``report/NAME.npy`` (NaN for a
-    slice without one) in the stack's geometry; [] where the slices carry no DICOM geometry."""
-    infos = [json.loads((f / "load" / "study.json").read_text()) if (f / "load" / "study.json").exists() else None
-             for f in slice_folders]
-    if not infos or any(i is None or not (i.get("slice") or {}).get("orientation") or
-                        not (i.get("slice") or {}).get("position") for i in infos):
+    """``folder/NAME.nii.gz``: the volume of every slice folder's ``report/NAME.npy`` (NaN for a slice
+    without one) in the stack's geometry: a NIfTI input's own grid and affine (each slice at its k), or for
+    DICOM (W, H, K) in slice order (``stack_affine``); [] where the slices carry no geometry."""
+    infos = [json.loads((f / "load" / "study.json").read_text()).get("slice") if (f / "load" / "study.json").exists()
+             else None for f in slice_folders]
+    if not infos or not all(_nifti_input(i) for i in infos) and not all(_has_dicom_geometry(i) for i in infos):
         return []
-    import nibabel as nib
-
-    affine = stack_affine([i["slice"]["orientation"] for i in infos], [i["slice"]["position"] for i in infos],
-                          infos[0]["spacing_mm"])
     written = []
     for name in names:
         maps = [f / "report" / f"{name}.npy" for f in slice_folders]
         if not any(m.exists() for m in maps):
             continue
         shape = next(np.load(m).shape for m in maps if m.exists())
-        volume = np.stack([np.load(m).T if m.exists() else np.full(shape[::-1], np.nan) for m in maps], axis=2)
-        image = nib.Nifti1Image(volume.astype(np.float32), affine)
-        image.header.set_xyzt_units("mm")
-        nib.save(image, str(folder / f"{name}.nii.gz"))
+        slices = [np.load(m) if m.exists() else np.full(shape, np.nan) for m in maps]
+        if _nifti_input(infos[0]):
+            volume = np.full(tuple(infos[0]["nifti_shape"]) + (infos[0]["count"],), np.nan, dtype=np.float32)
+            for info, value_map in zip(infos, slices):
+                volume[:, :, info["index"]] = nifti_voxels(value_map, info)
+            _save(folder / f"{name}.nii.gz", volume, np.asarray(infos[0]["nifti_affine"]), infos[0]["nifti_space_unit"])
+        else:
+            affine = stack_affine([i["orientation"] for i in infos], [i["position"] for i in infos],
+                                  json.loads((slice_folders[0] / "load" / "study.json").read_text())["spacing_mm"])
+            _save(folder / f"{name}.nii.gz", np.stack([m.T for m in slices], axis=2), affine, "mm")
         written.append(f"{name}.nii.gz")
     return written

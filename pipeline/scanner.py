@@ -996,6 +996,26 @@ def nifti_layout(image, path: Path, frame_interval_s: float | None) -> NiftiLayo
                        spacing, locations, float(norm) * unit, interval, source)
 
 
+def nifti_geometry(image, layout: NiftiLayout, index: int) -> dict:
+    """The slice's place in the scanner, for maps written back over the input (``pipeline.nifti_maps``):
+    the image's own affine, voxel grid and space unit, and, as DICOM would give them (LPS), the
+    direction cosines of the displayed image's columns then rows and the position (mm) of its first pixel."""
+    affine = np.asarray(image.affine, dtype=float)
+    space, _ = image.header.get_xyzt_units()
+    unit = SPACE_UNITS_MM.get(space, 1.0)
+    to_lps = np.array([-1.0, -1.0, 1.0])
+    across = affine[:3, 0] * (-1.0 if layout.flip_cols else 1.0) * to_lps  # displayed column index: voxel axis i
+    down = affine[:3, 1] * (-1.0 if layout.flip_rows else 1.0) * to_lps    # displayed row index: voxel axis j
+    first = np.array([layout.shape[0] - 1 if layout.flip_cols else 0, layout.shape[1] - 1 if layout.flip_rows else 0,
+                      index, 1.0])
+    position = (affine @ first)[:3] * to_lps * unit
+    return {"orientation": [float(v) for v in np.concatenate([across / np.linalg.norm(across),
+                                                              down / np.linalg.norm(down)])],
+            "position": [float(v) for v in position],
+            "nifti_affine": affine.tolist(), "nifti_space_unit": space, "nifti_shape": list(layout.shape[:2]),
+            "flip_rows": layout.flip_rows, "flip_cols": layout.flip_cols}
+
+
 def _open_nifti(path: Path):
     import nibabel as nib
 
@@ -1028,7 +1048,8 @@ def load_nifti(path: Path, *, slice_index=None, slice_location_mm=None, venc=Non
     magnitude = _normalised(frames, names)
     slice_info = {"format": "nifti", "file": str(path), "index": index, "count": layout.slices,
                   "chosen_by": choice.chosen_by, "matched_basis": choice.matched_basis, "position_basis": NIFTI_BASIS,
-                  "location_mm": layout.locations_mm[index], "axes": layout.axes, "frame_interval": layout.interval_source}
+                  "location_mm": layout.locations_mm[index], "axes": layout.axes, "frame_interval": layout.interval_source,
+                  **nifti_geometry(image, layout, index)}
     return ImageSequence(
         magnitude=magnitude, velocity=None, spacing_mm=layout.spacing_mm, times=layout.interval_s * np.arange(layout.frames),
         pressure_kpa=None, infarct_mask=None, myocardium_mask=None, source=str(path.resolve()),

@@ -87,7 +87,9 @@ def load_mesh(path: Path) -> Mesh:
 
 def _load_key(ctx: RunContext) -> str:
     path = ctx.study_path
-    return fingerprint("load", study_stamp(path) if path.exists() else str(path), ctx.load_options)
+    mask = ctx.load_options.get("infarct_mask")
+    mask_stamp = [study_stamp(Path(mask))] if mask and Path(mask).exists() else []
+    return fingerprint("load", study_stamp(path) if path.exists() else str(path), ctx.load_options, *mask_stamp)
 
 
 def _load_compute(ctx: RunContext, folder: Path) -> dict:
@@ -95,6 +97,8 @@ def _load_compute(ctx: RunContext, folder: Path) -> dict:
     np.save(folder / "magnitude.npy", sequence.magnitude)
     if sequence.velocity is not None:
         np.save(folder / "velocity.npy", sequence.velocity)
+    if sequence.infarct_mask is not None:
+        np.save(folder / "infarct_mask.npy", sequence.infarct_mask)
     info = {"spacing_mm": sequence.spacing_mm, "frame_times_s": sequence.times.tolist(),
             "pressure_kpa": None if sequence.pressure_kpa is None else sequence.pressure_kpa.tolist(),
             "source": sequence.source, "slice": sequence.slice_info, "frames": len(sequence.times),
@@ -452,7 +456,7 @@ def build_report(store, sequence, study_path, mesh, E, record, folder) -> dict:
         write_uncertainty(folder / "uncertainty.png", sequence.magnitude[0], spacing, stiffness_map, std_map,
                           summary=report["uncertainty"], infarct_mask=mask, **labels)
     contractility = _report_contractility(store, sequence, study_path, mesh, record, folder, report)
-    from elastomap.pipeline.nifti_maps import write_report_niftis  # nibabel: only where a DICOM slice has geometry
+    from elastomap.pipeline.nifti_maps import write_report_niftis  # nibabel: only where the slice has scanner geometry
 
     report["nifti"] = write_report_niftis(folder, sequence.slice_info, spacing, {
         "stiffness_map": stiffness_map, "std_map": std_map, "contractility_map": contractility.get("contractility_map")})
