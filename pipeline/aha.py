@@ -19,6 +19,7 @@ import numpy as np
 
 from elastomap.stages.aha import (
     DEFAULT_ANTERIOR_INSERTION_DEG,
+    LEVELS,
     SEGMENT_NAMES,
     Insertions,
     anterior_direction_deg,
@@ -29,18 +30,44 @@ from elastomap.stages.aha import (
 from elastomap.stages.fem.active import ring_center
 
 COLUMNS = ("segment", "name", "level", "stiffness_median", "stiffness_iqr", "stiffness_std", "contractility_median",
-           "contractility_iqr", "contractility_std", "n_elements", "n_slices", "poorly_identified")
+           "contractility_iqr", "contractility_std", "n_elements", "n_slices", "poorly_identified", "infarct_fraction")
+# A segment is drawn as infarcted on the bull's-eye where most of its elements lie in the infarct mask: there
+# its median describes the scar (the late-gadolinium report's 51-100 % transmural classes).
+INFARCT_SEGMENT_FRACTION = 0.5
 # A segment is poorly identified with fewer elements than a 3 mm mesh puts in a third of a 60-degree arc of a
 # thin wall, or where its elements' std exceeds half their median.
 MIN_ELEMENTS = 5
 POORLY_IDENTIFIED_STD = 0.5
 # The septum turns little along a short-axis stack (the LV's long axis is nearly its normal): a slice whose
-# anterior insertion lies farther than this from the stack's mean found another structure.
+# anterior insertion lies farther than this from the stack's medoid found another structure.
 MAX_INSERTION_SPREAD_DEG = 45.0
 
 
 def _angle_between(a_deg: float, b_deg: float) -> float:
     return float(abs(np.degrees(np.angle(np.exp(1j * np.radians(a_deg - b_deg))))))
+
+
+def parse_levels(text: str) -> dict[int, str]:
+    """``--levels basal=0-3,mid=4-7,apical=8-11``: the level of each slice index (the KK of ``slice-KK``);
+    ValueError saying the expected form."""
+    form = "LEVEL=FIRST-LAST[,LEVEL=...] with LEVEL basal, mid or apical and slice indices as in slice-KK, e.g. " \
+           "basal=0-3,mid=4-7,apical=8-11"
+    levels: dict[int, str] = {}
+    for part in filter(None, (p.strip() for p in str(text).split(","))):
+        name, _, span = part.partition("=")
+        first, _, last = span.partition("-")
+        if name.strip() not in LEVELS or not first.strip().isdigit() or (last and not last.strip().isdigit()):
+            raise ValueError(f"cannot read {part!r}; give {form}")
+        first_k, last_k = int(first), int(last) if last else int(first)
+        if last_k < first_k:
+            raise ValueError(f"{part!r} runs backwards; give the lower index first")
+        for k in range(first_k, last_k + 1):
+            if k in levels and levels[k] != name.strip():
+                raise ValueError(f"slice {k} is given two levels ({levels[k]} and {name.strip()})")
+            levels[k] = name.strip()
+    if not levels:
+        raise ValueError(f"no level given; give {form}")
+    return levels
 
 
 def slice_folders(out: Path) -> list[Path]:
@@ -63,13 +90,15 @@ def slice_record(folder: Path) -> dict | None:
     d = mesh.centroids() - ring_center(mesh)
     optional = {name: np.load(folder / "identify" / f"{name}.npy") if (folder / "identify" / f"{name}.npy").exists()
                 else None for name in ("std", "active_tension", "active_tension_std")}
+    # The mesh's regions are the infarct mask at the element centroids (``wall_mesh.label_regions``).
+    infarct = mesh.regions == 1 if (folder / "load" / "infarct_mask.npy").exists() else None
     location = (study.get("slice") or {}).get("location_mm")
     return {"folder": folder, "position_mm": float(location) if location is not None else 0.0,
             "anterior_deg": anterior_direction_deg((study.get("slice") or {}).get("orientation")),
             "cavity_mm2": float(phases["cavity_area_mm2"][ed]), "spacing": study["spacing_mm"],
             "angles": np.mod(np.degrees(np.arctan2(d[:, 1], d[:, 0])), 360.0),
             "E": np.load(folder / "identify" / "youngs_modulus.npy"), "E_std": optional["std"],
-            "tension": optional["active_tension"], "tension_std": optional["active_tension_std"]}
+            "tension": optional["active_tension"], "tension_std": optional["active_tension_std"], "infarct": infarct}
 
 
 def insertion_of(record: dict, given_deg: float | None) -> Insertions | None:
@@ -92,28 +121,42 @@ def _summary(values: list, stds: list) -> tuple:
             None if s is None else float(np.median(s)))
 
 
-def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> dict | None:
+def write_aha(out: Path, *, rv_insertion_deg: float | None = None, levels: dict[int, str] | None = None,
+              log=None) -> dict | None:
     """``out/aha/`` from the ``out/slice-KK/`` folders of a stack run; None (and nothing written) when no
     slice has a map. Slices whose insertion is not found take the median of the others' (or, where no
-    slice shows the RV, the radiological display's, ``DEFAULT_ANTERIOR_INSERTION_DEG``, with a warning)."""
+    slice shows the RV, the radiological display's, ``DEFAULT_ANTERIOR_INSERTION_DEG``, with a warning).
+    ``levels`` (``parse_levels``) gives the slices' levels instead of their positions; a mapped slice it
+    leaves out is left out of the segments."""
     say = log or (lambda line: None)
     records = [r for r in (slice_record(folder) for folder in slice_folders(out)) if r is not None]
+    if levels is not None:
+        left_out = [r["folder"].name for r in records if int(r["folder"].name[6:]) not in levels]
+        if left_out:
+            say(f"aha: {', '.join(left_out)} not in --levels: left out of the segments")
+        records = [r for r in records if int(r["folder"].name[6:]) in levels]
     if not records:
         return None
-    levels = levels_of([r["position_mm"] for r in records], [r["cavity_mm2"] for r in records])
+    levels = (levels_of([r["position_mm"] for r in records], [r["cavity_mm2"] for r in records]) if levels is None
+              else [levels[int(r["folder"].name[6:])] for r in records])
     insertions = [insertion_of(r, rv_insertion_deg) for r in records]
     found = [i for i in insertions if i is not None]
     if found:  # a slice without its own, or with an outlying one, takes the others' circular mean and majority sense
-        mean = float(np.degrees(np.angle(np.mean(np.exp(1j * np.radians([i.anterior_deg for i in found])))))) % 360
         sense = 1 if sum(i.septum_sense for i in found) > 0 else -1
-        fallback = Insertions(mean, None, "the other slices' mean", sense)
-        insertions = [None if i is not None and (i.septum_sense != sense or _angle_between(i.anterior_deg, mean)
+        angles = [i.anterior_deg for i in found if i.septum_sense == sense]
+        # The medoid (least summed distance to the others) is the centre an outlier cannot drag.
+        medoid = min(angles, key=lambda a: sum(_angle_between(a, b) for b in angles))
+        insertions = [None if i is not None and (i.septum_sense != sense or _angle_between(i.anterior_deg, medoid)
                                                  > MAX_INSERTION_SPREAD_DEG) else i for i in insertions]
+        inliers = [i.anterior_deg for i in insertions if i is not None]
+        mean = float(np.degrees(np.angle(np.mean(np.exp(1j * np.radians(inliers)))))) % 360
+        fallback = Insertions(mean, None, "the other slices' mean", sense)
     else:
         fallback = Insertions(DEFAULT_ANTERIOR_INSERTION_DEG, None, "default")
         say(f"warning: aha: the right ventricle was not found on any slice: segment 1 placed at the radiological "
             f"display's {DEFAULT_ANTERIOR_INSERTION_DEG:g} degrees; give --rv-insertion-deg if it is elsewhere")
-    pooled = {number: {"E": [], "E_std": [], "a": [], "a_std": [], "slices": set()} for number in SEGMENT_NAMES}
+    pooled = {number: {"E": [], "E_std": [], "a": [], "a_std": [], "infarct": [], "slices": set()}
+              for number in SEGMENT_NAMES}
     per_slice = []
     for record, level, insertion in zip(records, levels, insertions):
         insertion = insertion or fallback
@@ -121,6 +164,8 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> 
         per_slice.append({"slice": record["folder"].name, "position_mm": record["position_mm"], "level": level,
                           "anterior_insertion_deg": round(insertion.anterior_deg, 1),
                           "inferior_insertion_deg": None if insertion.inferior_deg is None else round(insertion.inferior_deg, 1),
+                          "rv_anterior_end_deg": (None if insertion.anterior_end_deg is None
+                                                  else round(insertion.anterior_end_deg, 1)),
                           "septum_sense": insertion.septum_sense, "insertion_source": insertion.source})
         for number in np.unique(numbers):
             where = numbers == number
@@ -128,6 +173,8 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> 
             entry["slices"].add(record["folder"].name)
             entry["E"].append(record["E"][where])
             entry["E_std"].append(None if record["E_std"] is None else record["E_std"][where])
+            if record["infarct"] is not None:
+                entry["infarct"].append(record["infarct"][where])
             if record["tension"] is not None:
                 entry["a"].append(record["tension"][where])
                 entry["a_std"].append(None if record["tension_std"] is None else record["tension_std"][where])
@@ -140,7 +187,8 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> 
         rows.append({"segment": number, "name": SEGMENT_NAMES[number], "level": SEGMENT_NAMES[number].split()[0],
                      "stiffness_median": e_med, "stiffness_iqr": e_iqr, "stiffness_std": e_std,
                      "contractility_median": a_med, "contractility_iqr": a_iqr, "contractility_std": a_std,
-                     "n_elements": n, "n_slices": len(entry["slices"]), "poorly_identified": bool(poorly)})
+                     "n_elements": n, "n_slices": len(entry["slices"]), "poorly_identified": bool(poorly),
+                     "infarct_fraction": float(np.concatenate(entry["infarct"]).mean()) if entry["infarct"] else None})
     folder = Path(out) / "aha"
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / "segments.csv", "w", newline="", encoding="utf-8") as handle:
@@ -152,7 +200,8 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, log=None) -> 
     from elastomap.pipeline.figures import write_bullseye
     from elastomap.pipeline.nifti_maps import write_stack_niftis
 
-    write_bullseye(folder / "bullseye.png", rows, stiffness_scale=record["stiffness_scale"])
+    write_bullseye(folder / "bullseye.png", rows, stiffness_scale=record["stiffness_scale"],
+                   infarct_fraction=INFARCT_SEGMENT_FRACTION)
     record["nifti"] = write_stack_niftis(folder, slice_folders(out))
     (folder / "aha.json").write_text(json.dumps(record, indent=2, default=float) + "\n")
     filled = sum(row["n_elements"] > 0 for row in rows)

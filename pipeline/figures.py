@@ -31,6 +31,7 @@ STIFFNESS_ALPHA = 0.85
 # Contractility in another colormap than stiffness, so that the two maps are never read for each other;
 # perceptually uniform, dark where the muscle does not pull (where an infarct is expected).
 CONTRACTILITY_CMAP = "viridis"
+INFARCT_COLOR = "cyan"  # the infarct mask's outline in every picture
 MARGIN_MM = 10.0  # around the wall's bounding box in image panels
 # One arrow per 4 mm: a 10 mm wall then shows 2-3 arrows across and a 100 mm field of view about 25,
 # and neighbouring arrows are nearly independent samples (the trackers smooth over about 1 mm).
@@ -252,7 +253,7 @@ def _write_map(path, magnitude, spacing_mm, named_map, label, cmap, title, *, in
     if mesh is not None:
         _draw_mesh(ax, mesh, color="white", linewidth=0.4, alpha=0.25)
     if mask is not None:
-        _draw_contours(ax, mask, spacing, color="cyan", linewidth=1.5, label="infarct")
+        _draw_contours(ax, mask, spacing, color=INFARCT_COLOR, linewidth=1.5, label="infarct")
         if mask.any():
             ax.legend(loc="upper right", fontsize="small", framealpha=0.6)
     _zoom(ax, np.isfinite(value_map), spacing)
@@ -564,7 +565,7 @@ def write_uncertainty(path, magnitude, spacing_mm, stiffness_map, std_map, *, su
 
     for ax in (ax_map, ax_std):
         if mask is not None and mask.any():
-            _draw_contours(ax, mask, spacing, color="cyan", linewidth=1.5, label="infarct")
+            _draw_contours(ax, mask, spacing, color=INFARCT_COLOR, linewidth=1.5, label="infarct")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="upper right", fontsize="small", framealpha=0.6)
         _zoom(ax, np.isfinite(stiffness_map), spacing)
@@ -581,9 +582,11 @@ BULLSEYE_START = {1: 60, 2: 120, 3: 180, 4: 240, 5: 300, 6: 0, 7: 60, 8: 120, 9:
                   13: 45, 14: 135, 15: 225, 16: 315}
 
 
-def write_bullseye(path, rows: list[dict], *, stiffness_scale: str = "absolute", reference_kpa: float = 75.0) -> Path:
+def write_bullseye(path, rows: list[dict], *, stiffness_scale: str = "absolute", reference_kpa: float = 75.0,
+                   infarct_fraction: float = 0.5) -> Path:
     """The AHA 16-segment bull's-eye of the segment medians (``pipeline.aha`` rows): stiffness and, where the
-    slices hold a systole, contractility; empty segments grey, poorly identified ones hatched."""
+    slices hold a systole, contractility; empty segments grey, poorly identified ones hatched, and segments
+    whose ``infarct_fraction`` reaches ``infarct_fraction`` (an infarct mask was given) outlined."""
     from matplotlib.patches import Wedge
 
     maps = [("stiffness_median", stiffness_label(stiffness_scale, reference_kpa), STIFFNESS_CMAP)]
@@ -603,6 +606,10 @@ def write_bullseye(path, rows: list[dict], *, stiffness_scale: str = "absolute",
             face = "0.8" if value is None else cmap(norm(value))
             ax.add_patch(Wedge((0, 0), outer, start, start + width, width=outer - inner, facecolor=face,
                                edgecolor="black", linewidth=1.0, hatch="//" if row["poorly_identified"] else None))
+            scar = row.get("infarct_fraction")
+            if scar is not None and scar >= infarct_fraction:
+                ax.add_patch(Wedge((0, 0), outer, start, start + width, width=outer - inner, fill=False,
+                                   edgecolor=INFARCT_COLOR, linewidth=3.0, zorder=3, path_effects=CONTOUR_HALO))
             middle = np.radians(start + width / 2)
             radius = 0.5 * (inner + outer)
             ax.text(radius * np.cos(middle), radius * np.sin(middle), str(row["segment"]), ha="center", va="center",
@@ -613,6 +620,9 @@ def write_bullseye(path, rows: list[dict], *, stiffness_scale: str = "absolute",
         ax.text(-3.15, 0, "septal", ha="right", va="center", rotation=90)
         fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, shrink=0.8, label=label)
         ax.set_title(label.split(" (")[0] + " per AHA segment", fontsize="medium", pad=18)
-    fig.suptitle("segment medians; grey: no element, hatched: poorly identified", fontsize="small")
+    masked = any(row.get("infarct_fraction") is not None for row in rows)
+    fig.suptitle("segment medians; grey: no element, hatched: poorly identified"
+                 + (f"; outlined: infarct mask over >= {100 * infarct_fraction:.0f} % of the segment" if masked else ""),
+                 fontsize="small")
     return _save(fig, path, OVERLAY_DPI)
 

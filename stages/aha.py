@@ -29,18 +29,23 @@ RV_BRIGHT_FRACTION = 0.5  # of the LV blood pool's median intensity
 RV_GAP_MM = 3.0
 RV_MIN_DEPTH_MM = 6.0
 RV_MIN_ARC_DEG = 40.0     # a smaller bright arc is a vessel, not the RV
+# The AHA model's septum, segments 2-3 (8-9), spans 120 degrees from the anterior to the inferior insertion.
+SEPTUM_ARC_DEG = 120.0
 
 
 @dataclass(frozen=True)
 class Insertions:
     """The RV insertion angles (deg, the module's convention), the sense in which the septum runs from the
     anterior insertion (-1: towards decreasing angles, as in the radiological display; +1: a mirrored
-    image) and how they were found ("image", "given", "default")."""
+    image) and how they were found ("image", "given", "default"). ``anterior_deg`` is segment 1's start;
+    from the image it is the inferior insertion moved ``SEPTUM_ARC_DEG`` back along the septum, and
+    ``anterior_end_deg`` the RV arc's own anterior end."""
 
     anterior_deg: float
     inferior_deg: float | None
     source: str
     septum_sense: int = -1
+    anterior_end_deg: float | None = None
 
 
 def segment_of(angle_deg: np.ndarray, level: str, anterior_insertion_deg: float, septum_sense: int = -1) -> np.ndarray:
@@ -98,6 +103,13 @@ def rv_insertions(magnitude: np.ndarray, wall: np.ndarray, spacing_mm, *, rays: 
     as bright in SSFP, is a band of a few mm). The largest arc of such rays, at least ``RV_MIN_ARC_DEG``,
     is the RV; its ends are the insertion points, the anterior one the end nearer to the patient's
     anterior, ``anterior_deg`` (``anterior_direction_deg``). None where no such arc is.
+
+    Segment 1 starts ``SEPTUM_ARC_DEG`` before the inferior end, as the AHA model places the insertions,
+    rather than at the arc's anterior end: at the inferior junction the RV's diaphragmatic wall meets the
+    septum at an acute angle and its blood is deep up to the junction, so the end is sharp; the anterior
+    end is the RV's tapering horn under the fat of the anterior interventricular groove, which thins
+    below ``RV_MIN_DEPTH_MM`` at a place that varies from slice to slice (on the three shared patients'
+    mid slices the anterior ends spread 22-69 degrees, the inferior ends 0-10: docs/aha.md).
     """
     from scipy import ndimage
 
@@ -139,7 +151,9 @@ def rv_insertions(magnitude: np.ndarray, wall: np.ndarray, spacing_mm, *, rays: 
     distance_to_anterior = [abs(np.angle(np.exp(1j * np.deg2rad(e - anterior_deg)))) for e in ends_deg]
     k = int(np.argmin(distance_to_anterior))
     # The arc runs from its first end by increasing angle: from the anterior end, the septum lies that way.
-    return Insertions(ends_deg[k], ends_deg[1 - k], "image", +1 if k == 0 else -1)
+    sense = +1 if k == 0 else -1
+    anterior = float(np.mod(ends_deg[1 - k] - sense * SEPTUM_ARC_DEG, 360.0))
+    return Insertions(anterior, ends_deg[1 - k], "image", sense, ends_deg[k])
 
 
 def _largest_circular_run(flags: np.ndarray) -> tuple[int, int] | None:

@@ -73,6 +73,7 @@ def test_a_bright_crescent_against_the_wall_is_the_rv_and_a_thin_bright_band_is_
     image, wall = ring_image(120, 240)
     found = rv_insertions(image, wall, (1.0, 1.0))
     assert found.anterior_deg == pytest.approx(240, abs=3) and found.inferior_deg == pytest.approx(120, abs=3)
+    assert found.anterior_end_deg == pytest.approx(240, abs=3)
     plain, wall = ring_image()
     assert rv_insertions(plain, wall, (1.0, 1.0)) is None
     fat = plain.copy()
@@ -128,3 +129,27 @@ def test_a_stack_run_writes_the_segments_table_the_bullseye_and_the_volumes_in_t
     with open(tmp_path / "cohort" / "cohort_segments.csv", newline="") as handle:
         table = list(csv.DictReader(handle))
     assert [(row["study"], int(row["segment"])) for row in table] == [("dicom", n) for n in range(1, 17)]
+
+
+def test_levels_can_be_given_per_slice_index_and_bad_forms_say_the_expected_one():
+    from elastomap.pipeline.aha import parse_levels
+
+    assert parse_levels("basal=0-1,mid=2-3,apical=4") == {0: "basal", 1: "basal", 2: "mid", 3: "mid", 4: "apical"}
+    for bad, message in (("base=0-3", "basal=0-3,mid=4-7"), ("mid=5-2", "runs backwards"),
+                         ("mid=1-3,apical=3", "two levels"), ("", "no level given")):
+        with pytest.raises(ValueError, match=message):
+            parse_levels(bad)
+
+
+def test_segment_one_starts_a_septum_from_the_sharp_inferior_junction_not_at_the_tapering_anterior_horn():
+    # The RV deep (15 mm) from 120 to 190 degrees, then a horn thinning to 2 mm at 240: the arc's own
+    # anterior end stops where the horn gets thinner than RV_MIN_DEPTH_MM, segment 1 still starts at 240.
+    image, wall = ring_image(120, 240)
+    yy, xx = np.mgrid[:128, :128] - 64.0
+    r, angle = np.hypot(xx, yy), np.mod(np.degrees(np.arctan2(yy, xx)), 360)
+    depth = np.where(angle <= 190, 15.0, 15.0 - 13.0 * (angle - 190) / 50)
+    image[(r >= 30.5) & (r < 45) & (angle >= 120) & (angle <= 240) & (r >= 30.5 + depth)] = 0.1
+    found = rv_insertions(image, wall, (1.0, 1.0))
+    assert found.inferior_deg == pytest.approx(120, abs=3)
+    assert found.anterior_end_deg < 225  # the horn's thin tip is not seen as RV
+    assert found.anterior_deg == pytest.approx(240, abs=3)
