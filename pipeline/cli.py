@@ -72,6 +72,10 @@ def add_run_settings(parser: argparse.ArgumentParser, *, with_range: bool = True
                         help="DICOM folder with several series: the magnitude series to read (SeriesNumber or UID)")
     parser.add_argument("--frame-interval", dest="frame_interval_s", type=float, metavar="S",
                         help="seconds between frames where the input lacks them (no TriggerTime, NIfTI without time unit)")
+    parser.add_argument("--infarct-mask", metavar="MASK.nii.gz",
+                        help="DICOM / NIfTI input: an infarct label volume (nonzero = scar) in the scanner's "
+                        "coordinates, e.g. drawn on the late-gadolinium series; scores the maps and outlines the "
+                        "scar's segments on the bull's-eye")
     if with_range:
         parser.add_argument("--until", choices=STAGE_NAMES, help="stop after this stage (default report)")
         parser.add_argument("--from", dest="from_stage", choices=STAGE_NAMES,
@@ -86,6 +90,15 @@ def run_settings(args) -> dict:
     """Defaults < settings file < command line."""
     given = {key: getattr(args, key) for key in RUN_DEFAULTS if getattr(args, key, None) is not None}
     return merge_settings(RUN_DEFAULTS, load_config(args.config) if args.config else None, given)
+
+
+def _levels(text: str) -> dict[int, str]:
+    from elastomap.pipeline.aha import parse_levels
+
+    try:
+        return parse_levels(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from error
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -143,6 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--rv-insertion-deg", type=float,
                      help=f"with --all-slices: the anterior RV insertion of every slice, degrees ({ANGLE_CONVENTION}); "
                      "default: found per slice from the RV blood pool beside the septum")
+    run.add_argument("--levels", type=_levels, metavar="basal=0-3,mid=4-7,apical=8-11",
+                     help="with --all-slices: the AHA level of each slice by its index KK (slices left out are left "
+                     "out of the segments); default: thirds of the span along the long axis, the base at the larger "
+                     "cavity")
     add_run_settings(run)
 
     stage = commands.add_parser("stage", help="run one stage on the artifacts of an earlier run, for debugging")
@@ -195,9 +212,17 @@ def build_parser() -> argparse.ArgumentParser:
     phantom.add_argument("--infarct-ratio", type=float, default=3.0,
                          help="infarct modulus / normal modulus (1: a healthy control, no infarct)")
     phantom.add_argument("--shape-irregularity", type=float, default=0.0, help="mild non-circularity, 0 to 0.15")
-    phantom.add_argument("--endo-radius", type=float, default=ENDO_RADIUS_MM,
-                         help="reference endocardial radius in mm (a small one with --epi-radius: a hypertrophic wall)")
-    phantom.add_argument("--epi-radius", type=float, default=EPI_RADIUS_MM, help="reference epicardial radius in mm")
+    phantom.add_argument("--endo-radius", type=float, default=None,
+                         help=f"reference endocardial radius in mm (default {ENDO_RADIUS_MM:g}; a small one with "
+                         "--epi-radius: a hypertrophic wall)")
+    phantom.add_argument("--epi-radius", type=float, default=None,
+                         help=f"reference epicardial radius in mm (default {EPI_RADIUS_MM:g})")
+    phantom.add_argument("--stack", type=int, metavar="K",
+                         help="a short-axis stack of K slices, base to apex (the ring narrowing, the same infarct "
+                         "sector), as phase-contrast DICOM (OUT/dicom/) and OUT/cine.nii.gz, with OUT/infarct_mask.nii.gz "
+                         "and the infarct's AHA segments in "
+                         "OUT/truth/segments.json; implies --cycle and --realistic (a cine beat, the RV for the "
+                         "segments' orientation)")
     phantom.add_argument("--snr-db", type=float, default=25.0,
                          help="SNR of the magnitude images in dB: 20 log10(rms of the clean image / noise std)")
     phantom.add_argument("--tags", action="store_true", help="SPAMM-like tag lines that move with the tissue")
@@ -207,6 +232,25 @@ def build_parser() -> argparse.ArgumentParser:
     phantom.add_argument("--seed", type=int, default=0, help="seed of the image noise")
     phantom.add_argument("-v", "--verbose", action="store_true", help="print the time of each step")
     return parser
+
+
+def phantom_stack(args, parameters: dict) -> int:
+    from pathlib import Path
+
+    from elastomap.pipeline.phantom_stack import make_phantom_stack
+    from elastomap.pipeline.progress import ProgressBar
+
+    if args.endo_radius is not None or args.epi_radius is not None:
+        raise ValueError("--stack sets each slice's radii (base to apex); leave out --endo-radius and --epi-radius")
+    bar = ProgressBar("rendering slices", enabled=sys.stderr.isatty())
+    truth = make_phantom_stack(args.out, slices=args.stack, force=args.force, progress=bar, **parameters)
+    bar.close()
+    scar = [n for n, fraction in truth["infarct_fraction"].items() if fraction >= 0.5]
+    print(f"wrote {args.out}: {args.stack} slices as phase-contrast DICOM (dicom/) and a magnitude NIfTI "
+          f"(cine.nii.gz), with infarct_mask.nii.gz; the infarct covers most of AHA segment(s) "
+          f"{', '.join(scar) or 'none'}\nrun: elastomap run {Path(args.out) / 'dicom'} --all-slices --infarct-mask "
+          f"{Path(args.out) / 'infarct_mask.nii.gz'} --out RESULT")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -278,10 +322,11 @@ def dispatch(args) -> int:
         log = None if args.quiet else print
         rows = run_stack(args.study, args.out, workers=args.workers, settings=run_settings(args), log=log,
                          verbose=args.verbose)
-        write_aha(Path(args.out), rv_insertion_deg=args.rv_insertion_deg, log=log)
+        write_aha(Path(args.out), rv_insertion_deg=args.rv_insertion_deg, levels=args.levels, log=log)
         return 0 if any(row["status"] == "ok" for row in rows) and all(row["status"] != "failed" for row in rows) else 1
-    if args.command == "run" and (args.workers is not None or args.rv_insertion_deg is not None):
-        raise ValueError("--workers and --rv-insertion-deg go with --all-slices: add it, or leave them out")
+    if args.command == "run" and (args.workers is not None or args.rv_insertion_deg is not None or
+                                  args.levels is not None):
+        raise ValueError("--workers, --rv-insertion-deg and --levels go with --all-slices: add it, or leave them out")
     if args.command == "run":
         from elastomap.pipeline.run import run_pipeline
 
@@ -353,29 +398,18 @@ def phantom(args) -> int:
     from elastomap.pipeline.phantom import make_phantom
     from elastomap.pipeline.progress import ProgressBar
 
+    parameters = dict(
+        size=args.size, spacing=args.spacing, frames=args.frames, frame_interval_s=args.frame_interval,
+        cycle=args.cycle or args.stack is not None, infarct_contractility=args.infarct_contractility,
+        infarct_center_deg=args.infarct_center_deg, infarct_width_deg=args.infarct_width_deg,
+        infarct_ratio=args.infarct_ratio, shape_irregularity=args.shape_irregularity, snr_db=args.snr_db,
+        tags=args.tags, realistic=args.realistic or args.stack is not None, venc_mm_s=args.venc, seed=args.seed)
+    if args.stack is not None:
+        return phantom_stack(args, parameters)
+    parameters.update(endo_radius_mm=ENDO_RADIUS_MM if args.endo_radius is None else args.endo_radius,
+                      epi_radius_mm=EPI_RADIUS_MM if args.epi_radius is None else args.epi_radius)
     bar = ProgressBar("writing frames", enabled=sys.stderr.isatty())
-    times = make_phantom(
-        args.out,
-        size=args.size,
-        spacing=args.spacing,
-        frames=args.frames,
-        frame_interval_s=args.frame_interval,
-        cycle=args.cycle,
-        infarct_contractility=args.infarct_contractility,
-        infarct_center_deg=args.infarct_center_deg,
-        infarct_width_deg=args.infarct_width_deg,
-        infarct_ratio=args.infarct_ratio,
-        shape_irregularity=args.shape_irregularity,
-        endo_radius_mm=args.endo_radius,
-        epi_radius_mm=args.epi_radius,
-        snr_db=args.snr_db,
-        tags=args.tags,
-        realistic=args.realistic,
-        venc_mm_s=args.venc,
-        seed=args.seed,
-        force=args.force,
-        progress=bar,
-    )
+    times = make_phantom(args.out, force=args.force, progress=bar, **parameters)
     bar.close()
     total = sum(times.values())
     frames = args.frames or (CYCLE_FRAMES if args.cycle else 20)

@@ -5,6 +5,7 @@ import json
 import shutil
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -43,8 +44,21 @@ CYCLE_NOTES = {
 }
 
 
-def make_phantom(
-    out: str | Path,
+@dataclass
+class PhantomRender:
+    """One simulated and rendered phantom slice: the rendered ``study`` (``render.RenderedStudy``), the
+    FEM ``motion``, the parameters written to truth/params.json, the true contractility map (H, W) of a
+    beat (None for filling), the infarct mask of frame 0 (H, W) and the seconds of each step."""
+
+    study: object
+    motion: object
+    params: dict
+    contractility: np.ndarray | None
+    infarct: np.ndarray
+    times: dict
+
+
+def render_phantom(
     *,
     size: int = 112,
     spacing: float = 1.0,
@@ -63,29 +77,14 @@ def make_phantom(
     seed: int = 0,
     cycle: bool = False,
     infarct_contractility: float = 0.0,
-    force: bool = False,
-    progress=None,
-) -> dict:
-    """Simulate, render and write one study; returns the timings (s) of the three steps.
-
-    ``endo_radius_mm``, ``epi_radius_mm``: the ring's reference radii (a small cavity and a thick
-    wall for a hypertrophic ventricle). ``cycle``: an ED-triggered beat (``stages.phantom.cycle``:
-    contraction, relaxation, filling back to ED) instead of passive filling from rest, the infarct
-    contracting with ``infarct_contractility`` times the healthy tension (``frames`` then spans the
-    beat, ``frame_interval_s`` x ``frames`` its duration; by default 25 frames over 0.85 s, and 20
-    frames 40 ms apart for filling). ``progress(done, total)`` is called as the
-    frames are written.
-    An existing ``out`` is written over only when it is a phantom study written by elastomap, or with
-    ``force``; either way only the study's own entries (``STUDY_ENTRIES``) are replaced there.
-    """
-    out = Path(out)
+) -> PhantomRender:
+    """Simulate and render one phantom slice (``make_phantom``'s parameters), without writing it."""
     # Passive filling: 20 frames 40 ms apart; a beat: CYCLE_FRAMES over CYCLE_DURATION_S, as a clinical cine.
     frames = frames if frames is not None else (CYCLE_FRAMES if cycle else 20)
     if frame_interval_s is None:
         frame_interval_s = CYCLE_DURATION_S / frames if cycle else 0.04
     if infarct_contractility and not cycle:
         raise ValueError("--infarct-contractility needs --cycle: a passive filling phantom does not contract")
-    check_destination(out, force=force)
     if size * spacing < 2 * epi_radius_mm * 1.35:
         raise ValueError(
             f"--size {size} at --spacing {spacing} mm covers {size * spacing:g} mm: too small for a ring of "
@@ -116,7 +115,6 @@ def make_phantom(
         settings, rng=np.random.default_rng(seed), E_element=motion.E,
     )
     times["render"] = time.perf_counter() - start
-    start = time.perf_counter()
     params = {
         "size": size, "spacing_mm": spacing, "frames": frames, "frame_interval_s": frame_interval_s,
         "infarct_center_deg": infarct_center_deg, "infarct_width_deg": infarct_width_deg,
@@ -131,17 +129,37 @@ def make_phantom(
         params.update(CYCLE_NOTES, cycle=True, infarct_contractility=infarct_contractility,
                       healthy_tension_kpa=float(beat.tension_kpa.max()), ed_frame=beat.ed, es_frame=beat.es)
         contractility = element_map(mesh.nodes, mesh.elements, beat.tension_kpa / beat.tension_kpa.max(), size, spacing)
+    infarct = study.myocardium_mask[0] & (np.abs(np.nan_to_num(study.modulus_map) - NORMAL_KPA) > 1e-6 * NORMAL_KPA)
+    return PhantomRender(study, motion, params, contractility, infarct, times)
+
+
+def make_phantom(out: str | Path, *, force: bool = False, progress=None, **parameters) -> dict:
+    """Simulate, render and write one study; returns the timings (s) of the three steps.
+
+    ``parameters`` are ``render_phantom``'s: ``endo_radius_mm``, ``epi_radius_mm``, the ring's reference
+    radii (a small cavity and a thick wall for a hypertrophic ventricle); ``cycle``, an ED-triggered beat
+    (``stages.phantom.cycle``: contraction, relaxation, filling back to ED) instead of passive filling
+    from rest, the infarct contracting with ``infarct_contractility`` times the healthy tension
+    (``frames`` then spans the beat, ``frame_interval_s`` x ``frames`` its duration; by default 25 frames
+    over 0.85 s, and 20 frames 40 ms apart for filling). ``progress(done, total)`` is called as the
+    frames are written.
+    An existing ``out`` is written over only when it is a phantom study written by elastomap, or with
+    ``force``; either way only the study's own entries (``STUDY_ENTRIES``) are replaced there.
+    """
+    out = Path(out)
+    check_destination(out, force=force)
+    rendered = render_phantom(**parameters)
+    start = time.perf_counter()
     make_folder(out.parent, "folder")
     # A fresh hidden name beside OUT: never a folder of the user's, removed again on any failure.
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     try:
-        write_study(tmp, study, motion, params, contractility=contractility, progress=progress)
+        write_study(tmp, rendered, progress=progress)
         install(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    times["write"] = time.perf_counter() - start
-    return times
+    return {**rendered.times, "write": time.perf_counter() - start}
 
 
 def is_phantom_study(folder: Path) -> bool:
@@ -180,10 +198,10 @@ def install(tmp: Path, out: Path) -> None:
     tmp.rmdir()
 
 
-def write_study(tmp: Path, study, motion, params: dict, *, contractility: np.ndarray | None = None,
-                progress=None) -> None:
+def write_study(tmp: Path, rendered: PhantomRender, *, progress=None) -> None:
     """The study's files (SPEC sections 4 and 7) into the empty folder ``tmp``; a beat's (``params["cycle"]``)
-    with its true ``contractility`` map (H, W) and phases."""
+    with its true contractility map (H, W) and phases."""
+    study, motion, params, contractility = rendered.study, rendered.motion, rendered.params, rendered.contractility
     mesh, frames, spacing = motion.mesh, params["frames"], params["spacing_mm"]
     for sub in ("magnitude", "velocity_x", "velocity_y", "truth"):
         (tmp / sub).mkdir(parents=True)
@@ -196,8 +214,7 @@ def write_study(tmp: Path, study, motion, params: dict, *, contractility: np.nda
         iio.imwrite(tmp / "velocity_y" / f"frame_{t:03d}.png", vy[t])
         if progress is not None:
             progress(t + 1, frames)
-    wall0 = study.myocardium_mask[0]
-    infarct = wall0 & (np.abs(np.nan_to_num(study.modulus_map) - NORMAL_KPA) > 1e-6 * NORMAL_KPA)
+    wall0, infarct = study.myocardium_mask[0], rendered.infarct
     iio.imwrite(tmp / "infarct_mask.png", (infarct * 255).astype(np.uint8))
     iio.imwrite(tmp / "myocardium_mask.png", (wall0 * 255).astype(np.uint8))
     meta = {

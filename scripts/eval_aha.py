@@ -1,17 +1,29 @@
-"""The AHA segments' RV insertions: on realistic phantoms (the RV at a known place) and on the shared patient's stack.
+"""The AHA segments end to end: RV insertions on realistic phantoms and the three shared patients' stacks, the
+12-slice stack's time, and a phantom stack whose infarct lies in known segments.
 
-    python scripts/eval_aha.py [--seeds 20 21 22 23 24 25] [--patient sunnybrook_SC-HF-I-1 | --no-patient] [--out DIR]
+    python scripts/eval_aha.py [--seeds 20 21 22 23 24 25] [--stack-seeds 30 31 32] [--no-patients]
+                               [--no-phantom-stack] [--out DIR]
 
-Phantoms: frame 0 of ``--realistic`` renders (25 dB), whose RV is drawn against the septum over 120-240 degrees
-(``stages.phantom.render.surroundings``, tapering to its ends); printed: the insertions found and their errors
-against 120 and 240 (target <= 15 degrees). Patient: ``elastomap run STACK --all-slices --workers 2`` timed
-(target <= 2 minutes for 12 slices on the 2-core machine), each slice's insertions, level and source, and the
-spread of the anterior insertions over the mid slices (target <= 20 degrees).
+1. Phantoms: frame 0 of ``--realistic`` renders (25 dB), whose RV is drawn against the septum over 120-240
+   degrees (``stages.phantom.render.surroundings``, tapering to its ends); printed: the RV arc's two ends
+   and segment 1's start against 240 and 120 (target: within 15 degrees).
+2. Patients (``../shared/data``): ``elastomap run STACK --all-slices --workers 2`` (reused from ``--out``
+   when already run there), each slice's level and insertions, and over the mid slices where the RV was
+   found the spread (largest pairwise difference) of the arc's anterior ends and of segment 1's start
+   (target <= 20 degrees). The issue's check is on SC-HF-I-1; the rule was chosen there, and SC-HF-I-2 and
+   SC-HF-I-4 are the held-out check.
+3. Speed: SC-HF-I-1's 12 slices in a fresh folder with ``--workers 2`` (target <= 2 minutes on the 2-core
+   machine).
+4. Phantom stacks: ``elastomap phantom --stack 6 --seed S`` (base to apex, infarct at 45 +- 40 degrees; phase
+   contrast DICOM) run with its ``--infarct-mask``: the segments the infarct covers for the most part
+   (truth/segments.json) must have the highest stiffness medians and the lowest contractility medians of
+   all segments the infarct does not touch.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -19,11 +31,16 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+PATIENTS = ("sunnybrook_SC-HF-I-1", "sunnybrook_SC-HF-I-2", "sunnybrook_SC-HF-I-4")
 DRAWN_ENDS_DEG = (240.0, 120.0)  # anterior, inferior ends of the phantom's RV crescent (180 +- 60 degrees)
 
 
 def angle_error(a: float, b: float) -> float:
     return float(abs(np.degrees(np.angle(np.exp(1j * np.radians(a - b))))))
+
+
+def spread(angles: list[float]) -> float:
+    return max((angle_error(a, b) for a in angles for b in angles), default=0.0)
 
 
 def phantoms(seeds) -> bool:
@@ -35,7 +52,7 @@ def phantoms(seeds) -> bool:
     mesh = motion.mesh
     settings = RenderSettings(size=112, right_ventricle=True, fat=0.85, coil_shading=0.3, snr_db=25.0)
     worst = 0.0
-    print(f"{'seed':>5} {'anterior':>9} {'inferior':>9} {'errors (deg)':>14}")
+    print(f"{'seed':>5} {'arc anterior end':>17} {'arc inferior end':>17} {'segment 1 start':>16}   errors (deg)")
     for seed in seeds:
         study = render_frames(mesh.nodes, mesh.elements, mesh.boundary["endo"], mesh.boundary["epi"], motion.U, motion.V,
                               settings, rng=np.random.default_rng(seed))
@@ -44,10 +61,12 @@ def phantoms(seeds) -> bool:
             print(f"{seed:>5}  FAILED: no RV found")
             worst = float("inf")
             continue
-        errors = (angle_error(found.anterior_deg, DRAWN_ENDS_DEG[0]), angle_error(found.inferior_deg, DRAWN_ENDS_DEG[1]))
+        errors = (angle_error(found.anterior_end_deg, DRAWN_ENDS_DEG[0]), angle_error(found.inferior_deg, DRAWN_ENDS_DEG[1]),
+                  angle_error(found.anterior_deg, DRAWN_ENDS_DEG[0]))
         worst = max(worst, *errors)
-        print(f"{seed:>5} {found.anterior_deg:9.1f} {found.inferior_deg:9.1f} {errors[0]:7.1f} {errors[1]:6.1f}")
-    print(f"worst error {worst:.1f} deg (target <= 15)")
+        print(f"{seed:>5} {found.anterior_end_deg:17.1f} {found.inferior_deg:17.1f} {found.anterior_deg:16.1f}   "
+              + " / ".join(f"{e:.1f}" for e in errors))
+    print(f"phantoms: worst error {worst:.1f} deg (target <= 15)")
     return worst <= 15
 
 
@@ -59,33 +78,79 @@ def patient(name: str, out: Path) -> bool:
     if not stack.is_dir():
         print(f"no patient data at {stack}", file=sys.stderr)
         return False
-    start = time.perf_counter()
     rows = run_stack(stack, out, workers=2, log=None)
     record = write_aha(out)
-    seconds = time.perf_counter() - start
-    print(f"\n{name}: {sum(r['status'] == 'ok' for r in rows)} of {len(rows)} slices ok in {seconds:.0f} s "
-          f"(target <= 120 s for 12 slices)")
+    print(f"\n{name}: {sum(r['status'] == 'ok' for r in rows)} of {len(rows)} slices ok")
+    print(f"  {'slice':<9} {'level':<7} {'arc ends (ant / inf)':>21} {'segment 1':>10}  source")
     for s in record["slices"]:
-        print(f"  {s['slice']:<9} {s['level']:<7} anterior {s['anterior_insertion_deg']:6.1f}  ({s['insertion_source']})")
-    mid = [s["anterior_insertion_deg"] for s in record["slices"] if s["level"] == "mid" and s["insertion_source"] == "image"]
-    spread = max(angle_error(a, b) for a in mid for b in mid) if len(mid) > 1 else 0.0
-    print(f"mid slices' anterior insertions spread {spread:.0f} deg over {len(mid)} slices (target <= 20)")
-    print(f"segments filled: {sum(row['n_elements'] > 0 for row in record['segments'])} of 16")
-    return spread <= 20 and seconds <= 120
+        ends = (f"{s['rv_anterior_end_deg']:6.1f} / {s['inferior_insertion_deg']:6.1f}" if s["inferior_insertion_deg"]
+                is not None and s["rv_anterior_end_deg"] is not None else "")
+        print(f"  {s['slice']:<9} {s['level']:<7} {ends:>21} {s['anterior_insertion_deg']:10.1f}  {s['insertion_source']}")
+    mid = [s for s in record["slices"] if s["level"] == "mid" and s["insertion_source"] == "image"]
+    ends, starts = [s["rv_anterior_end_deg"] for s in mid], [s["anterior_insertion_deg"] for s in mid]
+    print(f"  mid slices with the RV found: {len(mid)}; spread of the arc's anterior ends {spread(ends):.0f} deg, "
+          f"of segment 1's start {spread(starts):.0f} deg (target <= 20)")
+    print(f"  segments filled: {sum(row['n_elements'] > 0 for row in record['segments'])} of 16")
+    return len(mid) > 1 and spread(starts) <= 20
+
+
+def stack_time(name: str, out: Path) -> bool:
+    from elastomap.pipeline.aha import write_aha
+    from elastomap.pipeline.batch import run_stack
+
+    shutil.rmtree(out, ignore_errors=True)
+    start = time.perf_counter()
+    rows = run_stack(ROOT.parent / "shared" / "data" / name / "dicom", out, workers=2, log=None)
+    write_aha(out)
+    seconds = time.perf_counter() - start
+    print(f"\nspeed: {name}'s {len(rows)} slices in {seconds:.0f} s with --workers 2, from a fresh folder "
+          "(target <= 120 s for 12 slices)")
+    return seconds <= 120
+
+
+def phantom_stack(out: Path, seed: int) -> bool:
+    from elastomap.pipeline.cli import main
+
+    study, result = out / f"phantom_stack_{seed}", out / f"phantom_stack_{seed}_result"
+    assert main(["phantom", str(study), "--stack", "6", "--seed", str(seed), "--force"]) == 0
+    code = main(["run", str(study / "dicom"), "--all-slices", "--infarct-mask", str(study / "infarct_mask.nii.gz"),
+                 "--out", str(result), "--workers", "2", "-q"])
+    truth = json.loads((study / "truth" / "segments.json").read_text())["infarct_fraction"]
+    record = json.loads((result / "aha" / "aha.json").read_text())
+    print(f"\nphantom stack (seed {seed}, exit {code}): segment, truth infarct fraction, found fraction, stiffness and "
+          "contractility medians")
+    for row in record["segments"]:
+        print(f"  {row['segment']:>2} {truth[str(row['segment'])]:5.2f} {row['infarct_fraction'] or 0:5.2f} "
+              f"{row['stiffness_median'] or float('nan'):8.1f} {row['contractility_median'] or float('nan'):8.2f}")
+    scar = [r for r in record["segments"] if truth[str(r["segment"])] >= 0.5]
+    remote = [r for r in record["segments"] if truth[str(r["segment"])] == 0]
+    stiff = min(r["stiffness_median"] for r in scar) > max(r["stiffness_median"] for r in remote)
+    weak = (max(r["contractility_median"] for r in scar) < min(r["contractility_median"] for r in remote)
+            if all(r["contractility_median"] is not None for r in scar + remote) else False)
+    print(f"  infarct segments {[r['segment'] for r in scar]}: stiffest of all untouched segments: {stiff}; "
+          f"least contractile: {weak}")
+    return code == 0 and stiff and weak
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[20, 21, 22, 23, 24, 25])
-    parser.add_argument("--patient", default="sunnybrook_SC-HF-I-1")
-    parser.add_argument("--no-patient", action="store_true", help="the phantoms only")
+    parser.add_argument("--no-patients", action="store_true", help="skip the patients' stacks and the timing")
+    parser.add_argument("--no-phantom-stack", action="store_true")
+    parser.add_argument("--stack-seeds", type=int, nargs="+", default=[30, 31, 32])
     parser.add_argument("--out", default="/tmp/elastomap_eval_aha")
     args = parser.parse_args()
-    ok = phantoms(args.seeds)
-    if not args.no_patient:
-        ok = patient(args.patient, Path(args.out) / args.patient) and ok
-    print(json.dumps({"targets_met": ok}))
-    return 0 if ok else 1
+    out = Path(args.out)
+    results = {"phantoms": phantoms(args.seeds)}
+    if not args.no_patients:
+        for name in PATIENTS:
+            results[name] = patient(name, out / name)
+        results["speed"] = stack_time(PATIENTS[0], out / "timed")
+    if not args.no_phantom_stack:
+        for seed in args.stack_seeds:
+            results[f"phantom_stack_seed_{seed}"] = phantom_stack(out, seed)
+    print(json.dumps({"targets_met": results}))
+    return 0 if all(results.values()) else 1
 
 
 if __name__ == "__main__":
