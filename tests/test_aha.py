@@ -83,12 +83,12 @@ def test_a_bright_crescent_against_the_wall_is_the_rv_and_a_thin_bright_band_is_
 
 
 @pytest.mark.slow
-def test_a_stack_run_writes_the_segments_table_the_bullseye_and_the_volumes_in_the_scanner_geometry(tmp_path):
+def test_batch_over_stacks_writes_every_studys_segment_table(tmp_path):
+    """``batch --all-slices`` gains each study's AHA table (``cohort_segments.csv``); the stack run itself, its
+    files and volumes are checked end to end in tests/test_phantom_stack.py."""
     import csv
-    import json
 
     import imageio.v3 as iio
-    import nibabel as nib
     import pydicom
 
     from elastomap.pipeline.cli import main
@@ -100,36 +100,15 @@ def test_a_stack_run_writes_the_segments_table_the_bullseye_and_the_volumes_in_t
     dicom = tmp_path / "dicom"
     dicom.mkdir()
     uid = pydicom.uid.generate_uid()
-    for k in range(3):  # three slices 8 mm apart, the phantom's frames in each
+    for k in range(2):  # two slices 8 mm apart, the phantom's frames in each
         for t, file in enumerate(sorted((study / "magnitude").glob("*.png"))):
             write_dicom(dicom / f"s{k}t{t}.dcm", iio.imread(file).astype(np.uint16), series_uid=uid,
                         instance=1 + t + 10 * k, trigger=20.0 + 40.0 * t, z=8.0 * k, spacing=(1.4, 1.4))
-    out = tmp_path / "out"
-    assert main(["run", str(dicom), "--all-slices", "--out", str(out), "--workers", "2", "-q"]) == 0
-    with open(out / "aha" / "segments.csv", newline="") as handle:
-        rows = list(csv.DictReader(handle))
-    assert [int(row["segment"]) for row in rows] == list(range(1, 17))
-    assert {"level", "stiffness_median", "stiffness_iqr", "contractility_median", "n_elements", "n_slices",
-            "poorly_identified"} <= set(rows[0])
-    record = json.loads((out / "aha" / "aha.json").read_text())
-    assert [s["level"] for s in record["slices"]] == ["apical", "mid", "basal"]  # equal cavities: the far end basal
-    assert all(s["insertion_source"] == "image" for s in record["slices"])  # the RV drawn beside the septum
-    assert all(float(row["stiffness_median"]) > 0 for row in rows)  # each level's slice fills its segments
-    assert (out / "aha" / "bullseye.png").stat().st_size > 10_000
-    # The stack's stiffness as one volume: slice k is slice-k's map, 8 mm apart along z.
-    volume = nib.load(out / "aha" / "stiffness_map.nii.gz")
-    assert volume.shape == (72, 72, 3)
-    np.testing.assert_allclose(volume.affine[:3, 2], [0.0, 0.0, 8.0], atol=1e-6)
-    for k in range(3):
-        own = np.load(out / f"slice-{k:02d}" / "report" / "stiffness_map.npy")
-        np.testing.assert_array_equal(np.nan_to_num(np.asarray(volume.dataobj)[:, :, k].T, nan=-1),
-                                      np.nan_to_num(own, nan=-1))
-    # batch --all-slices over the same stack gains each study's segment table.
     assert main(["batch", str(dicom), "--all-slices", "--out", str(tmp_path / "cohort"), "--workers", "2", "-q"]) == 0
     with open(tmp_path / "cohort" / "cohort_segments.csv", newline="") as handle:
         table = list(csv.DictReader(handle))
     assert [(row["study"], int(row["segment"])) for row in table] == [("dicom", n) for n in range(1, 17)]
-
+    assert {"level", "stiffness_median", "n_elements", "n_slices", "poorly_identified"} <= set(table[0])
 
 def test_levels_can_be_given_per_slice_index_and_bad_forms_say_the_expected_one():
     from elastomap.pipeline.aha import parse_levels

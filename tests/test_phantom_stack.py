@@ -70,6 +70,10 @@ def test_the_stack_run_finds_the_infarcts_segments_through_the_scanner_geometry(
     drew it, and the infarct's segments are the least contractile and stiffer than the remote wall's median.
     (That they are the stiffest of all, which one slice per level does not always give with tracked motion,
     is measured on six-slice stacks by ``scripts/eval_aha.py``.)"""
+    import csv
+
+    import nibabel as nib
+
     from elastomap.pipeline.cli import main
 
     study = tmp_path / "phantom"
@@ -88,3 +92,16 @@ def test_the_stack_run_finds_the_infarcts_segments_through_the_scanner_geometry(
     assert max(rows[n]["contractility_median"] for n in scar) < min(rows[n]["contractility_median"] for n in remote)
     assert min(rows[n]["stiffness_median"] for n in scar) > np.median([rows[n]["stiffness_median"] for n in remote])
     assert (out / "aha" / "bullseye.png").stat().st_size > 10_000
+    with open(out / "aha" / "segments.csv", newline="") as handle:
+        table = list(csv.DictReader(handle))
+    assert [int(row["segment"]) for row in table] == list(range(1, 17))
+    assert {"level", "stiffness_median", "stiffness_iqr", "contractility_median", "n_elements", "n_slices",
+            "poorly_identified", "infarct_fraction"} <= set(table[0])
+    # The stack's maps as one volume in the DICOM geometry: slice k is slice-k's map, 10 mm apart.
+    volume = nib.load(out / "aha" / "stiffness_map.nii.gz")
+    assert volume.shape == (112, 112, 3)
+    np.testing.assert_allclose(np.abs(volume.affine[:3, 2]), [0.0, 0.0, 10.0], atol=1e-6)
+    for k in range(3):
+        own = np.load(out / f"slice-{k:02d}" / "report" / "stiffness_map.npy")
+        np.testing.assert_array_equal(np.nan_to_num(np.asarray(volume.dataobj)[:, :, k].T, nan=-1),
+                                      np.nan_to_num(own, nan=-1))

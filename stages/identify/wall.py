@@ -12,6 +12,7 @@ import numpy as np
 
 from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.fem.mesh import Mesh
+from elastomap.stages.identify.output_error_scale import identify_static_output_gn
 from elastomap.stages.identify.settings import IdentificationResult
 from elastomap.stages.identify.static import StaticModel, identify_static, measured_rows, pressure_problem, rms_misfit
 from elastomap.stages.wall_settings import WallSettings
@@ -82,6 +83,21 @@ def data_warnings(U: np.ndarray, pixel_mm: float) -> list[str]:
     return warnings
 
 
+# Above this many elements LS on the output error runs matrix-free (``output_error_scale``): the dense path
+# forms dofs x Ne tangents and took 31 s at 384 elements and 168 s at 1,764, the matrix-free one 2.8 s and
+# 6.8 s with a higher auc on the tracked sample study (``python scripts/bench_wall_scale.py``); below it the
+# dense path keeps the documented figures.
+SCALE_ELEMENTS = 1000
+
+
+def identify_wall_problem(method: str, problem, settings: WallSettings, *, progress=None):
+    """``static.identify_static``, with LS on the output error matrix-free above ``SCALE_ELEMENTS`` elements
+    (its ``diagnostics["solver"]`` says so)."""
+    if method == "ls" and settings.ls_residual == "output" and problem.n_elements > SCALE_ELEMENTS:
+        return identify_static_output_gn(problem, settings, progress=progress)
+    return identify_static(method, problem, settings, progress=progress)
+
+
 def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, settings: dict, *,
                   pressure_is_nominal: bool = False, progress=None) -> WallIdentification:
     """Young's modulus per element of the wall from nodal displacement U (T, 2N) mm.
@@ -103,14 +119,14 @@ def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, se
         pressure_kpa = load_scale * np.asarray(pressure_kpa, dtype=np.float64)
     problem = pressure_problem(model, U, pressure_kpa)
     wall_settings = identifier_settings(settings)
-    result = identify_static(settings["method"], problem, wall_settings, progress=progress)
+    result = identify_wall_problem(settings["method"], problem, wall_settings, progress=progress)
     assumed, misfit = result.diagnostics.get("noise_std"), rms_misfit(problem, result.E)
     if assumed and np.isfinite(misfit) and misfit > MISFIT_LIMIT * assumed:
         # The model cannot come near the data at the noise it assumed (model error: plane strain, through-plane
         # motion, a nominal load's shape): identified again at the noise its own misfit shows (the
         # discrepancy principle), so that the prior, not the misfit, shapes what the data cannot decide.
-        result = identify_static(settings["method"], problem, replace(wall_settings, measurement_std=(misfit, 1.0)),
-                                 progress=progress)
+        result = identify_wall_problem(settings["method"], problem, replace(wall_settings, measurement_std=(misfit, 1.0)),
+                                       progress=progress)
         result.diagnostics.update(noise_std_assumed_first=assumed, misfit_first=misfit)
     median = float(np.median(result.E))
     if not median > 0 and not result.diagnostics.get("diverged"):

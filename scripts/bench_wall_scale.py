@@ -1,0 +1,108 @@
+"""The wall's identification at scale: the matrix-free Gauss-Newton-Krylov output error (sparse Matérn prior)
+beside today's dense paths, on the same meshes and data, in one run.
+
+    python scripts/bench_wall_scale.py [--sizes 3 1.5 1 0.5] [--dense-down-to 1.5] [--repeats 3] [--motion truth|tracked]
+
+The data: ``sample_data/phantom_default`` (20 frames of passive filling, its cavity pressure, a 3x stiffer
+inferolateral infarct), its reference wall meshed at each element size by the mesh stage, the motion sampled at
+the nodes (the phantom's truth with ``--motion truth``, the velocity tracker's by default). Per size: the
+elements, then per path the median wall time over ``--repeats`` runs (identification alone), the infarct's
+auc of the element moduli (by the mesh's regions: the infarct mask at the centroids), the ratio of the
+regions' medians (truth 3) and the at-scale path's conjugate-gradient iterations; then the fitted log-log
+slope of time against elements for the at-scale path. Dense paths: NPFSI (the pipeline's default) and the
+output-error LS with the dense Gaussian-kernel prior, run down to ``--dense-down-to`` mm (they grow as
+about Ne^2.6: 193 s at 1 mm for NPFSI).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "sample_data" / "phantom_default"
+
+
+def sampled(element_size: float, motion: str, work: Path):
+    """(mesh, U, pressure) of the sample study meshed at ``element_size`` mm, through the pipeline's stages."""
+    from elastomap.pipeline.run import run_pipeline
+    from elastomap.pipeline.stage_steps import load_mesh
+
+    out = work / f"h{element_size:g}-{motion}"
+    run_pipeline(SAMPLE, out, until="sample", element_size_mm=element_size, truth_motion=motion == "truth",
+                 use_mask=True, log=None)
+    mesh = load_mesh(out / "mesh" / "mesh.npz")
+    U = np.load(out / "sample" / "kinematics.npz")["U"]
+    pressure = np.array(json.loads((SAMPLE / "meta.json").read_text())["pressure_kpa"])
+    return mesh, U, pressure
+
+
+def scores(E: np.ndarray, infarct: np.ndarray) -> tuple[float, float]:
+    from elastomap.stages.report import roc_auc
+
+    return roc_auc(E, infarct), float(np.median(E[infarct]) / np.median(E[~infarct]))
+
+
+def run_path(name: str, problem, settings):
+    from elastomap.stages.identify.output_error_scale import identify_static_output_gn
+    from elastomap.stages.identify.static import identify_static
+
+    if name == "gauss-newton-krylov":
+        return identify_static_output_gn(problem, settings)
+    if name == "dense output-error LS":
+        return identify_static("ls", problem, replace(settings, ls_residual="output"))
+    return identify_static("npfsi", problem, settings)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=float, nargs="+", default=[3.0, 1.5, 1.0, 0.5])
+    parser.add_argument("--dense-down-to", type=float, default=1.5)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--motion", choices=("truth", "tracked"), default="tracked")
+    args = parser.parse_args()
+    from elastomap.pipeline.config import RUN_DEFAULTS
+    from elastomap.stages.fem.assembly import ElasticModel
+    from elastomap.stages.identify.static import pressure_problem
+    from elastomap.stages.identify.wall import MYOCARDIUM_DENSITY_KG_MM3, identifier_settings
+
+    settings = identifier_settings(dict(RUN_DEFAULTS))
+    print(f"sample study, {args.motion} motion; medians of {args.repeats} runs; machine: "
+          f"{__import__('platform').processor() or 'cpu'} x {__import__('os').cpu_count()}")
+    print(f"{'h mm':>5} {'elements':>8}  {'path':<24} {'seconds':>8} {'auc':>6} {'ratio':>6}  notes")
+    timings = []
+    with tempfile.TemporaryDirectory() as work:
+        for h in args.sizes:
+            mesh, U, pressure = sampled(h, args.motion, Path(work))
+            model = ElasticModel.build(mesh, nu=RUN_DEFAULTS["poisson"], density=MYOCARDIUM_DENSITY_KG_MM3)
+            problem = pressure_problem(model, U, pressure)
+            infarct = mesh.regions == 1
+            paths = ["gauss-newton-krylov"] + (["npfsi (dense)", "dense output-error LS"] if h >= args.dense_down_to else [])
+            for name in paths:
+                seconds, result = [], None
+                for _ in range(args.repeats if name == "gauss-newton-krylov" else 1):
+                    start = time.perf_counter()
+                    result = run_path(name, problem, settings)
+                    seconds.append(time.perf_counter() - start)
+                auc, ratio = scores(result.E, infarct)
+                note = (f"CG iterations {result.diagnostics.get('cg_iterations')}" if name == "gauss-newton-krylov"
+                        else "")
+                print(f"{h:5g} {mesh.n_elements:8d}  {name:<24} {statistics.median(seconds):8.2f} {auc:6.3f} {ratio:6.2f}  {note}",
+                      flush=True)
+                if name == "gauss-newton-krylov":
+                    timings.append((mesh.n_elements, statistics.median(seconds)))
+    if len(timings) > 1:
+        n, t = np.log(np.array(timings)).T
+        print(f"gauss-newton-krylov: log-log slope of time against elements {np.polyfit(n, t, 1)[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

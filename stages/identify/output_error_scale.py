@@ -1,0 +1,154 @@
+"""The wall's output-error criterion at scale: matrix-free Gauss-Newton-Krylov with a sparse prior.
+
+The criterion is ``static.identify_static_output_ls``'s,
+
+    J(theta) = sum_k r |y_k - h_k(theta)|^2 + (theta - theta0)^T Q (theta - theta0),
+
+with r = 1 / sigma_U^2 and Q the sparse Matérn precision of ``gmrf`` in place of the dense Gaussian-kernel
+one. The model displacement solves K(theta) h_k = R_k (``static.StaticModel``: the free body's rigid-free
+solution, or the interior with the contours prescribed), and its tangent needs no dense matrix: since
+K(theta) = sum_e theta_e K_e, dh_k/dtheta v = -K^-1 G(u_k) v with G(u) v = K(v) u sparse (``g_matrix``), and
+because the solution operator is symmetric (``StaticModel.solve``) the adjoint is H_k^T w = -G(u_k)^T K^-1 w.
+One Gauss-Newton iteration therefore costs one sparse factorisation of K(theta); the gradient one solve per
+load shape (one for a cavity pressure, whatever the number of frames: ``Linearisation``); each
+Hessian-vector product (sum_k r H_k^T H_k + Q) v two.
+The step solves that system, damped along the prior (Levenberg-Marquardt), by conjugate gradients
+preconditioned with Q (one sparse factorisation, the prior's own scale), the moduli projected onto their
+bounds.
+Nothing of size Ne x Ne or dofs x Ne is formed: the cost per iteration grows with the factor's fill and the
+conjugate-gradient iterations, not with Ne^2.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from elastomap.stages.identify.gmrf import matern_precision
+from elastomap.stages.identify.settings import IdentificationResult, check_estimate
+from elastomap.stages.identify.static import StaticModel, StaticProblem, displacement_noise_std, measured_rows
+from elastomap.stages.wall_settings import WallSettings
+
+CG_TOLERANCE = 1e-3      # relative residual of the Gauss-Newton system: a Newton-Krylov inexact step
+CG_MAX_ITERATIONS = 300
+DAMPING_START = 1.0      # Levenberg-Marquardt damping, in units of the prior's precision
+DAMPING_FLOOR = 1e-3
+DAMPING_TRIES = 12
+STEP_TOLERANCE = 1e-4    # stop when a step moves theta by less than this, relative
+
+
+class Linearisation:
+    """The model at one theta (Ne,): its displacements, the residuals and the tangent operators.
+
+    A free body's loads over the frames span few shapes (one for a cavity pressure: R_k = p_k R), so the
+    frames' displacements are h_k = sum_j C_kj b_j with b_j = K^-1 B_j for the load basis B (r, n_dofs) and
+    the frames' coefficients C (T, r) of an SVD of the loads: tangent and adjoint then cost r solves, not T.
+    With the contours prescribed (no load) each frame is its own component (C the identity).
+    """
+
+    def __init__(self, problem: StaticProblem, theta: np.ndarray, y: np.ndarray, r: float):
+        self.problem, self.r = problem, r
+        self.model = StaticModel(problem, theta)
+        frames = problem.frames
+        rows = self.model.rows
+        if problem.mode == "pressure":
+            C, singular, basis = np.linalg.svd(problem.loads[frames], full_matrices=False)
+            rank = int(np.count_nonzero(singular > 1e-12 * singular[0])) if singular[0] > 0 else 0
+            self.C = C[:, :rank]
+            B = self.model.solve((singular[:rank, None] * basis[:rank]).T)  # (n_dofs, r)
+        else:
+            self.C = np.eye(len(frames))
+            B = np.stack([self.model.displacement(int(k)) for k in frames], axis=1)  # (n_dofs, T)
+        self.G = [problem.model.g_matrix(B[:, j])[rows].tocsr() for j in range(B.shape[1])]  # each (m, Ne)
+        self.mixing = self.C.T @ self.C  # (r, r)
+        self.residual = y[frames].T - B[rows] @ self.C.T  # (m, T)
+        self.chi2 = r * float(np.sum(self.residual**2))
+
+    def _components(self, v: np.ndarray) -> np.ndarray:
+        """T_j v = -K^-1 G(b_j) v for every component, (m, r)."""
+        return -self.model.solve(np.column_stack([G @ v for G in self.G]))
+
+    def _adjoint(self, w: np.ndarray) -> np.ndarray:
+        """sum_j T_j^T w_j, (Ne,), for w (m, r): the solution operator is symmetric."""
+        solved = self.model.solve(w)
+        return -sum(G.T @ solved[:, j] for j, G in enumerate(self.G))
+
+    def tangent(self, v: np.ndarray) -> np.ndarray:
+        """H v stacked over the frames, (m, T)."""
+        return self._components(v) @ self.C.T
+
+    def gradient(self) -> np.ndarray:
+        """r sum_k H_k^T (y_k - h_k): minus half the data term's gradient."""
+        return self.r * self._adjoint(self.residual @ self.C)
+
+    def normal(self, v: np.ndarray) -> np.ndarray:
+        """r sum_k H_k^T H_k v: the Gauss-Newton matrix of the data term times v."""
+        return self.r * self._adjoint(self._components(v) @ self.mixing)
+
+
+def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *, prior: sp.spmatrix | None = None,
+                              progress=None) -> IdentificationResult:
+    """Output-error LS at scale (module docstring); ``prior`` the precision (Ne, Ne), by default the Matérn
+    one of ``settings.prior_length`` and ``settings.prior_std`` x theta0.
+
+    Levenberg-Marquardt on the Gauss-Newton system with the damping along the prior, (F + (1 + mu) Q) step =
+    g: a large mu is a short step towards the prior's shape, and the prior-preconditioned conjugate
+    gradients stay exact for the damped part. A step is taken when the objective falls by at least a quarter
+    of what the quadratic model predicts (mu shrinks), else mu grows and the step is solved again.
+    """
+    ne = problem.n_elements
+    sigma_u = displacement_noise_std(problem, settings)
+    r = 1.0 / sigma_u**2
+    theta0 = np.full(ne, float(settings.theta0))
+    Q = (matern_precision(problem.model.mesh, settings.prior_length, settings.prior_std * settings.theta0)
+         if prior is None else sp.csr_matrix(prior))
+    prior_factor = spla.splu(Q.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
+    y = measured_rows(problem)
+    theta = theta0.copy()
+    state = Linearisation(problem, theta, y, r)
+    objective = state.chi2 + float((theta - theta0) @ (Q @ (theta - theta0)))
+    history, cg_iterations, mu = [], [], DAMPING_START
+    diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u, "ls_residual": "output",
+                   "solver": "gauss-newton-krylov", "prior": "matern"}
+    for it in range(settings.max_iterations):
+        rhs = state.gradient() - Q @ (theta - theta0)  # minus half the objective's gradient
+        accepted = None
+        for _ in range(DAMPING_TRIES):
+            count = [0]
+            A = spla.LinearOperator((ne, ne), matvec=lambda v, mu=mu: state.normal(v) + (1.0 + mu) * (Q @ v),
+                                    dtype=np.float64)
+            M = spla.LinearOperator((ne, ne), matvec=lambda v, mu=mu: prior_factor.solve(v) / (1.0 + mu),
+                                    dtype=np.float64)
+            step, _ = spla.cg(A, rhs, rtol=CG_TOLERANCE, maxiter=CG_MAX_ITERATIONS, M=M,
+                              callback=lambda _: count.__setitem__(0, count[0] + 1))
+            cg_iterations.append(count[0])
+            candidate = np.clip(theta + step, lo, hi)
+            taken = candidate - theta
+            predicted = 2.0 * float(rhs @ taken) - float(taken @ (state.normal(taken) + Q @ taken))
+            trial = Linearisation(problem, candidate, y, r)
+            value = trial.chi2 + float((candidate - theta0) @ (Q @ (candidate - theta0)))
+            if predicted > 0 and objective - value >= 0.25 * predicted:
+                accepted = (candidate, trial, value)
+                mu = max(mu / 3.0, DAMPING_FLOOR) if objective - value >= 0.75 * predicted else mu
+                break
+            mu *= 4.0
+        if accepted is None:
+            break  # no decrease even along short, prior-shaped steps: converged
+        moved = np.linalg.norm(accepted[0] - theta)
+        theta, state, objective = accepted
+        history.append(theta.copy())
+        diagnostics["iterations"] = it + 1
+        if progress is not None:
+            progress(it + 1, settings.max_iterations)
+        if moved <= STEP_TOLERANCE * np.linalg.norm(theta):
+            break
+    reason = check_estimate(theta, int(problem.frames[-1]), 0)
+    m = len(state.residual)
+    diagnostics.update(diverged=bool(reason), reason=reason, cg_iterations=cg_iterations,
+                       chi2_per_measurement=state.chi2 / (len(problem.frames) * m),
+                       at_bounds=int(np.count_nonzero((theta <= lo) | (theta >= hi))))
+    history = np.array(history) if history else theta[None, :]
+    # No per-element std yet: a low-rank form of priors.error_std from 60 of 192 generalised eigenpairs
+    # underestimated the dense one by up to 47 % on the test ring (the data inform many directions weakly).
+    return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict())

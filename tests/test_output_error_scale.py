@@ -1,0 +1,109 @@
+"""The wall's output error at scale (``stages.identify.output_error_scale``) and its sparse Matérn prior
+(``stages.identify.gmrf``): the adjoint gradient against finite differences and the dense tangent, the
+Gauss-Newton products against the dense matrix, noise-free recovery, and the prior's variance and range."""
+import numpy as np
+import pytest
+import scipy.sparse.linalg as spla
+from scipy.special import kv
+
+from elastomap.stages.fem.mesh import Mesh, annulus_mesh
+from elastomap.stages.identify.gmrf import matern_precision
+from elastomap.stages.identify.output_error_scale import Linearisation, identify_static_output_gn
+from elastomap.stages.identify.static import StaticModel, measured_rows, pressure_problem
+from elastomap.stages.wall_settings import WallSettings
+from tests.test_identify_static import PRESSURE, pressurised_ring
+
+
+@pytest.fixture(scope="module")
+def ring():
+    return pressurised_ring(1)
+
+
+def test_the_adjoint_gradient_equals_finite_differences_and_the_dense_tangent(ring):
+    model, E, _, U = ring
+    rng = np.random.default_rng(1)
+    noisy = U + 0.002 * rng.normal(size=U.shape)
+    problem = pressure_problem(model, noisy, PRESSURE)
+    y, r = measured_rows(problem), 1.0 / 0.002**2
+    theta = 75.0 * (1 + 0.3 * rng.random(model.mesh.n_elements))
+    state = Linearisation(problem, theta, y, r)
+    gradient = state.gradient()  # r sum H^T (y - h) = -(1/2) d chi^2 / d theta
+    dense = sum(r * H.T @ (y[k] - h) for k in problem.frames for h, H in [StaticModel(problem, theta).predict(k)])
+    np.testing.assert_allclose(gradient, dense, rtol=1e-9, atol=1e-9 * np.abs(dense).max())
+    # Central differences of chi^2 along random directions, Richardson-extrapolated (error O(h^4)).
+    def central(v, h):
+        plus, minus = (Linearisation(problem, theta + s * h * v, y, r).chi2 for s in (1, -1))
+        return -(plus - minus) / (4 * h)
+
+    for _ in range(3):
+        v = rng.normal(size=theta.shape)
+        fd = (4 * central(v, 0.05) - central(v, 0.1)) / 3  # smaller steps drown in round-off
+        assert abs(fd - gradient @ v) <= 1e-7 * np.linalg.norm(gradient) * np.linalg.norm(v)  # relative to |g| |v|
+
+
+def test_the_gauss_newton_products_equal_the_dense_matrix(ring):
+    model, E, _, U = ring
+    problem = pressure_problem(model, U, PRESSURE)
+    y, r = measured_rows(problem), 2.0
+    theta = E * 1.1
+    state = Linearisation(problem, theta, y, r)
+    solver = StaticModel(problem, theta)
+    F = sum(r * H.T @ H for k in problem.frames for _, H in [solver.predict(k)])
+    v = np.random.default_rng(2).normal(size=theta.shape)
+    np.testing.assert_allclose(state.normal(v), F @ v, rtol=1e-9, atol=1e-9 * np.abs(F @ v).max())
+    # The tangent itself, frame by frame.
+    tangent = state.tangent(v)
+    for i, k in enumerate(problem.frames):
+        np.testing.assert_allclose(tangent[:, i], solver.predict(k)[1] @ v, rtol=1e-9, atol=1e-12)
+
+
+def test_noise_free_motion_gives_back_the_moduli(ring):
+    model, E, infarct, U = ring
+    problem = pressure_problem(model, U, PRESSURE)
+    settings = WallSettings(theta0=75.0, prior_std=1.0, prior_length=6.0, model_error=0.0, bounds=(0.05, 20.0),
+                            max_iterations=30)
+    result = identify_static_output_gn(problem, settings)
+    assert not result.diagnostics["diverged"]
+    # Noise-free, the data dominate a weak prior: every element within 5 %, the two regions within 1 %.
+    assert np.max(np.abs(result.E / E - 1)) < 0.05, np.max(np.abs(result.E / E - 1))
+    assert np.median(result.E[infarct]) == pytest.approx(225.0, rel=0.01)
+    assert np.median(result.E[~infarct]) == pytest.approx(75.0, rel=0.01)
+
+
+def test_the_matern_prior_has_the_asked_variance_and_falls_to_the_gaussian_kernels_level_at_its_range():
+    base = annulus_mesh(40.0, 90.0, 25, 200, center=(0.0, 0.0))  # a wide band: an interior far from the edges
+    mesh = Mesh(base.nodes, base.elements, {"endo": base.boundary["inner"], "epi": base.boundary["outer"]})
+    Q = matern_precision(mesh, 6.0, 2.0, normalise=False)
+    covariance_of = spla.splu(Q.tocsc())
+    centroids = mesh.centroids()
+    r = np.hypot(*centroids.T)
+    middle = np.flatnonzero(np.abs(r - 65.0) < 1.0)[0]
+    e = np.zeros(mesh.n_elements)
+    e[middle] = 1.0
+    column = covariance_of.solve(e)
+    assert column[middle] == pytest.approx(4.0, rel=0.2)  # the interior variance, std 2
+    d = np.linalg.norm(centroids - centroids[middle], axis=1)
+    kappa = np.sqrt(8.0) / 12.0
+    for distance in (3.0, 6.0, 12.0):
+        near = np.abs(d - distance) < 0.6
+        matern = kappa * distance * kv(1, kappa * distance)
+        assert np.median(column[near]) / column[middle] == pytest.approx(matern, abs=0.06), distance
+    assert kappa * 12.0 * kv(1, kappa * 12.0) == pytest.approx(np.exp(-2), abs=0.01)  # rho = 2 length
+    # Normalised, the mean variance over the elements is the one asked (up to the probes' scatter).
+    small = pressurised_ring(1)[0].mesh
+    Qn = matern_precision(small, 6.0, 2.0)
+    variances = np.diag(np.linalg.inv(Qn.toarray()))
+    assert variances.mean() == pytest.approx(4.0, rel=0.15)
+
+
+
+def test_ls_on_the_output_error_runs_matrix_free_above_the_size_where_the_dense_path_is_slow(ring, monkeypatch):
+    from elastomap.stages.identify import wall
+
+    model, E, _, U = ring
+    problem = pressure_problem(model, U, PRESSURE)
+    settings = WallSettings(theta0=75.0, ls_residual="output", max_iterations=3)
+    assert "solver" not in wall.identify_wall_problem("ls", problem, settings).diagnostics  # 192 elements: dense
+    monkeypatch.setattr(wall, "SCALE_ELEMENTS", 100)
+    assert wall.identify_wall_problem("ls", problem, settings).diagnostics["solver"] == "gauss-newton-krylov"
+    assert "solver" not in wall.identify_wall_problem("npfsi", problem, settings).diagnostics  # the filters stay dense
