@@ -58,6 +58,17 @@ LEVEL_POINTS_PER_DECADE = 4  # of the level grid over the bounds, before the gol
 LEVEL_TOLERANCE = 1e-3  # relative, of the golden-section search for the level
 
 
+def record_iteration(history: list, diagnostics: dict, theta: np.ndarray, moved: float, iteration: int,
+                     max_iterations: int, progress=None) -> bool:
+    """Book one accepted iterate of a least-squares loop (its history, ``diagnostics["iterations"]``, the
+    progress callback); whether it moved theta by at most ``STEP_TOLERANCE`` of its norm (converged)."""
+    history.append(theta.copy())
+    diagnostics["iterations"] = iteration + 1
+    if progress is not None:
+        progress(iteration + 1, max_iterations)
+    return moved <= STEP_TOLERANCE * np.linalg.norm(theta)
+
+
 def equation_error_normal_equations(
     form: DiscreteForm, theta: np.ndarray, sigma_b: float, settings: IdentifierSettings, *, sensitivities: bool = True
 ):

@@ -25,6 +25,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from elastomap.stages.identify.gmrf import matern_precision
+from elastomap.stages.identify.ls_regularised import record_iteration
 from elastomap.stages.identify.settings import IdentificationResult, check_estimate
 from elastomap.stages.identify.static import StaticModel, StaticProblem, displacement_noise_std, measured_rows
 from elastomap.stages.wall_settings import WallSettings
@@ -34,7 +35,6 @@ CG_MAX_ITERATIONS = 300
 DAMPING_START = 1.0      # Levenberg-Marquardt damping, in units of the prior's precision
 DAMPING_FLOOR = 1e-3
 DAMPING_TRIES = 12
-STEP_TOLERANCE = 1e-4    # stop when a step moves theta by less than this, relative
 
 
 class Linearisation:
@@ -137,11 +137,7 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
             break  # no decrease even along short, prior-shaped steps: converged
         moved = np.linalg.norm(accepted[0] - theta)
         theta, state, objective = accepted
-        history.append(theta.copy())
-        diagnostics["iterations"] = it + 1
-        if progress is not None:
-            progress(it + 1, settings.max_iterations)
-        if moved <= STEP_TOLERANCE * np.linalg.norm(theta):
+        if record_iteration(history, diagnostics, theta, moved, it, settings.max_iterations, progress):
             break
     reason = check_estimate(theta, int(problem.frames[-1]), 0)
     m = len(state.residual)

@@ -57,7 +57,7 @@ from elastomap.stages.fem.assembly import ElasticModel, pressure_load
 from elastomap.stages.fem.mesh import boundary_edges, edges_within
 from elastomap.stages.identify.filtering import Diverged, PassStart, existence_failure, filter_passes
 from elastomap.stages.identify.linalg import ExistenceError, pseudo_inverse
-from elastomap.stages.identify.ls_regularised import DAMPING_START, STEP_TOLERANCE, damped_step
+from elastomap.stages.identify.ls_regularised import DAMPING_START, damped_step, record_iteration
 from elastomap.stages.identify.priors import error_std
 from elastomap.stages.identify.problem import estimate_noise_std
 from elastomap.stages.identify.settings import IdentificationResult, PriorChoice, check_estimate
@@ -403,11 +403,7 @@ def identify_static_output_ls(problem: StaticProblem, settings: WallSettings, *,
         moved = np.linalg.norm(candidate - theta)
         theta = candidate
         F, g, chi2 = _output_misfit(problem, theta, y, r_inv, tangent=True)
-        history.append(theta.copy())
-        diagnostics["iterations"] = it + 1
-        if progress is not None:
-            progress(it + 1, settings.max_iterations)
-        if moved <= STEP_TOLERANCE * np.linalg.norm(theta):
+        if record_iteration(history, diagnostics, theta, moved, it, settings.max_iterations, progress):
             break
     reason = check_estimate(theta, int(problem.frames[-1]), 0)
     diagnostics.update(diverged=bool(reason), reason=reason, chi2_per_measurement=chi2 / (len(problem.frames) * len(y[0])))
