@@ -124,8 +124,9 @@ def _summary(values: list, stds: list) -> tuple:
 def write_aha(out: Path, *, rv_insertion_deg: float | None = None, levels: dict[int, str] | None = None,
               log=None) -> dict | None:
     """``out/aha/`` from the ``out/slice-KK/`` folders of a stack run; None (and nothing written) when no
-    slice has a map. Slices whose insertion is not found take the median of the others' (or, where no
-    slice shows the RV, the radiological display's, ``DEFAULT_ANTERIOR_INSERTION_DEG``, with a warning).
+    slice has a map. Slices whose insertion is not found, or lies more than ``MAX_INSERTION_SPREAD_DEG`` from
+    the stack's medoid, take the circular mean of the others' (or, where no slice shows the RV, the
+    radiological display's, ``DEFAULT_ANTERIOR_INSERTION_DEG``, with a warning).
     ``levels`` (``parse_levels``) gives the slices' levels instead of their positions; a mapped slice it
     leaves out is left out of the segments."""
     say = log or (lambda line: None)
@@ -137,8 +138,8 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, levels: dict[
         records = [r for r in records if int(r["folder"].name[6:]) in levels]
     if not records:
         return None
-    levels = (levels_of([r["position_mm"] for r in records], [r["cavity_mm2"] for r in records]) if levels is None
-              else [levels[int(r["folder"].name[6:])] for r in records])
+    slice_levels = (levels_of([r["position_mm"] for r in records], [r["cavity_mm2"] for r in records])
+                    if levels is None else [levels[int(r["folder"].name[6:])] for r in records])
     insertions = [insertion_of(r, rv_insertion_deg) for r in records]
     found = [i for i in insertions if i is not None]
     if found:  # a slice without its own, or with an outlying one, takes the others' circular mean and majority sense
@@ -158,7 +159,7 @@ def write_aha(out: Path, *, rv_insertion_deg: float | None = None, levels: dict[
     pooled = {number: {"E": [], "E_std": [], "a": [], "a_std": [], "infarct": [], "slices": set()}
               for number in SEGMENT_NAMES}
     per_slice = []
-    for record, level, insertion in zip(records, levels, insertions):
+    for record, level, insertion in zip(records, slice_levels, insertions):
         insertion = insertion or fallback
         numbers = segment_of(record["angles"], level, insertion.anterior_deg, insertion.septum_sense)
         per_slice.append({"slice": record["folder"].name, "position_mm": record["position_mm"], "level": level,

@@ -182,13 +182,13 @@ def check_destination(out: Path, *, force: bool) -> None:
                          "nothing else there is touched)")
 
 
-def install(tmp: Path, out: Path) -> None:
+def install(tmp: Path, out: Path, entries: tuple = STUDY_ENTRIES) -> None:
     """Move the finished study from ``tmp`` to ``out``: all at once if ``out`` is new, else entry by entry,
-    replacing only the study's own entries (a user's notes beside them stay)."""
+    replacing only the study's own ``entries`` (a user's notes beside them stay)."""
     if not out.exists():
         tmp.rename(out)
         return
-    for entry in STUDY_ENTRIES:
+    for entry in entries:
         target = out / entry
         if target.is_dir() and not target.is_symlink():
             shutil.rmtree(target)

@@ -38,6 +38,8 @@ APICAL_CAVITY_FRACTION = 0.55
 BASAL_WALL_MM, APICAL_WALL_MM = 10.0, 8.0
 DRAWN_ANTERIOR_INSERTION_DEG = 240.0  # render.surroundings: the RV over 180 +- 60 degrees
 STACK_DESCRIPTION = "elastomap synthetic short-axis stack"
+# What a stack consists of: the only entries an existing folder has replaced (with --force, or when it is a stack).
+STACK_ENTRIES = ("dicom", "cine.nii.gz", "infarct_mask.nii.gz", "truth", "preview.png")
 
 
 def stack_radii(slices: int) -> list[tuple[float, float]]:
@@ -81,7 +83,7 @@ def make_phantom_stack(out: str | Path, *, slices: int = 6, seed: int = 0, force
     from ``stack_radii``, seeds ``seed + k``) and write the stack (module docstring); returns the truth."""
     import nibabel as nib
 
-    from elastomap.pipeline.phantom import render_phantom
+    from elastomap.pipeline.phantom import install, render_phantom
 
     if slices < 1:
         raise ValueError(f"--stack needs at least one slice, got {slices}")
@@ -90,7 +92,8 @@ def make_phantom_stack(out: str | Path, *, slices: int = 6, seed: int = 0, force
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force and not _is_stack(out):
         raise ValueError(f"{out} exists and is not a phantom stack written by elastomap: choose a new folder, or add "
-                         "--force")
+                         f"--force to write the stack's files into it ({', '.join(STACK_ENTRIES)} are replaced, nothing "
+                         "else there is touched)")
     levels = stack_levels(slices)
     renders = []
     for k, (endo, epi) in enumerate(stack_radii(slices)):
@@ -127,9 +130,7 @@ def make_phantom_stack(out: str | Path, *, slices: int = 6, seed: int = 0, force
         (tmp / "truth" / "slices.json").write_text(json.dumps(
             [{"slice": k, "level": level, **r.params} for k, (level, r) in enumerate(zip(levels, renders))], indent=2))
         write_stack_preview(tmp / "preview.png", renders, levels, spacing)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
+        install(tmp, out, STACK_ENTRIES)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -61,6 +61,12 @@ def test_a_stack_refuses_radii_and_a_foreign_folder(tmp_path):
     (tmp_path / "mine" / "notes.txt").write_text("keep")
     with pytest.raises(ValueError, match="not a phantom stack"):
         make_phantom_stack(tmp_path / "mine", slices=2)
+    # With --force only the stack's own entries are written there: the user's file stays.
+    make_phantom_stack(tmp_path / "mine", slices=1, size=72, spacing=1.4, frames=4, force=True)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+    assert (tmp_path / "mine" / "cine.nii.gz").exists() and (tmp_path / "mine" / "dicom").is_dir()
+    make_phantom_stack(tmp_path / "mine", slices=1, size=72, spacing=1.4, frames=4)  # now ours: rewritten freely
+    assert (tmp_path / "mine" / "notes.txt").exists()
 
 
 @pytest.mark.slow
