@@ -1,15 +1,16 @@
-"""The wall's identification at scale: the matrix-free Gauss-Newton-Krylov output error (sparse Matérn prior)
-beside today's dense paths, on the same meshes and data, in one run.
+"""The wall's identification at scale: the matrix-free NPFSI and Gauss-Newton-Krylov output error (sparse Matérn
+prior) beside today's dense paths, on the same meshes and data, in one run.
 
-    python scripts/bench_wall_scale.py [--sizes 3 1.5 1 0.5] [--dense-down-to 1.5] [--repeats 3] [--motion truth|tracked]
+    python scripts/bench_wall_scale.py [--sizes 3 1.5 1 0.5] [--dense-down-to 1.5] [--filter-down-to 1] [--repeats 3]
+                                       [--motion truth|tracked]
 
 The data: ``sample_data/phantom_default`` (20 frames of passive filling, its cavity pressure, a 3x stiffer
 inferolateral infarct), its reference wall meshed at each element size by the mesh stage, the motion sampled at
 the nodes (the phantom's truth with ``--motion truth``, the velocity tracker's by default). Per size: the
 elements, then per path the median wall time over ``--repeats`` runs (identification alone), the infarct's
 auc of the element moduli (by the mesh's regions: the infarct mask at the centroids), the ratio of the
-regions' medians (truth 3) and the at-scale path's conjugate-gradient iterations; then the fitted log-log
-slope of time against elements for the at-scale path. Dense paths: NPFSI (the pipeline's default) and the
+regions' medians (truth 3) and the matrix-free paths' conjugate-gradient iterations; then each path's fitted
+log-log slope of time against elements. Dense paths: NPFSI (the pipeline's default) and the
 output-error LS with the dense Gaussian-kernel prior, run down to ``--dense-down-to`` mm (they grow as
 about Ne^2.6: 193 s at 1 mm for NPFSI).
 """
@@ -51,11 +52,13 @@ def scores(E: np.ndarray, infarct: np.ndarray) -> tuple[float, float]:
 
 
 def run_path(name: str, problem, settings):
-    from elastomap.stages.identify.output_error_scale import identify_static_output_gn
+    from elastomap.stages.identify.output_error_scale import identify_static_filter_matrix_free, identify_static_output_gn
     from elastomap.stages.identify.static import identify_static
 
     if name == "gauss-newton-krylov":
         return identify_static_output_gn(problem, settings)
+    if name == "npfsi (matrix-free)":
+        return identify_static_filter_matrix_free("npfsi", problem, settings)
     if name == "dense output-error LS":
         return identify_static("ls", problem, replace(settings, ls_residual="output"))
     return identify_static("npfsi", problem, settings)
@@ -65,6 +68,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=float, nargs="+", default=[3.0, 1.5, 1.0, 0.5])
     parser.add_argument("--dense-down-to", type=float, default=1.5)
+    parser.add_argument("--filter-down-to", type=float, default=1.0, help="the matrix-free NPFSI down to this size")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--motion", choices=("truth", "tracked"), default="tracked")
     args = parser.parse_args()
@@ -77,30 +81,31 @@ def main() -> int:
     print(f"sample study, {args.motion} motion; medians of {args.repeats} runs; machine: "
           f"{__import__('platform').processor() or 'cpu'} x {__import__('os').cpu_count()}")
     print(f"{'h mm':>5} {'elements':>8}  {'path':<24} {'seconds':>8} {'auc':>6} {'ratio':>6}  notes")
-    timings = []
+    timings: dict[str, list] = {}
     with tempfile.TemporaryDirectory() as work:
         for h in args.sizes:
             mesh, U, pressure = sampled(h, args.motion, Path(work))
             model = ElasticModel.build(mesh, nu=RUN_DEFAULTS["poisson"], density=MYOCARDIUM_DENSITY_KG_MM3)
             problem = pressure_problem(model, U, pressure)
             infarct = mesh.regions == 1
-            paths = ["gauss-newton-krylov"] + (["npfsi (dense)", "dense output-error LS"] if h >= args.dense_down_to else [])
+            paths = (["npfsi (matrix-free)"] if h >= args.filter_down_to else []) + ["gauss-newton-krylov"] + (
+                ["npfsi (dense)", "dense output-error LS"] if h >= args.dense_down_to else [])
             for name in paths:
                 seconds, result = [], None
-                for _ in range(args.repeats if name == "gauss-newton-krylov" else 1):
+                for _ in range(args.repeats if name in ("gauss-newton-krylov", "npfsi (matrix-free)") else 1):
                     start = time.perf_counter()
                     result = run_path(name, problem, settings)
                     seconds.append(time.perf_counter() - start)
                 auc, ratio = scores(result.E, infarct)
-                note = (f"CG iterations {result.diagnostics.get('cg_iterations')}" if name == "gauss-newton-krylov"
-                        else "")
+                iterations = result.diagnostics.get("cg_iterations")
+                note = f"CG iterations {min(iterations)}-{max(iterations)}" if iterations else ""
                 print(f"{h:5g} {mesh.n_elements:8d}  {name:<24} {statistics.median(seconds):8.2f} {auc:6.3f} {ratio:6.2f}  {note}",
                       flush=True)
-                if name == "gauss-newton-krylov":
-                    timings.append((mesh.n_elements, statistics.median(seconds)))
-    if len(timings) > 1:
-        n, t = np.log(np.array(timings)).T
-        print(f"gauss-newton-krylov: log-log slope of time against elements {np.polyfit(n, t, 1)[0]:.2f}")
+                timings.setdefault(name, []).append((mesh.n_elements, statistics.median(seconds)))
+    for name, points in timings.items():
+        if len(points) > 1:
+            n, t = np.log(np.array(points)).T
+            print(f"{name}: log-log slope of time against elements {np.polyfit(n, t, 1)[0]:.2f}")
     return 0
 
 

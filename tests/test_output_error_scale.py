@@ -97,7 +97,7 @@ def test_the_matern_prior_has_the_asked_variance_and_falls_to_the_gaussian_kerne
 
 
 
-def test_ls_on_the_output_error_runs_matrix_free_above_the_size_where_the_dense_path_is_slow(ring, monkeypatch):
+def test_the_wall_runs_matrix_free_above_the_size_where_the_dense_paths_are_slow(ring, monkeypatch):
     from elastomap.stages.identify import wall
 
     model, E, _, U = ring
@@ -106,4 +106,44 @@ def test_ls_on_the_output_error_runs_matrix_free_above_the_size_where_the_dense_
     assert "solver" not in wall.identify_wall_problem("ls", problem, settings).diagnostics  # 192 elements: dense
     monkeypatch.setattr(wall, "SCALE_ELEMENTS", 100)
     assert wall.identify_wall_problem("ls", problem, settings).diagnostics["solver"] == "gauss-newton-krylov"
-    assert "solver" not in wall.identify_wall_problem("npfsi", problem, settings).diagnostics  # the filters stay dense
+    assert wall.identify_wall_problem("npfsi", problem, settings).diagnostics["solver"] == "matrix-free filter"
+    assert wall.identify_wall_problem("ekf", problem, settings).diagnostics["solver"] == "matrix-free filter"
+    # Settings the matrix-free filter does not follow keep the dense one.
+    iterated = WallSettings(theta0=75.0, update_iterations=2)
+    assert "solver" not in wall.identify_wall_problem("npfsi", problem, iterated).diagnostics
+
+
+@pytest.mark.parametrize("method", ["npfsi", "ekf"])
+def test_the_matrix_free_filter_with_a_linearisation_per_frame_is_the_dense_filter(ring, monkeypatch, method):
+    """A second implementation: with every frame's information kept at its own estimate (growth 1) the
+    matrix-free update is the dense information filter's (``static._filter``) on the same prior."""
+    from elastomap.stages.identify import static
+    from elastomap.stages.identify.output_error_scale import identify_static_filter_matrix_free
+
+    model, E, _, U = ring
+    noisy = U + 0.003 * np.random.default_rng(7).normal(size=U.shape)
+    problem = pressure_problem(model, noisy, PRESSURE)
+    settings = WallSettings(theta0=75.0, prior_length=6.0)
+    Q = matern_precision(model.mesh, 6.0, settings.prior_std * settings.theta0)
+    monkeypatch.setattr(static, "spatial_prior_precision",
+                        lambda c, length, nugget=0.05: Q.toarray() * (settings.prior_std * settings.theta0) ** 2)
+    monkeypatch.setattr("elastomap.stages.identify.output_error_scale.FILTER_CG_TOLERANCE", 1e-10)
+    dense = static.identify_static(method, problem, settings)
+    free = identify_static_filter_matrix_free(method, problem, settings, prior=Q, growth=1)
+    np.testing.assert_allclose(free.history, dense.history, rtol=1e-6)
+
+
+def test_the_blocked_matrix_free_filter_finds_the_infarct_as_the_dense_filter_does(ring):
+    from elastomap.stages.identify.output_error_scale import frame_blocks, identify_static_filter_matrix_free
+    from elastomap.stages.identify.static import identify_static
+    from elastomap.stages.report import roc_auc
+
+    assert [list(b) for b in frame_blocks(7)] == [[0], [1, 2], [3, 4, 5, 6]]
+    model, E, infarct, U = ring
+    problem, settings = pressure_problem(model, U, PRESSURE), WallSettings(theta0=75.0, prior_length=6.0)
+    free, dense = (identify_static_filter_matrix_free("npfsi", problem, settings),
+                   identify_static("npfsi", problem, settings))
+    ratio = [np.median(r.E[infarct]) / np.median(r.E[~infarct]) for r in (free, dense)]
+    # One pass over four frames leaves both filters short of the true 3 (2.21 and 2.14), by the same amount.
+    assert roc_auc(free.E, infarct) > 0.99 and roc_auc(dense.E, infarct) > 0.99
+    assert ratio[0] == pytest.approx(ratio[1], abs=0.2) and ratio[0] > 2.0

@@ -31,6 +31,9 @@ from elastomap.stages.identify.static import StaticModel, StaticProblem, displac
 from elastomap.stages.wall_settings import WallSettings
 
 CG_TOLERANCE = 1e-3      # relative residual of the Gauss-Newton system: a Newton-Krylov inexact step
+# The filter's per-frame update is one linearised step; solved to 1e-2 its map is the one of 1e-3 (sample study
+# at 1.5 mm, tracked: auc 0.9966 both, ratio 2.94 both) in two thirds of the iterations.
+FILTER_CG_TOLERANCE = 1e-2
 CG_MAX_ITERATIONS = 300
 DAMPING_START = 1.0      # Levenberg-Marquardt damping, in units of the prior's precision
 DAMPING_FLOOR = 1e-3
@@ -86,6 +89,15 @@ class Linearisation:
         return self.r * self._adjoint(self._components(v) @ self.mixing)
 
 
+def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matrix:
+    """The moduli's prior precision at scale: the Matérn one of ``settings.prior_length`` (mm) and std
+    ``prior_std`` x theta0, or, for a length of 0 (the paper's independent elements), its diagonal."""
+    std = settings.prior_std * settings.theta0
+    if settings.prior_length <= 0:
+        return sp.identity(problem.n_elements, format="csr") / std**2
+    return matern_precision(problem.model.mesh, settings.prior_length, std)
+
+
 def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *, prior: sp.spmatrix | None = None,
                               progress=None) -> IdentificationResult:
     """Output-error LS at scale (module docstring); ``prior`` the precision (Ne, Ne), by default the Matérn
@@ -100,8 +112,7 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
     sigma_u = displacement_noise_std(problem, settings)
     r = 1.0 / sigma_u**2
     theta0 = np.full(ne, float(settings.theta0))
-    Q = (matern_precision(problem.model.mesh, settings.prior_length, settings.prior_std * settings.theta0)
-         if prior is None else sp.csr_matrix(prior))
+    Q = sparse_prior(problem, settings) if prior is None else sp.csr_matrix(prior)
     prior_factor = spla.splu(Q.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     y = measured_rows(problem)
@@ -148,3 +159,58 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
     # No per-element std yet: a low-rank form of priors.error_std from 60 of 192 generalised eigenpairs
     # underestimated the dense one by up to 47 % on the test ring (the data inform many directions weakly).
     return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict())
+
+
+def frame_blocks(count: int, growth: int = 2) -> list[range]:
+    """Consecutive blocks of ``count`` frames growing ``growth``-fold in length (1, 2, 4, ...; 1: a block per
+    frame): the frames whose information the matrix-free filter keeps at one linearisation."""
+    blocks, start, size = [], 0, 1
+    while start < count:
+        blocks.append(range(start, min(count, start + size)))
+        start, size = start + size, growth * size
+    return blocks
+
+
+def identify_static_filter_matrix_free(method: str, problem: StaticProblem, settings: WallSettings, *,
+                                       prior: sp.spmatrix | None = None, growth: int = 2,
+                                       progress=None) -> IdentificationResult:
+    """EKF / NPFSI in information form (``static._filter``) without the dense Ne x Ne information: frame by
+    frame, theta_k = theta_{k-1} + Lambda_k^-1 r H_k^T (y_k - h_k) with Lambda_k = Q + g r sum_{j<=k} H_j^T H_j
+    (g = 1 - 1/gamma^2 for NPFSI's information form, 1 for the EKF), applied through the load components and
+    solved by prior-preconditioned conjugate gradients. The dense filter keeps each H_j at its own frame's
+    estimate (``growth`` 1 reproduces it); here the frames' information is kept in blocks growing in length
+    (``frame_blocks``), each re-linearised at the estimate while it fills and frozen at its last frame's, so
+    that a product costs two solves per block (about log of the frames)."""
+    ne = problem.n_elements
+    sigma_u = displacement_noise_std(problem, settings)
+    r = 1.0 / (sigma_u**2 * (1.0 + settings.process_std**2))
+    gain = 1.0 - settings.error_weight / settings.gamma**2 if method == "npfsi" else 1.0
+    theta0 = np.full(ne, float(settings.theta0))
+    Q = sparse_prior(problem, settings) if prior is None else sp.csr_matrix(prior)
+    prior_factor = spla.splu(Q.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    M = spla.LinearOperator((ne, ne), matvec=prior_factor.solve, dtype=np.float64)
+    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
+    y = measured_rows(problem)
+    theta, history, cg_iterations, frozen = theta0.copy(), [], [], []
+    for block in frame_blocks(len(problem.frames), growth):
+        for i in block:
+            state = Linearisation(problem, theta, y, r)
+            seen = state.C[block.start: i + 1]
+            kept = frozen + [(state, seen.T @ seen)]
+            rhs = r * state._adjoint(state.residual[:, i:i + 1] * state.C[i][None, :])
+            A = spla.LinearOperator((ne, ne), dtype=np.float64, matvec=lambda v, kept=kept: Q @ v + gain * r * sum(
+                lin._adjoint(lin._components(v) @ mixing) for lin, mixing in kept))
+            count = [0]
+            step, _ = spla.cg(A, rhs, rtol=FILTER_CG_TOLERANCE, maxiter=CG_MAX_ITERATIONS, M=M,
+                              callback=lambda _: count.__setitem__(0, count[0] + 1))
+            cg_iterations.append(count[0])
+            theta = np.clip(theta + step, lo, hi)
+            history.append(theta.copy())
+            if progress is not None:
+                progress(i + 1, len(problem.frames))
+        frozen.append(kept[-1])
+    reason = check_estimate(theta, int(problem.frames[-1]), 0)
+    diagnostics = {"diverged": bool(reason), "reason": reason, "noise_std": sigma_u, "solver": "matrix-free filter",
+                   "prior": "matern", "cg_iterations": cg_iterations,
+                   "at_bounds": int(np.count_nonzero((theta <= lo) | (theta >= hi)))}
+    return IdentificationResult(method, theta, np.array(history), diagnostics, settings.to_dict())

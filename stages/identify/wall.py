@@ -12,7 +12,7 @@ import numpy as np
 
 from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.fem.mesh import Mesh
-from elastomap.stages.identify.output_error_scale import identify_static_output_gn
+from elastomap.stages.identify.output_error_scale import identify_static_filter_matrix_free, identify_static_output_gn
 from elastomap.stages.identify.settings import IdentificationResult
 from elastomap.stages.identify.static import StaticModel, identify_static, measured_rows, pressure_problem, rms_misfit
 from elastomap.stages.wall_settings import WallSettings
@@ -83,18 +83,24 @@ def data_warnings(U: np.ndarray, pixel_mm: float) -> list[str]:
     return warnings
 
 
-# Above this many elements LS on the output error runs matrix-free (``output_error_scale``): the dense path
-# forms dofs x Ne tangents and took 31 s at 384 elements and 168 s at 1,764, the matrix-free one 2.8 s and
-# 6.8 s with a higher auc on the tracked sample study (``python scripts/bench_wall_scale.py``); below it the
-# dense path keeps the documented figures.
+# Above this many elements the wall's identifiers run matrix-free (``output_error_scale``): the dense paths form
+# dofs x Ne tangents and an Ne x Ne information, O(Ne^2.6) (NPFSI 3.6 s at 960 elements, 24 s at 1,764, 193 s
+# at 3,800); the matrix-free filter wins from about 1,000 (``python scripts/bench_wall_scale.py``). Below it the
+# dense paths keep the documented figures.
 SCALE_ELEMENTS = 1000
 
 
 def identify_wall_problem(method: str, problem, settings: WallSettings, *, progress=None):
-    """``static.identify_static``, with LS on the output error matrix-free above ``SCALE_ELEMENTS`` elements
-    (its ``diagnostics["solver"]`` says so)."""
-    if method == "ls" and settings.ls_residual == "output" and problem.n_elements > SCALE_ELEMENTS:
-        return identify_static_output_gn(problem, settings, progress=progress)
+    """``static.identify_static``, matrix-free above ``SCALE_ELEMENTS`` elements (``output_error_scale``; its
+    ``diagnostics["solver"]`` says so): LS on the output error, and the EKF and NPFSI in their plain form
+    (one pass, one linearisation per update, NPFSI's information form) which the matrix-free filter follows."""
+    if problem.n_elements > SCALE_ELEMENTS:
+        if method == "ls" and settings.ls_residual == "output":
+            return identify_static_output_gn(problem, settings, progress=progress)
+        plain = settings.passes in (None, 1) and settings.update_iterations == 1 and (
+            method == "ekf" or settings.q_form == "information")
+        if method in ("ekf", "npfsi") and plain:
+            return identify_static_filter_matrix_free(method, problem, settings, progress=progress)
     return identify_static(method, problem, settings, progress=progress)
 
 
