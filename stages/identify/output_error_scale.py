@@ -1,6 +1,8 @@
-"""The wall's output-error criterion at scale: matrix-free Gauss-Newton-Krylov with a sparse prior.
+"""The wall's identifiers at scale, matrix-free with a sparse prior: the EKF and NPFSI as an information filter
+applied by solves (``identify_static_filter_matrix_free``), and LS on the output error by Gauss-Newton-Krylov
+(``identify_static_output_gn``).
 
-The criterion is ``static.identify_static_output_ls``'s,
+The output-error criterion is ``static.identify_static_output_ls``'s,
 
     J(theta) = sum_k r |y_k - h_k(theta)|^2 + (theta - theta0)^T Q (theta - theta0),
 
@@ -67,26 +69,26 @@ class Linearisation:
         self.residual = y[frames].T - B[rows] @ self.C.T  # (m, T)
         self.chi2 = r * float(np.sum(self.residual**2))
 
-    def _components(self, v: np.ndarray) -> np.ndarray:
+    def component_tangents(self, v: np.ndarray) -> np.ndarray:
         """T_j v = -K^-1 G(b_j) v for every component, (m, r)."""
         return -self.model.solve(np.column_stack([G @ v for G in self.G]))
 
-    def _adjoint(self, w: np.ndarray) -> np.ndarray:
+    def component_adjoint(self, w: np.ndarray) -> np.ndarray:
         """sum_j T_j^T w_j, (Ne,), for w (m, r): the solution operator is symmetric."""
         solved = self.model.solve(w)
         return -sum(G.T @ solved[:, j] for j, G in enumerate(self.G))
 
     def tangent(self, v: np.ndarray) -> np.ndarray:
         """H v stacked over the frames, (m, T)."""
-        return self._components(v) @ self.C.T
+        return self.component_tangents(v) @ self.C.T
 
     def gradient(self) -> np.ndarray:
         """r sum_k H_k^T (y_k - h_k): minus half the data term's gradient."""
-        return self.r * self._adjoint(self.residual @ self.C)
+        return self.r * self.component_adjoint(self.residual @ self.C)
 
     def normal(self, v: np.ndarray) -> np.ndarray:
         """r sum_k H_k^T H_k v: the Gauss-Newton matrix of the data term times v."""
-        return self.r * self._adjoint(self._components(v) @ self.mixing)
+        return self.r * self.component_adjoint(self.component_tangents(v) @ self.mixing)
 
 
 def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matrix:
@@ -197,9 +199,9 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
             state = Linearisation(problem, theta, y, r)
             seen = state.C[block.start: i + 1]
             kept = frozen + [(state, seen.T @ seen)]
-            rhs = r * state._adjoint(state.residual[:, i:i + 1] * state.C[i][None, :])
+            rhs = r * state.component_adjoint(state.residual[:, i:i + 1] * state.C[i][None, :])
             A = spla.LinearOperator((ne, ne), dtype=np.float64, matvec=lambda v, kept=kept: Q @ v + gain * r * sum(
-                lin._adjoint(lin._components(v) @ mixing) for lin, mixing in kept))
+                lin.component_adjoint(lin.component_tangents(v) @ mixing) for lin, mixing in kept))
             count = [0]
             step, _ = spla.cg(A, rhs, rtol=FILTER_CG_TOLERANCE, maxiter=CG_MAX_ITERATIONS, M=M,
                               callback=lambda _: count.__setitem__(0, count[0] + 1))
