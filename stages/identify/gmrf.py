@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from elastomap.stages.fem.mesh import Mesh
+from elastomap.stages.identify.linalg import factor_positive_definite
 from elastomap.stages.identify.priors import neighbour_pairs
 
 PROBES = 32  # Hutchinson probes of the prior's mean variance (a 1/sqrt(32) = 18 % std on a single element,
@@ -68,10 +69,8 @@ def matern_precision(mesh: Mesh, length_mm: float, std: float, *, rng=None, norm
 def variance_scale(Q: sp.csr_matrix, std: float, *, rng=None) -> float:
     """The factor c for which c Q has a mean marginal variance std^2: c = mean(diag(Q^-1)) / std^2, the
     trace of Q^-1 estimated with ``PROBES`` Rademacher probes (z^T Q^-1 z), one sparse factorisation."""
-    import scipy.sparse.linalg as spla
-
     rng = np.random.default_rng(0) if rng is None else rng
     probes = rng.choice([-1.0, 1.0], size=(Q.shape[0], PROBES))
-    solved = spla.splu(Q.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}).solve(probes)
+    solved = factor_positive_definite(Q).solve(probes)
     mean_variance = float(np.mean(np.sum(probes * solved, axis=0))) / Q.shape[0]
     return mean_variance / std**2

@@ -27,6 +27,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from elastomap.stages.identify.gmrf import matern_precision
+from elastomap.stages.identify.linalg import factor_positive_definite
 from elastomap.stages.identify.ls_regularised import record_iteration
 from elastomap.stages.identify.settings import IdentificationResult, check_estimate
 from elastomap.stages.identify.static import StaticModel, StaticProblem, displacement_noise_std, measured_rows
@@ -91,6 +92,18 @@ class Linearisation:
         return self.r * self.component_adjoint(self.component_tangents(v) @ self.mixing)
 
 
+def conjugate_gradients(matvec, rhs: np.ndarray, preconditioner, tolerance: float) -> tuple[np.ndarray, int]:
+    """Preconditioned CG on the symmetric positive-definite operator ``matvec`` (Ne,) -> (Ne,), to a relative
+    residual ``tolerance`` within ``CG_MAX_ITERATIONS``: (solution, iterations taken)."""
+    n = len(rhs)
+    count = [0]
+    solution, _ = spla.cg(spla.LinearOperator((n, n), matvec=matvec, dtype=np.float64), rhs, rtol=tolerance,
+                          maxiter=CG_MAX_ITERATIONS,
+                          M=spla.LinearOperator((n, n), matvec=preconditioner, dtype=np.float64),
+                          callback=lambda _: count.__setitem__(0, count[0] + 1))
+    return solution, count[0]
+
+
 def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matrix:
     """The moduli's prior precision at scale: the Matérn one of ``settings.prior_length`` (mm) and std
     ``prior_std`` x theta0, or, for a length of 0 (the paper's independent elements), its diagonal."""
@@ -115,7 +128,7 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
     r = 1.0 / sigma_u**2
     theta0 = np.full(ne, float(settings.theta0))
     Q = sparse_prior(problem, settings) if prior is None else sp.csr_matrix(prior)
-    prior_factor = spla.splu(Q.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    prior_factor = factor_positive_definite(Q)
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     y = measured_rows(problem)
     theta = theta0.copy()
@@ -128,14 +141,9 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
         rhs = state.gradient() - Q @ (theta - theta0)  # minus half the objective's gradient
         accepted = None
         for _ in range(DAMPING_TRIES):
-            count = [0]
-            A = spla.LinearOperator((ne, ne), matvec=lambda v, mu=mu: state.normal(v) + (1.0 + mu) * (Q @ v),
-                                    dtype=np.float64)
-            M = spla.LinearOperator((ne, ne), matvec=lambda v, mu=mu: prior_factor.solve(v) / (1.0 + mu),
-                                    dtype=np.float64)
-            step, _ = spla.cg(A, rhs, rtol=CG_TOLERANCE, maxiter=CG_MAX_ITERATIONS, M=M,
-                              callback=lambda _: count.__setitem__(0, count[0] + 1))
-            cg_iterations.append(count[0])
+            step, iterations = conjugate_gradients(lambda v, mu=mu: state.normal(v) + (1.0 + mu) * (Q @ v), rhs,
+                                                   lambda v, mu=mu: prior_factor.solve(v) / (1.0 + mu), CG_TOLERANCE)
+            cg_iterations.append(iterations)
             candidate = np.clip(theta + step, lo, hi)
             taken = candidate - theta
             predicted = 2.0 * float(rhs @ taken) - float(taken @ (state.normal(taken) + Q @ taken))
@@ -189,8 +197,7 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
     gain = 1.0 - settings.error_weight / settings.gamma**2 if method == "npfsi" else 1.0
     theta0 = np.full(ne, float(settings.theta0))
     Q = sparse_prior(problem, settings) if prior is None else sp.csr_matrix(prior)
-    prior_factor = spla.splu(Q.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-    M = spla.LinearOperator((ne, ne), matvec=prior_factor.solve, dtype=np.float64)
+    prior_factor = factor_positive_definite(Q)
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     y = measured_rows(problem)
     theta, history, cg_iterations, frozen = theta0.copy(), [], [], []
@@ -200,12 +207,10 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
             seen = state.C[block.start: i + 1]
             kept = frozen + [(state, seen.T @ seen)]
             rhs = r * state.component_adjoint(state.residual[:, i:i + 1] * state.C[i][None, :])
-            A = spla.LinearOperator((ne, ne), dtype=np.float64, matvec=lambda v, kept=kept: Q @ v + gain * r * sum(
-                lin.component_adjoint(lin.component_tangents(v) @ mixing) for lin, mixing in kept))
-            count = [0]
-            step, _ = spla.cg(A, rhs, rtol=FILTER_CG_TOLERANCE, maxiter=CG_MAX_ITERATIONS, M=M,
-                              callback=lambda _: count.__setitem__(0, count[0] + 1))
-            cg_iterations.append(count[0])
+            step, iterations = conjugate_gradients(lambda v, kept=kept: Q @ v + gain * r * sum(
+                lin.component_adjoint(lin.component_tangents(v) @ mixing) for lin, mixing in kept), rhs,
+                prior_factor.solve, FILTER_CG_TOLERANCE)
+            cg_iterations.append(iterations)
             theta = np.clip(theta + step, lo, hi)
             history.append(theta.copy())
             if progress is not None:
