@@ -100,25 +100,27 @@ def write_stack_niftis(folder: Path, slice_folders: list, names=("stiffness_map"
     """``folder/NAME.nii.gz``: the volume of every slice folder's ``report/NAME.npy`` (NaN for a slice
     without one) in the stack's geometry: a NIfTI input's own grid and affine (each slice at its k), or for
     DICOM (W, H, K) in slice order (``stack_affine``); [] where the slices carry no geometry."""
-    infos = [json.loads((f / "load" / "study.json").read_text()).get("slice") if (f / "load" / "study.json").exists()
-             else None for f in slice_folders]
+    studies = [json.loads((f / "load" / "study.json").read_text()) if (f / "load" / "study.json").exists() else {}
+               for f in slice_folders]
+    infos = [study.get("slice") for study in studies]
     if not infos or not all(_nifti_input(i) for i in infos) and not all(_has_dicom_geometry(i) for i in infos):
         return []
+    nifti = _nifti_input(infos[0])
+    affine = (np.asarray(infos[0]["nifti_affine"]) if nifti else
+              stack_affine([i["orientation"] for i in infos], [i["position"] for i in infos], studies[0]["spacing_mm"]))
     written = []
     for name in names:
-        maps = [f / "report" / f"{name}.npy" for f in slice_folders]
-        if not any(m.exists() for m in maps):
+        found = [np.load(m) if m.exists() else None for m in (f / "report" / f"{name}.npy" for f in slice_folders)]
+        if all(m is None for m in found):
             continue
-        shape = next(np.load(m).shape for m in maps if m.exists())
-        slices = [np.load(m) if m.exists() else np.full(shape, np.nan) for m in maps]
-        if _nifti_input(infos[0]):
+        shape = next(m.shape for m in found if m is not None)
+        slices = [np.full(shape, np.nan) if m is None else m for m in found]
+        if nifti:
             volume = np.full(tuple(infos[0]["nifti_shape"]) + (infos[0]["count"],), np.nan, dtype=np.float32)
             for info, value_map in zip(infos, slices):
                 volume[:, :, info["index"]] = nifti_voxels(value_map, info)
-            _save(folder / f"{name}.nii.gz", volume, np.asarray(infos[0]["nifti_affine"]), infos[0]["nifti_space_unit"])
+            _save(folder / f"{name}.nii.gz", volume, affine, infos[0]["nifti_space_unit"])
         else:
-            affine = stack_affine([i["orientation"] for i in infos], [i["position"] for i in infos],
-                                  json.loads((slice_folders[0] / "load" / "study.json").read_text())["spacing_mm"])
             _save(folder / f"{name}.nii.gz", np.stack([m.T for m in slices], axis=2), affine, "mm")
         written.append(f"{name}.nii.gz")
     return written
