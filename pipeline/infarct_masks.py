@@ -13,17 +13,17 @@ from pathlib import Path
 
 import numpy as np
 
+from elastomap.pipeline.nifti_maps import slice_affine
 from elastomap.pipeline.scanner import SPACE_UNITS_MM
 from elastomap.pipeline.sequence import StudyError
 
 
 def pixel_positions_ras(slice_info: dict, shape, spacing_mm) -> np.ndarray:
-    """The RAS positions (H, W, 3) in mm of a slice's pixel centres (DICOM: IPP + c dc F_row + r dr F_col, LPS)."""
-    o = np.asarray(slice_info["orientation"], dtype=np.float64)
+    """The RAS positions (H, W, 3) in mm of a slice's pixel centres: the DICOM slice affine of
+    ``nifti_maps.slice_affine`` (IPP + c dc F_row + r dr F_col, LPS) at every (column, row)."""
+    affine = slice_affine(slice_info["orientation"], slice_info["position"], spacing_mm)
     rows, cols = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
-    lps = (np.asarray(slice_info["position"], dtype=np.float64)
-           + cols[..., None] * float(spacing_mm[1]) * o[:3] + rows[..., None] * float(spacing_mm[0]) * o[3:])
-    return lps * np.array([-1.0, -1.0, 1.0])
+    return cols[..., None] * affine[:3, 0] + rows[..., None] * affine[:3, 1] + affine[:3, 3]
 
 
 def read_mask_volume(path: Path):
