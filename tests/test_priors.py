@@ -399,12 +399,13 @@ def test_the_transition_takes_its_moduli_derivative_on_the_regressor_motion(rect
 def test_the_models_motion_as_regressor_undoes_the_dilution_of_the_contrast_by_noise(small_rect):
     # Noise in the regressor biases the moduli towards the prior's level (regression dilution); the
     # model's noise-free motion is an instrument free of it. 20 dB on the coarse mesh, W from the data
-    # (the same W and level for both).
+    # (the same W and level for both). The TV prior without its partition refit, whose strong pooling
+    # inside the regions hides most of the dilution (RMSE 0.59 filtered, 0.49 model; here 6.54 and 3.72 kPa).
     from elastomap.stages.identify import PreparedPrior, prepare_prior
 
     data = small_rect
     problem = rect.identification_problem(data, *rect.noisy_measurements(data, "poisson", 20.0, 1))
-    prepared = prepare_prior(problem, IdentifierSettings(prior="tv"))
+    prepared = prepare_prior(problem, IdentifierSettings(prior="tv", tv_refit=False))
     assert prepared.settings.regressor_motion == "model"  # the prior's companion
     rmse = {}
     for motion in ("filtered", "model"):

@@ -98,7 +98,8 @@ def retry_stronger_prior(method: str, problem: IdentificationProblem, settings: 
             break
         retries.append({"prior_weight": float(weight), "reason": result.diagnostics.get("reason", "")})
         weight = float(weight) * 10.0**0.5
-        stronger = PriorChoice(weight, {"prior_weight": weight}, None if choice is None else choice.estimate)
+        stronger = PriorChoice(weight, {"prior_weight": weight}, None if choice is None else choice.estimate,
+                               None if choice is None else choice.edge_weights)
         result = _IDENTIFIERS[method](problem, settings, progress=progress, prior=stronger)
         result.diagnostics["prior_weight_source"] = "evidence, then strengthened after a divergence"
     if retries:

@@ -95,7 +95,7 @@ def identify_ekf(
 
     def begin_pass(start: PassStart) -> np.ndarray:
         nonlocal P, Q0, motion
-        Q0 = param.information(parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at))
+        Q0 = param.information(parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at, prior.edge_weights))
         P = la.block_diag(np.diag(P0x), la.inv(Q0.toarray()))
         motion = regressor_motion(problem, settings, x0, start.reference)
         return np.concatenate([x0, param.parameter(start.start)])

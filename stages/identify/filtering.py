@@ -92,10 +92,12 @@ def filter_passes(problem: IdentificationProblem, settings, prior, diagnostics: 
     ``bounds`` (lo, hi) where given, stops on a non-finite estimate (frame ``k + frame_label`` in the
     message), records ``modulus(z[-Ne:])`` in kPa and reports progress. With the TV prior (``tv``)
     the passes are IRLS: with ``restart_tv`` each restarts at theta0 with the TV weights of the
-    latest estimate. A divergence
+    latest estimate; with the fixed graph of a refitted TV partition (``prior.edge_weights``) they are
+    not. A divergence
     ends all passes, with ``diverged`` and ``reason`` in ``diagnostics``.
     """
     ne = problem.n_elements
+    tv = tv and prior.edge_weights is None  # a refitted partition's graph is fixed: nothing to reweight
     passes = settings.passes or (TV_PASSES if tv else default_passes)
     theta = np.full(ne, float(settings.theta0))
     history, z = [], None

@@ -49,13 +49,14 @@ def fsdi_step(Sigma: np.ndarray, theta: np.ndarray, J: np.ndarray, r: np.ndarray
 
 
 def fsdi_prior_information(
-    problem: IdentificationProblem, settings: IdentifierSettings, weight: float | None = None, theta: np.ndarray | None = None
+    problem: IdentificationProblem, settings: IdentifierSettings, weight: float | None = None, theta: np.ndarray | None = None,
+    edge_weights: np.ndarray | None = None,
 ) -> np.ndarray:
     """Q0 = sigma_b^2 Q0_prior, (Ne, Ne): the prior information of ``priors`` (kPa^-2) in the
     rows' units; (sigma_b / (prior_std theta0))^2 I for prior ``none``. ``theta``: the
-    estimate for the TV weights."""
+    estimate for the TV weights; ``edge_weights``: a refitted partition's fixed ones."""
     _, sigma_v = measurement_noise(problem, settings)
-    return 2.0 * sigma_v**2 * parameter_information(problem.model.mesh, settings, weight, theta).toarray()
+    return 2.0 * sigma_v**2 * parameter_information(problem.model.mesh, settings, weight, theta, edge_weights).toarray()
 
 
 def identify_fsdi(
@@ -70,7 +71,7 @@ def identify_fsdi(
 
     def begin_pass(start: PassStart) -> np.ndarray:
         nonlocal Sigma
-        Sigma = fsdi_prior_information(problem, settings, prior.weight, start.tv_weights_at)
+        Sigma = fsdi_prior_information(problem, settings, prior.weight, start.tv_weights_at, prior.edge_weights)
         return start.start.copy()
 
     def update(k: int, theta: np.ndarray, pass_index: int) -> np.ndarray:

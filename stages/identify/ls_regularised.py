@@ -28,7 +28,8 @@ theta0 on noise-free data, whose tiny noise floor makes the long trajectory's mi
 non-convex in theta (h = 2: the first full step left RMSE 40 kPa). The TV weights are refreshed
 at the current theta before each solve (iteratively reweighted least squares). With
 ``prior_weight`` None, W is chosen by ``weight_choice`` along a path of weights, each with its
-own converged MAP estimate (``solve_map``), and the chosen one is then solved to the full tolerance. Stop when the step is
+own converged MAP estimate (``solve_map``), and the chosen one is then solved to the full tolerance; a TV
+estimate is then refitted on its own partition (``refit_on_partition``, ``priors``). Stop when the step is
 below 1e-4 of |theta| or after ``max_iterations`` (``TV_ITERATIONS`` at least for TV, whose
 reweighting converges linearly). The returned std is the rms error of the estimate,
 ``priors.error_std`` of the Laplace posterior (F + Q0)^-1 at the final estimate (with
@@ -43,7 +44,16 @@ import scipy.linalg as la
 
 from elastomap.stages.identify.linalg import pseudo_inverse
 from elastomap.stages.identify.output_error import output_error_normal_equations
-from elastomap.stages.identify.priors import error_std, initial_state_prior, parameter_information
+from elastomap.stages.identify.priors import (
+    TV_DELTA,
+    error_std,
+    initial_state_prior,
+    merge_unsupported_regions,
+    neighbour_pairs,
+    parameter_information,
+    partition_regions,
+    partition_weights,
+)
 from elastomap.stages.identify.problem import DiscreteForm, IdentificationProblem
 from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, PriorChoice, measurement_noise
 from elastomap.stages.identify.weight_choice import MapFit, choose_weight, evidence_of
@@ -109,10 +119,12 @@ def misfit_of(problem: IdentificationProblem, settings: IdentifierSettings):
 
 
 def solve_map(normal_equations, problem: IdentificationProblem, settings: IdentifierSettings, weight: float | None,
-              start: np.ndarray, *, max_iterations: int, step_tolerance: float = STEP_TOLERANCE, progress=None) -> MapFit:
+              start: np.ndarray, *, max_iterations: int, step_tolerance: float = STEP_TOLERANCE, progress=None,
+              edge_weights: np.ndarray | None = None) -> MapFit:
     """The MAP estimate at a fixed prior weight W (None: no prior), by Levenberg-Marquardt from ``start`` (Ne,).
 
-    TV weights are refreshed at each iterate (IRLS). Returns a ``MapFit`` whose ``state`` is
+    TV weights are refreshed at each iterate (IRLS), unless fixed ``edge_weights`` (n_pairs,) of a
+    partition are given. Returns a ``MapFit`` whose ``state`` is
     (F, g, prior information Qd (Ne, Ne) at the estimate, history (iterations, Ne), iterations);
     its log evidence is evaluated at the estimate (``-inf`` for no prior).
     """
@@ -120,12 +132,12 @@ def solve_map(normal_equations, problem: IdentificationProblem, settings: Identi
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     theta0 = np.full(ne, float(settings.theta0))
     regularised = weight is not None
-    tv = settings.prior == "tv"
+    tv = settings.prior == "tv" and edge_weights is None
 
     def information(at):
         if not regularised:
             return np.zeros((ne, ne))
-        return parameter_information(mesh, settings, weight, at if tv else None).toarray()
+        return parameter_information(mesh, settings, weight, at if tv else None, edge_weights).toarray()
 
     theta = np.clip(np.asarray(start, dtype=np.float64).copy(), lo, hi)
     F, g, chi2 = normal_equations(theta)
@@ -225,6 +237,10 @@ def identify_ls_regularised(
         diagnostics.update(choice.diagnostics())
         fit = solve_map(normal_equations, problem, settings, weight, choice.fit.theta, max_iterations=iterations,
                         progress=progress)
+        if settings.prior == "tv" and settings.tv_refit:
+            fit, weight, partition = refit_on_partition(normal_equations, problem, settings, fit, weight, n_measurements)
+            diagnostics["prior_weight_warnings"] += partition.pop("refit_warnings")
+            diagnostics.update(partition)
     else:
         weight = settings.prior_weight if regularised else None
         fit = solve_map(normal_equations, problem, settings, weight, theta0, max_iterations=iterations, progress=progress)
@@ -243,6 +259,51 @@ def identify_ls_regularised(
         diagnostics.update(diverged=True, reason="least-squares estimate is not finite")
     diagnostics["at_bounds"] = int(np.count_nonzero((theta <= lo) | (theta >= hi)))
     return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict(), np.sqrt(cov_diag))
+
+
+def refit_on_partition(normal_equations, problem: IdentificationProblem, settings: IdentifierSettings, tv_fit: MapFit,
+                       tv_weight: float, n_measurements: int) -> tuple[MapFit, float, dict]:
+    """The TV estimate refitted on its partition (``priors``): (fit, its W, diagnostics).
+
+    The pairs of ``tv_fit``'s estimate that differ by more than ``priors.JUMP_DELTAS`` delta are cut,
+    the boundaries the data do not support merged away (``priors.merge_unsupported_regions``, on the
+    Gauss-Newton quadratic at the TV estimate); the smooth prior on the pairs inside each region gets its
+    W by the evidence along the W path (started from the TV estimate) and is solved to the full
+    tolerance. The diagnostics say how many regions remain, the TV estimate's W and the refit's path;
+    ``partition_cut_pairs`` lists the pairs between regions (indices into ``priors.neighbour_pairs``),
+    from which the filters rebuild the graph.
+    """
+    pairs = neighbour_pairs(problem.model.mesh)
+    cut = partition_weights(tv_fit.theta, pairs, TV_DELTA * settings.theta0)
+    F, g = tv_fit.state[:2]
+    regions = merge_unsupported_regions(partition_regions(cut, pairs, problem.n_elements), pairs, tv_fit.theta, F, g,
+                                        n_measurements)
+    edge_weights = (regions[pairs[:, 0]] == regions[pairs[:, 1]]).astype(np.float64)
+
+    def path_solve(weight, start):
+        return solve_map(normal_equations, problem, settings, weight, tv_fit.theta if start is None else start.theta,
+                         max_iterations=PATH_ITERATIONS, step_tolerance=PATH_STEP_TOLERANCE, edge_weights=edge_weights)
+
+    choice = choose_weight(path_solve, n_measurements)
+    fit = solve_map(normal_equations, problem, settings, choice.weight, choice.fit.theta,
+                    max_iterations=settings.max_iterations, edge_weights=edge_weights)
+    path = choice.diagnostics()
+    # The evidence largest at the strongest prior is no warning here: it says that each region of the partition
+    # is one level (the benchmark's truth), recorded as ``partition_constant``.
+    at_top = [w for w in path["prior_weight_warnings"] if w.startswith("the evidence is largest at the strongest")]
+    return fit, choice.weight, {
+        "tv_prior_weight": float(tv_weight), "prior_weight_source": "evidence along the W path, refitted on the TV "
+        "estimate's partition", "partition_cut_pairs": np.flatnonzero(edge_weights == 0).tolist(),
+        "partition_regions": int(regions.max() + 1), "partition_constant": bool(at_top),
+        "refit_weights_tried": path["prior_weights_tried"],
+        "refit_warnings": [w for w in path["prior_weight_warnings"] if w not in at_top]}
+
+
+def partition_edge_weights(problem: IdentificationProblem, cut_pairs) -> np.ndarray:
+    """The partition's edge weights (n_pairs,) from the indices of its cut pairs (``refit_on_partition``)."""
+    weights = np.ones(len(neighbour_pairs(problem.model.mesh)))
+    weights[np.asarray(cut_pairs, dtype=np.int64)] = 0.0
+    return weights
 
 
 def damped_step(A: np.ndarray, rhs: np.ndarray, theta: np.ndarray, objective: float, criterion, damping: float,
@@ -279,5 +340,9 @@ def choose_prior(problem: IdentificationProblem, settings: IdentifierSettings) -
         weight = float(settings.prior_weight)
         return PriorChoice(weight, {"prior_weight": weight, "prior_weight_source": "given"})
     result = identify_ls_regularised(problem, replace(settings, ls_residual="output"))
-    keys = ("prior_weight", "prior_weight_source", "prior_weights_tried", "discrepancy_weight", "prior_weight_warnings")
-    return PriorChoice(result.diagnostics["prior_weight"], {key: result.diagnostics[key] for key in keys}, result.E)
+    keys = ("prior_weight", "prior_weight_source", "prior_weights_tried", "discrepancy_weight", "prior_weight_warnings",
+            "tv_prior_weight", "partition_regions", "partition_constant", "partition_cut_pairs", "refit_weights_tried")
+    cut = result.diagnostics.get("partition_cut_pairs")
+    return PriorChoice(result.diagnostics["prior_weight"],
+                       {key: result.diagnostics[key] for key in keys if key in result.diagnostics}, result.E,
+                       None if cut is None else partition_edge_weights(problem, cut))

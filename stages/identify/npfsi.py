@@ -190,7 +190,7 @@ def identify_npfsi(
 
     def begin_pass(start: PassStart) -> np.ndarray:
         nonlocal Sigma, Q0, motion
-        Q0 = param.information(parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at))
+        Q0 = param.information(parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at, prior.edge_weights))
         Sigma = la.block_diag(np.diag(1.0 / P0x), Q0.toarray())
         motion = regressor_motion(problem, settings, x0, start.reference)
         return np.concatenate([x0, param.parameter(start.start)])

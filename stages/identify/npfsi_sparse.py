@@ -475,7 +475,7 @@ def identify_npfsi_sparse(
 
     def begin_pass(start: PassStart) -> np.ndarray:
         nonlocal info
-        Q0 = parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at)
+        Q0 = parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at, prior.edge_weights)
         info = initial_information(problem, settings, r_inv, pattern, Q0)
         return np.concatenate([problem.measurement(0), start.start])
 

@@ -32,6 +32,20 @@ Priors (``PRIORS``):
   current estimate between passes (LS: between Gauss-Newton steps; filters: between passes
   over the frames).
 
+The TV estimate is then refitted on its own partition (``partition_weights``): TV holds a jump of
+size d with the constant force W delta, so a stiff region of perimeter p and area a comes out low by
+about W delta p / (a x its Fisher information) (h = 2, 20 dB: the 16-element hard disc 2.4 % low
+on seed 4, where the region-constant fit with the true partition is 1.0 % low, its CRB 0.6 %). The
+neighbour pairs whose TV estimates differ by more than ``JUMP_DELTAS`` delta (where TV's own weight
+is below 1 / JUMP_DELTAS: a difference TV itself treats as an edge) are cut, a boundary between two
+of the regions so made that the data do not support (a Wald test of their region-constant fit at the
+BIC's log n) is merged away (``merge_unsupported_regions``), the pairs inside each region are kept
+with weight 1, and the moduli are solved again with the smooth prior on that graph, its W chosen by the
+evidence as before. No force acts across a cut, so nothing pulls a region towards its neighbours;
+inside a region the prior pools every element (on the benchmark the evidence then takes W to the
+region-constant limit). The filters run with the same fixed graph and W (one pass: nothing is
+reweighted).
+
 W from the data (``prior_weight=None``): the weight of largest evidence (the marginal
 likelihood of the data given W; MacKay 1992, doi:10.1162/neco.1992.4.3.415), evaluated on the
 Gauss-Newton linearisation of the least-squares problem at each weight's own MAP estimate, where
@@ -59,6 +73,10 @@ from elastomap.stages.fem.mesh import Mesh, unique_edges
 PRIORS = ("none", "smooth", "tv")
 INITIAL_STATES = ("measured", "rest")
 TV_DELTA = 0.02  # delta of the TV weights relative to theta0
+# A neighbour difference above JUMP_DELTAS delta (TV weight < 0.2) is an edge of the TV partition. On the
+# benchmark (h = 2, 20 dB, seed 4) the TV estimate's jumps across the discs' rims are 20-33 kPa and its
+# largest difference elsewhere 8 kPa (5.4 delta); cutting at 3, 5 or 10 delta gave the same refit.
+JUMP_DELTAS = 5.0
 REST_STD = 0.01  # std of the known initial state ("rest") relative to the measurement noise std
 
 
@@ -99,6 +117,61 @@ def tv_weights(theta: np.ndarray, pairs: np.ndarray, delta: float) -> np.ndarray
     return delta / np.sqrt(d * d + delta * delta)
 
 
+def partition_weights(theta: np.ndarray, pairs: np.ndarray, delta: float) -> np.ndarray:
+    """Edge weights of the partition of an estimate theta (Ne,) kPa: 0 on the pairs whose moduli differ
+    by more than ``JUMP_DELTAS`` delta (kPa), 1 on the others; (n_pairs,)."""
+    if not delta > 0:
+        raise ValueError(f"delta must be > 0, got {delta}")
+    d = np.abs(theta[pairs[:, 0]] - theta[pairs[:, 1]])
+    return (d <= JUMP_DELTAS * delta).astype(np.float64)
+
+
+def partition_regions(edge_weights: np.ndarray, pairs: np.ndarray, n_elements: int) -> np.ndarray:
+    """The region (connected component over the kept pairs) of every element, (Ne,) ints from 0."""
+    from scipy.sparse.csgraph import connected_components
+
+    kept = pairs[edge_weights > 0]
+    graph = sp.coo_matrix((np.ones(len(kept)), (kept[:, 0], kept[:, 1])), shape=(n_elements, n_elements))
+    return connected_components(graph, directed=False)[1]
+
+
+def merge_unsupported_regions(regions: np.ndarray, pairs: np.ndarray, theta: np.ndarray, fisher: np.ndarray,
+                              gradient: np.ndarray, n_measurements: int) -> np.ndarray:
+    """Regions (Ne,) of a partition, with every boundary the data do not support merged away.
+
+    The region-constant moduli theta = B c (B the (Ne, k) indicator of ``regions``) of the data's
+    Gauss-Newton quadratic at theta (Ne,) -- Fisher information ``fisher`` (Ne, Ne), ``gradient`` g (Ne,)
+    -- solve B^T F B c = B^T (g + F theta). Two adjacent regions whose Wald statistic
+    (c_a - c_b)^2 / var(c_a - c_b) is below log(n_measurements) (the BIC's price of the extra
+    parameter) are not told apart by the data: of those pairs the one whose mean moduli theta are
+    closest is merged, and the test repeated until every boundary left is supported. (h = 4, 20 dB: TV split the 4-element hard disc
+    9-10 kPa apart, and the refit on those halves gave 88 and 127 kPa.)
+    """
+    regions = np.unique(regions, return_inverse=True)[1]
+    threshold = np.log(max(n_measurements, 2))
+    while True:
+        k = int(regions.max()) + 1
+        B = np.zeros((len(regions), k))
+        B[np.arange(len(regions)), regions] = 1.0
+        covariance = np.linalg.pinv(B.T @ fisher @ B, hermitian=True)
+        c = covariance @ (B.T @ (gradient + fisher @ theta))
+        a, b = regions[pairs[:, 0]], regions[pairs[:, 1]]
+        adjacent = np.unique(np.sort(np.column_stack([a, b])[a != b], axis=1), axis=0)
+        if len(adjacent) == 0:
+            return regions
+        i, j = adjacent[:, 0], adjacent[:, 1]
+        variance = covariance[i, i] + covariance[j, j] - 2 * covariance[i, j]
+        wald = (c[i] - c[j]) ** 2 / np.maximum(variance, np.finfo(float).tiny)
+        # Of the unsupported boundaries, the one between the most alike regions goes first: the data alone
+        # may not tell two halves of one region apart, nor one half from its surroundings (the 4-element disc).
+        means = np.bincount(regions, weights=theta) / np.bincount(regions)
+        unsupported = np.flatnonzero(wald < threshold)
+        if len(unsupported) == 0:
+            return regions
+        first = unsupported[np.argmin(np.abs(means[i[unsupported]] - means[j[unsupported]]))]
+        regions = np.unique(np.where(regions == j[first], i[first], regions), return_inverse=True)[1]
+
+
 def prior_information(
     mesh: Mesh,
     kind: str,
@@ -107,6 +180,7 @@ def prior_information(
     *,
     theta: np.ndarray | None = None,
     delta: float | None = None,
+    edge_weights: np.ndarray | None = None,
 ) -> sp.csr_matrix:
     """Q0 = q0 (eps I + W L_w) of the module docstring, sparse (Ne, Ne).
 
@@ -122,6 +196,8 @@ def prior_information(
         Current estimate for the TV weights (``"tv"`` only; without it TV is the smooth prior).
     delta : float, optional
         TV's delta in kPa (``"tv"`` with ``theta``).
+    edge_weights : ndarray, shape (n_pairs,), optional
+        Fixed weights of the neighbour pairs (``partition_weights``), in place of the TV or smooth ones.
     """
     ne = mesh.n_elements
     if kind not in PRIORS:
@@ -132,17 +208,19 @@ def prior_information(
         return q0 * sp.identity(ne, format="csr")
     pairs = neighbour_pairs(mesh)
     w = tv_weights(theta, pairs, delta) if kind == "tv" and theta is not None else None
+    w = w if edge_weights is None else edge_weights
     return (q0 * (sp.identity(ne, format="csr") / ne + weight * graph_laplacian(pairs, ne, w))).tocsr()
 
 
-def parameter_information(mesh: Mesh, settings, weight: float | None = None, theta: np.ndarray | None = None) -> sp.csr_matrix:
+def parameter_information(mesh: Mesh, settings, weight: float | None = None, theta: np.ndarray | None = None,
+                          edge_weights: np.ndarray | None = None) -> sp.csr_matrix:
     """Q0 of ``settings.prior`` in kPa^-2, sparse (Ne, Ne): ``prior_information`` with
     q0 = (prior_std theta0)^-2, W = ``weight`` (default ``settings.prior_weight``) and the TV
-    weights at ``theta`` (delta = TV_DELTA theta0)."""
+    weights at ``theta`` (delta = TV_DELTA theta0), or the fixed ``edge_weights`` of a partition."""
     q0 = (settings.prior_std * settings.theta0) ** -2
     weight = settings.prior_weight if weight is None else weight
     return prior_information(mesh, settings.prior, 0.0 if weight is None else weight, q0,
-                             theta=theta, delta=TV_DELTA * settings.theta0)
+                             theta=theta, delta=TV_DELTA * settings.theta0, edge_weights=edge_weights)
 
 
 def initial_state_prior(problem, settings, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

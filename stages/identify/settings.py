@@ -84,6 +84,10 @@ class IdentifierSettings:
         W of Q0 = q0 (I / Ne + W L): a neighbour difference held with the std
         prior_std theta0 / sqrt(W). None: chosen from the data by the evidence of the
         regularised output-error LS (``weight_choice``; the filters run that LS first).
+    tv_refit : bool
+        With ``prior="tv"`` and W from the data: refit on the TV estimate's partition (``priors``,
+        the smooth prior on the pairs TV did not cut, its W by the evidence again), and the filters
+        run one pass with that fixed graph and W. False: the TV estimate, and the filters' IRLS passes.
     robust : bool
         Huber weights on the innovation per measurement component in the EKF and NPFSI
         updates (``robust``).
@@ -126,6 +130,7 @@ class IdentifierSettings:
     max_iterations: int = 8
     prior: str = "none"
     prior_weight: float | None = None
+    tv_refit: bool = True
     robust: bool = False
     log_modulus: bool = False
     initial_state: str | None = None
@@ -210,11 +215,15 @@ class PriorChoice:
     estimate : ndarray, shape (Ne,), optional
         The output-error LS estimate at that W, kPa, whose TV edge weights the filters' first
         pass takes; None where W was given.
+    edge_weights : ndarray, shape (n_pairs,), optional
+        The fixed weights of the neighbour pairs (``priors.partition_weights``) when the LS refitted
+        on the TV partition: the filters then run one pass with them, nothing reweighted.
     """
 
     weight: float | None
     diagnostics: dict = field(default_factory=dict)
     estimate: np.ndarray | None = None
+    edge_weights: np.ndarray | None = None
 
 
 def measurement_noise(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float, float]:
