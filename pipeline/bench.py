@@ -39,6 +39,7 @@ def run_rect_methods(
     npfsi_path: str = "auto",
     prior: str = "none",
     prior_weight: float | None = None,
+    tv_refit: bool = True,
     robust: bool = False,
     log_modulus: bool = False,
     initial_state: str | None = None,
@@ -69,7 +70,7 @@ def run_rect_methods(
     data = rect.simulate(h)
     U, V = rect.noisy_measurements(data, noise, snr_db, seed)
     problem = rect.identification_problem(data, U, V)
-    options = dict(prior=prior, prior_weight=prior_weight, robust=robust, log_modulus=log_modulus,
+    options = dict(prior=prior, prior_weight=prior_weight, tv_refit=tv_refit, robust=robust, log_modulus=log_modulus,
                    initial_state=initial_state, ls_residual=ls_residual, process_std=process_std,
                    regressor_motion=regressor_motion)
     settings = IdentifierSettings(theta0=theta0, passes=passes, npfsi_regressor=npfsi_regressor, npfsi_path=npfsi_path,
@@ -156,8 +157,11 @@ def format_table(record: dict) -> str:
             row += f"{record['crb'][name]:>12.3f}"
         lines.append(row)
     options = record.get("options", {})
+    diagnostics = record["diagnostics"]
+    refit = (f", refitted on its {diagnostics['partition_regions']} regions (TV's W={diagnostics['tv_prior_weight']:.3g})"
+             if "partition_regions" in diagnostics else "")
     beyond = [f"prior {options['prior']}" + (f" W={options['prior_weight']:.3g}" if options.get("prior_weight") is not None else "")
-              + (f" around the data's level {record['level_kpa']:.1f} kPa" if "level_kpa" in record else "")
+              + (f" around the data's level {record['level_kpa']:.1f} kPa" if "level_kpa" in record else "") + refit
               ] if options.get("prior", "none") != "none" else []
     beyond += [name for name in ("robust", "log_modulus") if options.get(name)]
     shown = [("initial_state", "measured"), ("ls_residual", "equation")]

@@ -129,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
                       "tv (edge-preserving total variation)")
     rect.add_argument("--prior-weight", type=float, metavar="W",
                       help="its weight W (default: chosen from the data by the evidence of the output-error LS)")
+    rect.add_argument("--no-tv-refit", dest="tv_refit", action="store_false",
+                      help="with --prior tv and W from the data: keep the TV estimate (default: refit it on its own "
+                      "partition, and the filters run one pass with that graph)")
     rect.add_argument("--robust", action="store_true", help="Huber-weighted measurement updates (EKF, NPFSI)")
     rect.add_argument("--log-modulus", action="store_true", help="estimate log(E / theta0) (EKF, NPFSI)")
     rect.add_argument("--initial-state", choices=("measured", "rest"), default=None,
@@ -380,6 +383,7 @@ def bench_rect(args) -> int:
         npfsi_path=args.npfsi_path,
         prior=args.prior,
         prior_weight=args.prior_weight,
+        tv_refit=args.tv_refit,
         robust=args.robust,
         log_modulus=args.log_modulus,
         initial_state=args.initial_state,

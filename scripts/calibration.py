@@ -1,11 +1,11 @@
 """Calibration of the reported std on the ``rect`` benchmark over noise seeds.
 
-    python scripts/calibration.py [--seeds 20] [--noise gaussian] [--snr 30] [--prior tv]
+    python scripts/calibration.py [--seeds 20] [--noise gaussian] [--snr 30] [--prior tv] [--no-tv-refit]
                                   [--methods ls,npfsi] [--h 2] [--workers 2] [--out results/calibration]
 
-For each seed, the regularised output-error LS (prior, W from its evidence, start at rest)
-and then each filter with that LS's W (start at rest, the prior's companions: the options of
-``reproduce_table1.py --prior``). Coverage: the fraction of elements whose error lies within
+For each seed, the methods as ``elastomap bench rect --prior`` runs them (``run_rect_methods``: the
+output-error LS's W from its evidence and, with TV, its partition refit, shared by the filters; start at
+rest, the prior's companions). ``--no-tv-refit``: the TV estimate itself. Coverage: the fraction of elements whose error lies within
 +-2 reported std (``priors.error_std``: the rms error, spread plus estimated bias; 0.954
 for a calibrated Gaussian error), per seed and pooled over the
 seeds; also the rms of error / std (1 when calibrated). Writes calibration.json and prints
@@ -22,24 +22,18 @@ from pathlib import Path
 
 
 def run_seed(args):
-    seed, methods, noise, snr, h, prior = args
+    seed, methods, noise, snr, h, prior, tv_refit = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import numpy as np
 
-    from elastomap.pipeline.bench import run_rect
+    from elastomap.pipeline.bench import run_rect_methods
     from elastomap.stages import rect_benchmark as rect
 
     truth = rect.true_modulus(rect.rect_mesh(h))
     out = {}
-    weight = None
-    for method in ["ls"] + [m for m in methods if m != "ls"]:
-        options = {"prior": prior, "prior_weight": weight, "initial_state": "rest"}
-        if method == "ls":
-            options["ls_residual"] = "output"
-        record, history = run_rect(method, noise, snr, seed, h=h, **options)
-        weight = record["options"]["prior_weight"] if method == "ls" else weight
-        if method not in methods:
-            continue
+    runs = run_rect_methods(methods, noise, snr, seed, h=h, prior=prior, initial_state="rest", ls_residual="output",
+                            tv_refit=tv_refit)
+    for method, (record, history) in zip(methods, runs):
         error = history[-1] - truth
         z = error / np.asarray(record["std"])
         out[method] = {
@@ -65,6 +59,8 @@ def main(argv=None):
     parser.add_argument("--methods", default="ls,npfsi", help="comma-separated, of ls, ekf, npfsi")
     parser.add_argument("--h", type=float, default=2.0)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--no-tv-refit", dest="tv_refit", action="store_false",
+                        help="the TV estimate itself, not its partition refit (the default)")
     parser.add_argument("--out", default="results/calibration")
     args = parser.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
@@ -73,7 +69,7 @@ def main(argv=None):
     os.environ["OMP_NUM_THREADS"] = "1"
     start = time.perf_counter()
     results = {}
-    jobs = [(seed, methods, args.noise, args.snr, args.h, args.prior) for seed in range(args.seeds)]
+    jobs = [(seed, methods, args.noise, args.snr, args.h, args.prior, args.tv_refit) for seed in range(args.seeds)]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         for seed, per_method in pool.map(run_seed, jobs):
             results[seed] = per_method

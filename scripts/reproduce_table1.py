@@ -12,8 +12,9 @@ the output error (``--ls-residual output``), and LS and the filters start at res
 (``--initial-state rest``) with the filters' process noise as small as NPFSI allows (the prior's
 companions, ``IdentifierSettings``: the data are the model's own, no model error for the state noise
 to cover); each can be overridden.
-W is chosen from the data once per condition, by the evidence of that condition's LS cell, and
-handed to the EKF, FSDI and NPFSI cells of the condition (``--prior-weight`` fixes it instead).
+With W from the data, each condition's methods run together as ``elastomap bench rect --prior`` runs
+each of them (``run_rect_methods``: the data's level, the W path of the output-error LS and, with TV, its
+partition refit, computed once and shared; ``--prior-weight`` fixes W instead, cell by cell).
 The table then also gives the paper's region RMSE, sqrt(bias^2 + std^2) from its mean +- std,
 and the checks: NPFSI's region RMSE against the paper's in every cell the paper did not FAIL,
 and LS where the paper's LS and FSDI FAILED, compared at the paper's precision (0.1 kPa).
@@ -36,24 +37,31 @@ THETA0_SWEEP = [35.0, 65.0, 95.0]
 
 
 
-def run_cell(args):
-    method, noise, snr, seed, h, theta0, options = args
+def run_condition(args):
+    """Several methods on one data set, sharing the prepared prior: [(record, history)] in their order."""
+    methods, noise, snr, seed, h, theta0, options = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from elastomap.pipeline.bench import run_rect
+    from elastomap.pipeline.bench import run_rect_methods
 
-    record, history = run_rect(method, noise, snr if snr is not None else float("inf"), seed, h=h, theta0=theta0,
-                               **options)
-    return record, history
+    return run_rect_methods(methods, noise, snr if snr is not None else float("inf"), seed, h=h, theta0=theta0,
+                            **options)
 
 
-def cell_options(method, args, weight=None):
+def shared_options(args):
+    """The options of a condition's methods run together (W from the data): LS on the output error."""
+    options = dict(cell_options("npfsi", args))
+    options["ls_residual"] = cell_options("ls", args)["ls_residual"]
+    return options
+
+
+def cell_options(method, args):
     """run_rect's options beyond the paper for one method (empty for the paper's table)."""
     if args.prior == "none" and not (args.robust or args.log_modulus):
         return {}
     beyond = args.prior != "none"
     options = {
         "prior": args.prior,
-        "prior_weight": args.prior_weight if args.prior_weight is not None else weight,
+        "prior_weight": args.prior_weight,
         "initial_state": args.initial_state or ("rest" if beyond else "measured"),
     }
     if method == "ls":
@@ -172,41 +180,33 @@ def main(argv=None):
     os.environ["OMP_NUM_THREADS"] = "1"
     start = time.perf_counter()
 
-    # With a prior chosen from the data, each condition's LS cell picks W for the others: run
-    # the LS cells first and submit a condition's other cells as soon as its LS is done.
+    # With a prior chosen from the data, a condition's methods share its prepared prior (one job each);
+    # otherwise every cell is its own job.
     needs_weight = args.prior != "none" and args.prior_weight is None
-    jobs = [(m, n, s, 75.0) for m in METHODS for n, s in CONDITIONS]
-    jobs += [(m, "gaussian", 30.0, t0) for m in ("ekf", "npfsi") for t0 in THETA0_SWEEP]
-    first = [job for job in jobs if job[0] == "ls"] if needs_weight else jobs
+    if needs_weight:
+        jobs = [(tuple(METHODS), n, s, 75.0) for n, s in CONDITIONS]
+        jobs += [(("ekf", "npfsi"), "gaussian", 30.0, t0) for t0 in THETA0_SWEEP]
+    else:
+        jobs = [((m,), n, s, 75.0) for m in METHODS for n, s in CONDITIONS]
+        jobs += [((m,), "gaussian", 30.0, t0) for m in ("ekf", "npfsi") for t0 in THETA0_SWEEP]
     # The slow filter cells first, so the pool stays busy to the end.
-    first = sorted(first, key=lambda job: job[0] not in ("ekf", "npfsi"))
+    jobs = sorted(jobs, key=lambda job: not set(job[0]) & {"ekf", "npfsi"})
     records, histories, futures = {}, {}, {}
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         crb_futures = {(n, s): pool.submit(run_crb, (n, s, args.h)) for n, s in CONDITIONS}
         element_crb = pool.submit(run_element_crb, args.h)
-
-        def submit(job, weight=None):
-            m, n, s, t0 = job
-            options = cell_options(m, args, weight)
-            future = pool.submit(run_cell, (m, n, s, args.seed, args.h, t0, options))
-            futures[future] = job
-            return future
-
-        pending = {submit(job) for job in first}
-        while pending:
-            done = next(as_completed(pending))
-            pending.discard(done)
-            m, n, s, t0 = futures[done]
-            record, history = done.result()
-            key = (m, n, s) if t0 == 75.0 else (m, n, s, t0)
-            records[key], histories[key] = record, history
-            weight = record["options"].get("prior_weight") if "options" in record else None
-            print(f"  {m:6s} {condition_label(n, s):14s} theta0={t0:g}: {cell_text(record)}  ({record['seconds']:.0f} s"
-                  + (f", W = {weight:g}" if weight is not None else "") + ")", flush=True)
-            if needs_weight and m == "ls":
-                for other in sorted((j for j in jobs if j[0] != "ls" and j[1:3] == (n, s)),
-                                    key=lambda j: j[0] not in ("ekf", "npfsi")):
-                    pending.add(submit(other, weight))
+        for job in jobs:
+            methods, n, s, t0 = job
+            options = shared_options(args) if needs_weight else cell_options(methods[0], args)
+            futures[pool.submit(run_condition, (methods, n, s, args.seed, args.h, t0, options))] = job
+        for done in as_completed(futures):
+            methods, n, s, t0 = futures[done]
+            for m, (record, history) in zip(methods, done.result()):
+                key = (m, n, s) if t0 == 75.0 else (m, n, s, t0)
+                records[key], histories[key] = record, history
+                weight = record["options"].get("prior_weight") if "options" in record else None
+                print(f"  {m:6s} {condition_label(n, s):14s} theta0={t0:g}: {cell_text(record)}  ({record['seconds']:.0f} s"
+                      + (f", W = {weight:g}" if weight is not None else "") + ")", flush=True)
         crb = {key: f.result() for key, f in crb_futures.items()}
         crb_relative = element_crb.result()
 
