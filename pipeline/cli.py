@@ -131,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="its weight W (default: chosen from the data by the evidence of the output-error LS)")
     rect.add_argument("--no-tv-refit", dest="tv_refit", action="store_false",
                       help="with --prior tv and W from the data: keep the TV estimate (default: refit it on its own "
-                      "partition, and the filters run one pass with that graph)")
+                      "partition, and the filters run two passes with that graph)")
     rect.add_argument("--robust", action="store_true", help="Huber-weighted measurement updates (EKF, NPFSI)")
     rect.add_argument("--log-modulus", action="store_true", help="estimate log(E / theta0) (EKF, NPFSI)")
     rect.add_argument("--initial-state", choices=("measured", "rest"), default=None,

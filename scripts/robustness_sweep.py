@@ -2,7 +2,7 @@
 
     python scripts/robustness_sweep.py [--seeds 10 | --seed-list 0 7] [--theta0 75 35 95] [--noise gaussian poisson]
                                        [--snr 20 30] [--methods npfsi ekf] [--h 2] [--prior tv]
-                                       [--workers 2] [--out results/robustness]
+                                       [--workers 2] [--out docs/figures/robustness_cells]
 
 For each noise draw (seed), initial modulus theta0, noise kind and SNR each method runs exactly as
 ``elastomap bench rect --prior tv`` runs it (the data's level, the W path of the output-error LS,
@@ -130,7 +130,8 @@ def main() -> int:
     parser.add_argument("--h", type=float, default=2.0)
     parser.add_argument("--prior", default="tv", choices=("smooth", "tv"))
     parser.add_argument("--workers", type=int, default=os.cpu_count())
-    parser.add_argument("--out", default="results/robustness")
+    # The cells are committed (9 kB each): the sweep takes hours, and any clone resumes where it stopped.
+    parser.add_argument("--out", default="docs/figures/robustness_cells")
     parser.add_argument("--cached-only", action="store_true",
                         help="report the cells already under --out and run nothing (a sweep still running)")
     parser.add_argument("--markdown", action="store_true", help="also print the cells as a Markdown table")

@@ -87,11 +87,11 @@ def test_the_refit_finds_the_true_regions_and_removes_tvs_contrast_loss(small_re
 
 
 @pytest.mark.slow
-def test_the_filters_run_one_pass_with_the_refitted_graph(small_rect, poisson_20db):
+def test_the_filters_run_two_passes_with_the_refitted_graph(small_rect, poisson_20db):
     settings = IdentifierSettings(prior="tv")
     prepared = prepare_prior(poisson_20db, settings)
     result = identify("npfsi", poisson_20db, settings, prepared=prepared)
-    assert len(result.history) == poisson_20db.n_frames  # one pass: nothing is reweighted
+    assert len(result.history) == 2 * poisson_20db.n_frames  # FIXED_GRAPH_PASSES: nothing is reweighted
     assert result.diagnostics["partition_regions"] == 3
     regions, failed = rect.region_scores(result.E, small_rect.model.mesh)
     assert not failed

@@ -16,6 +16,11 @@ DEFAULT_PASSES = 1  # the paper's single pass over the frames
 # IRLS passes of the TV prior (measured before the first pass took the LS estimate's edge weights:
 # the third pass then still halved the region RMSE)
 TV_PASSES = 3
+# Passes with the fixed graph of a refitted TV partition (nothing to reweight): the second starts at the first's
+# estimate, its prior and its regressor's motion there, which removes the first pass's linearisation from the
+# level (h = 2, 20 dB Poisson, seed 3, NPFSI hard-disc mean: 102.9 kPa after one pass, 104.2 after two, the
+# partition-refitted LS 104.6, the region-constant ML with the true partition 104.6).
+FIXED_GRAPH_PASSES = 2
 
 
 def existence_failure(frame: int, pass_index: int) -> str:
@@ -93,12 +98,13 @@ def filter_passes(problem: IdentificationProblem, settings, prior, diagnostics: 
     message), records ``modulus(z[-Ne:])`` in kPa and reports progress. With the TV prior (``tv``)
     the passes are IRLS: with ``restart_tv`` each restarts at theta0 with the TV weights of the
     latest estimate; with the fixed graph of a refitted TV partition (``prior.edge_weights``) they are
-    not. A divergence
+    not, and ``FIXED_GRAPH_PASSES`` passes each start at the previous one's estimate. A divergence
     ends all passes, with ``diverged`` and ``reason`` in ``diagnostics``.
     """
     ne = problem.n_elements
-    tv = tv and prior.edge_weights is None  # a refitted partition's graph is fixed: nothing to reweight
-    passes = settings.passes or (TV_PASSES if tv else default_passes)
+    fixed_graph = tv and prior.edge_weights is not None  # a refitted partition's graph: nothing to reweight
+    tv = tv and not fixed_graph
+    passes = settings.passes or (TV_PASSES if tv else FIXED_GRAPH_PASSES if fixed_graph else default_passes)
     theta = np.full(ne, float(settings.theta0))
     history, z = [], None
     for p in range(passes):

@@ -43,8 +43,8 @@ BIC's log n) is merged away (``merge_unsupported_regions``), the pairs inside ea
 with weight 1, and the moduli are solved again with the smooth prior on that graph, its W chosen by the
 evidence as before. No force acts across a cut, so nothing pulls a region towards its neighbours;
 inside a region the prior pools every element (on the benchmark the evidence then takes W to the
-region-constant limit). The filters run with the same fixed graph and W (one pass: nothing is
-reweighted).
+region-constant limit). The filters run with the same fixed graph and W (``filtering.FIXED_GRAPH_PASSES``
+passes: nothing is reweighted).
 
 W from the data (``prior_weight=None``): the weight of largest evidence (the marginal
 likelihood of the data given W; MacKay 1992, doi:10.1162/neco.1992.4.3.415), evaluated on the

@@ -87,7 +87,7 @@ class IdentifierSettings:
     tv_refit : bool
         With ``prior="tv"`` and W from the data: refit on the TV estimate's partition (``priors``,
         the smooth prior on the pairs TV did not cut, its W by the evidence again), and the filters
-        run one pass with that fixed graph and W. False: the TV estimate, and the filters' IRLS passes.
+        run two passes with that fixed graph and W. False: the TV estimate, and the filters' IRLS passes.
     robust : bool
         Huber weights on the innovation per measurement component in the EKF and NPFSI
         updates (``robust``).
@@ -217,7 +217,7 @@ class PriorChoice:
         pass takes; None where W was given.
     edge_weights : ndarray, shape (n_pairs,), optional
         The fixed weights of the neighbour pairs (``priors.partition_weights``) when the LS refitted
-        on the TV partition: the filters then run one pass with them, nothing reweighted.
+        on the TV partition: the filters then run ``filtering.FIXED_GRAPH_PASSES`` passes with them, nothing reweighted.
     """
 
     weight: float | None
