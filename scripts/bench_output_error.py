@@ -40,9 +40,8 @@ def timed(function, repeats: int):
 def main(argv=None) -> int:
     from elastomap.stages import rect_benchmark as rect
     from elastomap.stages.identify.output_error import output_error_normal_equations
-    from elastomap.stages.identify.output_error_dynamic import DynamicOutputError
-    from elastomap.stages.identify.priors import initial_state_prior
-    from elastomap.stages.identify.settings import IdentifierSettings, measurement_noise
+    from elastomap.stages.identify.output_error_dynamic import DynamicOutputError, noise_and_start
+    from elastomap.stages.identify.settings import IdentifierSettings
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--h", type=float, nargs="+", default=[4.0, 2.0, 1.0, 0.5])
@@ -55,9 +54,7 @@ def main(argv=None) -> int:
         data = rect.simulate(h, n_frames=args.frames)
         problem = rect.identification_problem(data, *rect.noisy_measurements(data, "gaussian", 30.0, 0))
         settings = IdentifierSettings(ls_residual="output")
-        su, sv = measurement_noise(problem, settings)
-        R = np.concatenate([np.full(problem.n_free, su**2), np.full(problem.n_free, sv**2)])
-        x0, _ = initial_state_prior(problem, settings, R)
+        su, sv, x0 = noise_and_start(problem, settings)
         theta = data.E * np.random.default_rng(1).uniform(0.9, 1.1, problem.n_elements)
         direction = np.random.default_rng(2).normal(size=problem.n_elements)
         forward, model = timed(lambda: DynamicOutputError(problem, theta, x0, su, sv, settings.substeps), args.repeats)

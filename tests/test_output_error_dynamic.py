@@ -5,9 +5,8 @@ import pytest
 
 from elastomap.stages import rect_benchmark as rect
 from elastomap.stages.identify.output_error import output_error_normal_equations
-from elastomap.stages.identify.output_error_dynamic import DynamicOutputError
-from elastomap.stages.identify.priors import initial_state_prior
-from elastomap.stages.identify.settings import IdentifierSettings, measurement_noise
+from elastomap.stages.identify.output_error_dynamic import DynamicOutputError, noise_and_start
+from elastomap.stages.identify.settings import IdentifierSettings
 
 SUBSTEPS = 4
 
@@ -15,10 +14,7 @@ SUBSTEPS = 4
 @pytest.fixture(scope="module")
 def setup(small_rect):
     problem = rect.identification_problem(small_rect, *rect.noisy_measurements(small_rect, "gaussian", 30.0, 2))
-    settings = IdentifierSettings(ls_residual="output")
-    sigma_u, sigma_v = measurement_noise(problem, settings)
-    R = np.concatenate([np.full(problem.n_free, sigma_u**2), np.full(problem.n_free, sigma_v**2)])
-    x0, _ = initial_state_prior(problem, settings, R)
+    sigma_u, sigma_v, x0 = noise_and_start(problem, IdentifierSettings(ls_residual="output"))
     theta = small_rect.E * np.random.default_rng(3).uniform(0.8, 1.2, problem.n_elements)
     return problem, theta, x0, sigma_u, sigma_v
 

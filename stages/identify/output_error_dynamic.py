@@ -21,7 +21,16 @@ from __future__ import annotations
 import numpy as np
 
 from elastomap.stages.identify.bridge import NewmarkBridge
+from elastomap.stages.identify.priors import initial_state_prior
 from elastomap.stages.identify.problem import IdentificationProblem
+from elastomap.stages.identify.settings import IdentifierSettings, measurement_noise
+
+
+def noise_and_start(problem: IdentificationProblem, settings: IdentifierSettings) -> tuple[float, float, np.ndarray]:
+    """(sigma_u mm, sigma_v mm/s, the initial state x0 (2 nf,)) of the output error for ``settings``."""
+    sigma_u, sigma_v = measurement_noise(problem, settings)
+    R = np.concatenate([np.full(problem.n_free, sigma_u**2), np.full(problem.n_free, sigma_v**2)])
+    return sigma_u, sigma_v, initial_state_prior(problem, settings, R)[0]
 
 
 class DynamicOutputError:
