@@ -58,9 +58,10 @@ class DynamicOutputError:
         self.residual_u = (problem.U[1:, f] - self.U[1:]) / sigma_u
         self.residual_v = (problem.V[1:, f] - self.V[1:]) / sigma_v
         self.chi2 = float(np.sum(self.residual_u**2) + np.sum(self.residual_v**2))
-        model = problem.model
-        self._free_of_dof = np.full(model.n_dofs, -1)
-        self._free_of_dof[f] = np.arange(nf)
+        free_of_dof = np.full(problem.model.n_dofs, -1)
+        free_of_dof[f] = np.arange(nf)
+        rows = free_of_dof[problem.model.dofs]  # (Ne, nd), -1 on prescribed dofs
+        self._element_rows, self._element_free = np.maximum(rows, 0), rows >= 0
 
     def _source(self, direction: np.ndarray, path: np.ndarray) -> np.ndarray:
         """-K(d)_f w (nf,) for the direction d (Ne,) and a field w (n_dofs,)."""
@@ -71,10 +72,8 @@ class DynamicOutputError:
 
     def _gather(self, mu: np.ndarray, path: np.ndarray) -> np.ndarray:
         """-sum_i mu[dof_e,i] (K_e w)_i per element (Ne,): the adjoint's contribution of one source."""
-        model = self.problem.model
-        rows = self._free_of_dof[model.dofs]  # (Ne, nd), -1 on prescribed dofs
-        weights = np.where(rows >= 0, mu[np.maximum(rows, 0)], 0.0)
-        return -np.einsum("ei,ei->e", weights, model.element_forces(path))
+        weights = np.where(self._element_free, mu[self._element_rows], 0.0)
+        return -np.einsum("ei,ei->e", weights, self.problem.model.element_forces(path))
 
     def _constants(self):
         b = self.bridge
