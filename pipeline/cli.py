@@ -5,7 +5,7 @@ import argparse
 import contextlib
 import sys
 
-from elastomap.pipeline.config import RUN_DEFAULTS, STAGE_NAMES, load_config, merge_settings
+from elastomap.pipeline.config import RUN_DEFAULTS, STAGE_NAMES, TRACKER_NAMES, load_config, merge_settings
 from elastomap.stages.names import METHODS, NOISE_KINDS
 from elastomap.stages.phantom.anatomy import ANGLE_CONVENTION, CYCLE_FRAMES, ENDO_RADIUS_MM, EPI_RADIUS_MM
 
@@ -26,10 +26,11 @@ def add_run_settings(parser: argparse.ArgumentParser, *, with_range: bool = True
     d = RUN_DEFAULTS
     parser.add_argument("--config", metavar="FILE.toml", help="settings file (keys as these options, see README)")
     parser.add_argument("--method", choices=METHODS, help=f"identifier (default {d['method']})")
-    parser.add_argument("--tracker", choices=("auto", "velocity", "flow", "fused"),
-                        help="velocity: integrate the phase-contrast maps (most accurate); flow: image motion only; "
-                        "fused: registration to images and velocities (torch/kornia); auto (default): velocity when "
-                        "the study has velocity maps, else flow")
+    parser.add_argument("--tracker", choices=TRACKER_NAMES,
+                        help="velocity: integrate the phase-contrast maps (most accurate); flow: optical flow, image "
+                        "motion only; register: the whole sequence registered with the contours and the wall's priors "
+                        "(torch/kornia); fused: registration to images and velocities (torch/kornia); auto (default): "
+                        "velocity when the study has velocity maps, else flow")
     parser.add_argument("--element-size-mm", type=float, help=f"target element edge (default {d['element_size_mm']})")
     parser.add_argument("--element-order", type=int, choices=(1, 2), help="1: 3-node, 2: 6-node triangles (default 1)")
     parser.add_argument("--lv-center", type=_row_col, metavar="ROW,COL",

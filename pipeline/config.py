@@ -29,7 +29,7 @@ from elastomap.stages.wall_settings import WallSettings
 
 STAGE_NAMES = ("load", "segment", "track", "mesh", "sample", "identify", "report")
 # "auto": velocity when the study has phase-contrast velocity, else flow (magnitude-only input).
-TRACKER_NAMES = ("auto", "velocity", "flow", "fused")
+TRACKER_NAMES = ("auto", "velocity", "flow", "register", "fused")
 
 _WALL = WallSettings()  # the identify stage's defaults, stated there once
 

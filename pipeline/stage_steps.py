@@ -221,7 +221,7 @@ def _track_compute(ctx: RunContext, folder: Path) -> dict:
     bar = ProgressBar(f"track ({settings.tracker})", enabled=ctx.show_progress)
     sequence = ctx.sequence
     tracked = track_sequence(sequence.magnitude, sequence.velocity, sequence.venc_mm_s, sequence.times, sequence.spacing_mm,
-                             masks, settings, progress=bar)
+                             masks, settings, periodic=ctx.products["phases"].has_systole, progress=bar)
     bar.close()
     np.save(folder / "displacement.npy", tracked.displacement)
     np.save(folder / "velocity.npy", tracked.velocity)

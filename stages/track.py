@@ -15,6 +15,10 @@ its central difference in time. A uniform wall gives the flow only its edges (th
 problem: circumferential motion is invisible), so it is far less accurate than the velocity
 tracker on phase-contrast input; tags restore texture.
 
+``register`` tracker: see ``track_register`` (torch and kornia, the ``[torch]`` extra): the whole
+sequence registered at once with the segmented contours as data and the priors of myocardium
+(least elastic energy, near-incompressibility, smooth in time), for magnitude-only studies.
+
 ``fused`` tracker: see ``track_fused`` (torch and kornia, the ``[torch]`` extra).
 
 Output, on the reference grid: displacement (T, 2, H, W) mm of the material point that sits at
@@ -30,7 +34,7 @@ from scipy import ndimage
 
 from elastomap.stages.masked_fields import extend_beyond_mask, local_linear_fit
 
-TRACKERS = ("velocity", "flow", "fused")
+TRACKERS = ("velocity", "flow", "register", "fused")
 
 
 @dataclass(frozen=True)
