@@ -1,52 +1,143 @@
-"""Endpoint error of each tracker against a phantom's truth, over the wall and all frames.
+"""Every tracker side by side against fresh phantoms' truth: endpoint error, sector strain, time.
 
-    python scripts/eval_tracking.py [STUDY ...]     (default: sample_data/phantom_default)
+    python scripts/eval_tracking.py [--seeds 50 51 52] [--kinds filling tagged cycle] [--out results/eval_tracking]
+    python scripts/eval_tracking.py STUDY [STUDY ...]      (existing phantom folders instead)
 
-Prints mean and 95th percentile of the endpoint error (mm) per tracker, with the truth's
-wall masks and with the segmented ones.
+Fresh phantoms (seeds the tests do not use) are rendered under ``--out``: ``filling`` (untagged passive
+filling), ``tagged`` (the same with tags) and ``cycle`` (an ED-triggered beat, 25 frames). Each tracker
+runs on the segmented wall (the product's path; ``velocity`` only where the study has phase-contrast
+maps, ``register`` only with the [torch] extra). Printed per study and tracker: mean and 95th percentile
+of the endpoint error (mm) over the frame-0 wall and all frames (the cycle's peak systole too), the
+largest error of the end frame's (cycle: peak systole's) circumferential and radial strain averaged over
+six 60-degree sectors, and the tracker's time; then the medians per kind. Targets (issue 20, medians):
+untagged filling, magnitude only, mean <= 0.10 mm, p95 <= 0.30 mm, sector strain <= 0.01; tagged mean
+<= 0.05 mm; cycle peak-systole error <= 0.5 mm and <= 0.5 x the flow tracker's.
 """
 from __future__ import annotations
 
+import argparse
+import json
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
-from elastomap.pipeline.load import load_study  # noqa: E402
-from elastomap.stages.segment import segment  # noqa: E402
-from elastomap.stages.track import TRACKERS, TrackSettings, track_flow, track_velocity  # noqa: E402
+KINDS = {"filling": [], "tagged": ["--tags"], "cycle": ["--cycle"]}
+SECTORS = 6
 
 
-def evaluate(study: Path) -> None:
+def render(out: Path, kind: str, seed: int) -> Path:
+    study = out / f"{kind}_{seed}"
+    if not (study / "truth" / "displacement.npy").exists():
+        subprocess.run([sys.executable, "-m", "elastomap.pipeline", "phantom", str(study), "--seed", str(seed), "--force",
+                        *KINDS[kind]], check=True, stdout=subprocess.DEVNULL)
+    return study
+
+
+def sector_strains(displacement: np.ndarray, wall: np.ndarray, centre_xy, spacing_mm) -> np.ndarray:
+    """(SECTORS, 2) mean circumferential and radial Green-Lagrange strain of a frame's displacement
+    (2, H, W) mm over each 60-degree sector of the wall (H, W) bool about ``centre_xy`` (px)."""
+    row_mm, col_mm = spacing_mm
+    dux_dy, dux_dx = np.gradient(displacement[0], row_mm, col_mm)
+    duy_dy, duy_dx = np.gradient(displacement[1], row_mm, col_mm)
+    F = np.array([[1 + dux_dx, dux_dy], [duy_dx, 1 + duy_dy]])  # (2, 2, H, W)
+    E = 0.5 * (np.einsum("kihw,kjhw->ijhw", F, F) - np.eye(2)[:, :, None, None])
+    yy, xx = np.mgrid[:wall.shape[0], :wall.shape[1]]
+    angle = np.arctan2((yy - centre_xy[1]) * row_mm, (xx - centre_xy[0]) * col_mm)
+    radial = np.stack([np.cos(angle), np.sin(angle)])
+    circumferential = np.stack([-np.sin(angle), np.cos(angle)])
+    e_rr = np.einsum("ihw,ijhw,jhw->hw", radial, E, radial)
+    e_cc = np.einsum("ihw,ijhw,jhw->hw", circumferential, E, circumferential)
+    # The wall's edge pixels carry one-sided differences across the boundary: the interior only.
+    from scipy import ndimage
+
+    inside = ndimage.binary_erosion(wall)
+    sector = np.floor(np.mod(angle, 2 * np.pi) / (2 * np.pi / SECTORS)).astype(int)
+    return np.array([[e_cc[inside & (sector == k)].mean(), e_rr[inside & (sector == k)].mean()] for k in range(SECTORS)])
+
+
+def run_tracker(name: str, sequence, masks, periodic: bool):
+    from elastomap.stages.track import TrackSettings, track_flow, track_velocity
+
+    dt, spacing = float(sequence.times[1] - sequence.times[0]), sequence.spacing_mm
+    if name == "velocity":
+        return track_velocity(sequence.velocity, masks, dt, spacing, TrackSettings())
+    if name == "flow":
+        return track_flow(sequence.magnitude, masks, dt, spacing)
+    from elastomap.stages.track_register import track_register
+
+    return track_register(sequence.magnitude, masks, dt, spacing, periodic=periodic)
+
+
+def trackers_available(has_velocity: bool) -> list[str]:
+    names = (["velocity"] if has_velocity else []) + ["flow"]
+    try:
+        import kornia  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError:
+        print("note: torch/kornia not installed: the register tracker is skipped (pip install -e \".[torch]\")")
+        return names
+    return names + ["register"]
+
+
+def evaluate(study: Path) -> list[dict]:
+    from elastomap.pipeline.load import load_study
+    from elastomap.stages.segment import segment
+
     sequence = load_study(study)
-    v, mag, dt, spacing = sequence.velocity, sequence.magnitude, float(sequence.times[1]), sequence.spacing_mm
-    truth_u = np.load(study / "truth" / "displacement.npy").astype(float)
-    truth_masks = np.load(study / "truth" / "myocardium_mask.npy")
-    peak = np.hypot(truth_u[:, 0], truth_u[:, 1])[:, truth_masks[0]].max()
-    print(f"{study}  (peak truth displacement {peak:.2f} mm)")
-    print(f"{'tracker':<10}{'masks':<12}{'mean EPE mm':>12}{'p95 EPE mm':>12}")
-    for tracker in TRACKERS:
-        for label, masks in (("truth", truth_masks), ("segmented", segment(mag).myocardium)):
-            if tracker == "velocity":
-                out = track_velocity(v, masks, dt, spacing, TrackSettings(tracker=tracker))
-            elif tracker == "flow":
-                out = track_flow(mag, masks, dt, spacing)
-            else:
-                from elastomap.stages.track_fused import track_fused
-
-                out = track_fused(mag, v, masks, dt, spacing)
-            both = truth_masks[0] & masks[0]
-            d = out.displacement - truth_u
-            epe = np.hypot(d[:, 0], d[:, 1])[:, both]
-            print(f"{tracker:<10}{label:<12}{epe.mean():>12.3f}{np.percentile(epe, 95):>12.3f}")
+    meta = json.loads((study / "meta.json").read_text())
+    params = json.loads((study / "truth" / "params.json").read_text())
+    periodic = meta.get("phase") == "cycle"
+    truth = np.load(study / "truth" / "displacement.npy").astype(np.float64)
+    truth_wall = np.load(study / "truth" / "myocardium_mask.npy")[0]
+    masks = segment(sequence.magnitude, spacing_mm=sequence.spacing_mm[0]).myocardium
+    both = truth_wall & masks[0]
+    magnitude = np.hypot(truth[:, 0], truth[:, 1])[:, truth_wall].mean(axis=1)
+    frame = int(np.argmax(magnitude)) if periodic else len(truth) - 1  # peak systole, or the end of filling
+    centre = np.array(params["center_mm"]) / np.array(sequence.spacing_mm)[::-1]
+    true_strain = sector_strains(truth[frame], truth_wall, centre, sequence.spacing_mm)
+    rows = []
+    for name in trackers_available(sequence.velocity is not None):
+        start = time.perf_counter()
+        tracked = run_tracker(name, sequence, masks, periodic)
+        seconds = time.perf_counter() - start
+        d = tracked.displacement.astype(np.float64) - truth
+        epe = np.hypot(d[:, 0], d[:, 1])[:, both]
+        strain = sector_strains(tracked.displacement[frame].astype(np.float64), both, centre, sequence.spacing_mm)
+        rows.append({"study": study.name, "tracker": name, "mean": float(epe.mean()), "p95": float(np.percentile(epe, 95)),
+                     "frame": frame, "frame_mean": float(epe[frame].mean()),
+                     "strain": float(np.abs(strain - true_strain).max()), "seconds": seconds})
+        r = rows[-1]
+        print(f"{study.name:<14}{name:<10}{r['mean']:>9.3f}{r['p95']:>9.3f}{r['frame_mean']:>12.3f}{r['strain']:>12.4f}"
+              f"{seconds:>9.1f}", flush=True)
+    return rows
 
 
 def main(argv=None):
-    studies = [Path(p) for p in (argv if argv is not None else sys.argv[1:])] or [
-        Path(__file__).resolve().parents[1] / "sample_data" / "phantom_default"
-    ]
-    for study in studies:
-        evaluate(study)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("studies", nargs="*", type=Path)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[50, 51, 52])
+    parser.add_argument("--kinds", nargs="+", choices=tuple(KINDS), default=list(KINDS))
+    parser.add_argument("--out", type=Path, default=Path("results") / "eval_tracking")
+    args = parser.parse_args(argv)
+    studies = args.studies or [render(args.out, kind, seed) for kind in args.kinds for seed in args.seeds]
+    print(f"{'study':<14}{'tracker':<10}{'mean mm':>9}{'p95 mm':>9}{'frame* mm':>12}{'strain err':>12}{'time s':>9}")
+    print("(frame*: the end of filling, or peak systole of a beat; strain err: the worst of six sectors' circumferential "
+          "and radial strain at that frame)")
+    rows = [row for study in studies for row in evaluate(study)]
+    print("\nmedians per kind and tracker")
+    kinds = sorted({row["study"].rsplit("_", 1)[0] for row in rows})
+    for kind in kinds:
+        for name in dict.fromkeys(row["tracker"] for row in rows):
+            chosen = [row for row in rows if row["tracker"] == name and row["study"].rsplit("_", 1)[0] == kind]
+            if chosen:
+                med = {key: float(np.median([row[key] for row in chosen])) for key in ("mean", "p95", "frame_mean", "strain", "seconds")}
+                print(f"{kind:<14}{name:<10}{med['mean']:>9.3f}{med['p95']:>9.3f}{med['frame_mean']:>12.3f}"
+                      f"{med['strain']:>12.4f}{med['seconds']:>9.1f}   ({len(chosen)} studies)")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "eval_tracking.json").write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
