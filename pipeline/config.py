@@ -24,12 +24,12 @@ import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 
-from elastomap.stages.names import METHODS
+from elastomap.stages.names import METHODS, TRACKERS
 from elastomap.stages.wall_settings import WallSettings
 
 STAGE_NAMES = ("load", "segment", "track", "mesh", "sample", "identify", "report")
 # "auto": velocity when the study has phase-contrast velocity, else flow (magnitude-only input).
-TRACKER_NAMES = ("auto", "velocity", "flow", "register", "fused")
+TRACKER_NAMES = ("auto", *TRACKERS)
 
 _WALL = WallSettings()  # the identify stage's defaults, stated there once
 

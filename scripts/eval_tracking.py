@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 KINDS = {"filling": [], "tagged": ["--tags"], "cycle": ["--cycle"]}
 SECTORS = 6
@@ -51,24 +52,9 @@ def sector_strains(displacement: np.ndarray, wall: np.ndarray, centre_xy, spacin
     e_rr = np.einsum("ihw,ijhw,jhw->hw", radial, E, radial)
     e_cc = np.einsum("ihw,ijhw,jhw->hw", circumferential, E, circumferential)
     # The wall's edge pixels carry one-sided differences across the boundary: the interior only.
-    from scipy import ndimage
-
     inside = ndimage.binary_erosion(wall)
     sector = np.floor(np.mod(angle, 2 * np.pi) / (2 * np.pi / SECTORS)).astype(int)
     return np.array([[e_cc[inside & (sector == k)].mean(), e_rr[inside & (sector == k)].mean()] for k in range(SECTORS)])
-
-
-def run_tracker(name: str, sequence, masks, periodic: bool):
-    from elastomap.stages.track import TrackSettings, track_flow, track_velocity
-
-    dt, spacing = float(sequence.times[1] - sequence.times[0]), sequence.spacing_mm
-    if name == "velocity":
-        return track_velocity(sequence.velocity, masks, dt, spacing, TrackSettings())
-    if name == "flow":
-        return track_flow(sequence.magnitude, masks, dt, spacing)
-    from elastomap.stages.track_register import track_register
-
-    return track_register(sequence.magnitude, masks, dt, spacing, periodic=periodic)
 
 
 def trackers_available(has_velocity: bool) -> list[str]:
@@ -85,6 +71,8 @@ def trackers_available(has_velocity: bool) -> list[str]:
 def evaluate(study: Path) -> list[dict]:
     from elastomap.pipeline.load import load_study
     from elastomap.stages.segment import segment
+    from elastomap.stages.track import TrackSettings
+    from elastomap.stages.trackers import track_sequence
 
     sequence = load_study(study)
     meta = json.loads((study / "meta.json").read_text())
@@ -101,7 +89,8 @@ def evaluate(study: Path) -> list[dict]:
     rows = []
     for name in trackers_available(sequence.velocity is not None):
         start = time.perf_counter()
-        tracked = run_tracker(name, sequence, masks, periodic)
+        tracked = track_sequence(sequence.magnitude, sequence.velocity, sequence.venc_mm_s, sequence.times,
+                                 sequence.spacing_mm, masks, TrackSettings(tracker=name), periodic=periodic)
         seconds = time.perf_counter() - start
         d = tracked.displacement.astype(np.float64) - truth
         epe = np.hypot(d[:, 0], d[:, 1])[:, both]

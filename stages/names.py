@@ -2,3 +2,4 @@
 
 METHODS = ("ls", "ekf", "fsdi", "npfsi")
 NOISE_KINDS = ("none", "gaussian", "poisson")
+TRACKERS = ("velocity", "flow", "register", "fused")

@@ -33,8 +33,7 @@ import numpy as np
 from scipy import ndimage
 
 from elastomap.stages.masked_fields import extend_beyond_mask, local_linear_fit
-
-TRACKERS = ("velocity", "flow", "register", "fused")
+from elastomap.stages.names import TRACKERS
 
 
 @dataclass(frozen=True)

@@ -182,7 +182,7 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
 
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     dtype = torch.float64
-    as_tensor = lambda a, kind=dtype: torch.as_tensor(np.ascontiguousarray(a), dtype=kind, device=device)  # noqa: E731
+    as_tensor = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)  # noqa: E731
     # A light blur before bilinear sampling (0.7 px, the interpolation's own scale) keeps the cost smooth
     # between pixels; the noise left is correlated over ~4 pi 0.7^2 = 6 px, so the raw noise per pixel
     # is the right weight of each blurred pixel's residual.
