@@ -213,15 +213,18 @@ def _track_settings(ctx: RunContext) -> TrackSettings:
 def _track_key(ctx: RunContext) -> str:
     if ctx.settings["tracker"] == "auto" and ctx.sequence.velocity is None:
         ctx.say("note: the study has no velocity maps (magnitude only): tracking with --tracker flow")
-    return fingerprint("track", ctx.keys["segment"], asdict(_track_settings(ctx)))
+    # A beat's filling window is tracked again from its own first frame by the magnitude trackers
+    # (``stages.trackers.track_magnitude``): a key of its own, so a folder tracked before is not reused.
+    return fingerprint("track", ctx.keys["segment"], asdict(_track_settings(ctx)), "filling window re-tracked")
 
 
 def _track_compute(ctx: RunContext, folder: Path) -> dict:
     settings, masks = _track_settings(ctx), ctx.products["masks"]
     bar = ProgressBar(f"track ({settings.tracker})", enabled=ctx.show_progress)
-    sequence = ctx.sequence
+    sequence, phases = ctx.sequence, ctx.products["phases"]
     tracked = track_sequence(sequence.magnitude, sequence.velocity, sequence.venc_mm_s, sequence.times, sequence.spacing_mm,
-                             masks, settings, periodic=ctx.products["phases"].has_systole, progress=bar)
+                             masks, settings, periodic=phases.has_systole, filling=phases.filling if phases.has_systole else None,
+                             progress=bar)
     bar.close()
     np.save(folder / "displacement.npy", tracked.displacement)
     np.save(folder / "velocity.npy", tracked.velocity)

@@ -5,9 +5,9 @@
 Fresh ED-triggered cycle phantoms (``elastomap phantom --cycle``; seeds the tests do not use): several
 infarct positions, widths and stiffness ratios, SNR 15-25 dB, with and without tags, realistic
 surroundings, one with a partly contracting infarct. Each runs with the velocity tracker (phase-contrast
-magnitude and velocity) and magnitude only (``--tracker flow``), and once with the phantom's true
-motion (``--truth-motion``), which separates tracking error from identification error. The default
-method (NPFSI) throughout. Printed per study: both maps' auc / ratio against the truth, and the auc of
+magnitude and velocity), magnitude only (``--tracker flow`` and ``--tracker register``) and once with the
+phantom's true motion (``--truth-motion``), which separates tracking error from identification error.
+The default method (NPFSI) throughout. Printed per study: both maps' auc / ratio against the truth, and the auc of
 the model-free baseline, low tracked motion at end-systole (``report.json`` ``infarct_systolic_motion``).
 
 Targets (issue 19): velocity tracker stiffness auc >= 0.95 and contractility auc >= 0.95 on every study,
@@ -42,7 +42,7 @@ PHANTOMS = {
                                               infarct_contractility=0.3, snr_db=15.0, seed=106),
 }
 assert all(wall_region(p["infarct_center_deg"]) in name for name, p in PHANTOMS.items())
-RUNS = {"velocity": {"tracker": "velocity"}, "flow": {"tracker": "flow"},
+RUNS = {"velocity": {"tracker": "velocity"}, "flow": {"tracker": "flow"}, "register": {"tracker": "register"},
         "truth": {"tracker": "velocity", "truth_motion": True, "use_mask": True}}
 
 
@@ -76,20 +76,23 @@ def verdicts(rows: list[dict]) -> list[str]:
               and abs(r["stiffness_ratio"] / r["ratio_true"] - 1) <= 0.2)
         lines.append(f"velocity {r['study']}: stiffness auc {r['stiffness_auc']:.3f}, ratio {r['stiffness_ratio']:.2f} "
                      f"of {r['ratio_true']:.2f}; contractility auc {r['contractility_auc']:.3f}: {'ok' if ok else 'MISSED'}")
-    flow = [r for r in rows if r["run"] == "flow"]
-    if flow:
-        s = np.median([r["stiffness_auc"] for r in flow])
-        c = np.median([np.nan_to_num(r["contractility_auc"], nan=0.0) for r in flow])  # no map: the worst score, 0
-        ok = s >= 0.85 and c >= 0.90  # a NaN (no contractility map) median fails, as it should
-        lines.append(f"flow (magnitude only), medians: stiffness auc {s:.3f} (target 0.85), contractility auc {c:.3f} "
-                     f"(target 0.90): {'ok' if ok else 'MISSED'}")
+    for tracker in ("flow", "register"):
+        magnitude_only = [r for r in rows if r["run"] == tracker]
+        if not magnitude_only:
+            continue
+        s = np.median([r["stiffness_auc"] for r in magnitude_only])
+        # No map: the worst score, 0; a NaN median would fail too, as it should.
+        c = np.median([np.nan_to_num(r["contractility_auc"], nan=0.0) for r in magnitude_only])
+        ok = s >= 0.85 and c >= 0.90
+        lines.append(f"{tracker} (magnitude only), medians: stiffness auc {s:.3f} (target 0.85), contractility auc "
+                     f"{c:.3f} (target 0.90): {'ok' if ok else 'MISSED'}")
     return lines
 
 
 def markdown_table(rows: list[dict]) -> str:
     runs = list(RUNS)
     head = ("| study | " + " | ".join(f"{run}: stiffness auc / ratio | {run}: contractility auc / ratio" for run in runs)
-            + " | low systolic motion alone: auc (velocity / flow) |")
+            + " | low systolic motion alone: auc (velocity / flow / register) |")
     lines = [head, "|---" * (2 * len(runs) + 2) + "|"]
     for study in PHANTOMS:
         cells = []
@@ -98,8 +101,9 @@ def markdown_table(rows: list[dict]) -> str:
             cells += [f"{r['stiffness_auc']:.3f} / {r['stiffness_ratio']:.2f}",
                       "FAILED (no contraction seen)" if r["contractility_skipped"]
                       else f"{r['contractility_auc']:.3f} / {r['contractility_ratio']:.2f}"]
-        motion = [next(r for r in rows if r["study"] == study and r["run"] == run)["motion_auc"] for run in ("velocity", "flow")]
-        cells.append(f"{motion[0]:.3f} / {motion[1]:.3f}")
+        motion = [next(r for r in rows if r["study"] == study and r["run"] == run)["motion_auc"]
+                  for run in ("velocity", "flow", "register")]
+        cells.append(" / ".join(f"{m:.3f}" for m in motion))
         true = next(r for r in rows if r["study"] == study and r["run"] == "truth")
         lines.append(f"| {study} (true {true['ratio_true']:.1f} / {true['contractility_ratio_true']:.1f}) | "
                      + " | ".join(cells) + " |")

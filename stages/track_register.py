@@ -41,6 +41,7 @@ import numpy as np
 from scipy import ndimage
 
 from elastomap.stages.track import Tracking
+from elastomap.stages.track_windows import tracking_velocity
 
 TORCH_MISSING = ("the register tracker needs torch and kornia: install the [torch] extra "
                  "(pip install -e \".[torch]\"), or use --tracker flow")
@@ -283,8 +284,5 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
     displacement[1:, 0, rows, cols] = solved[:, 0] * col_mm
     displacement[1:, 1, rows, cols] = solved[:, 1] * row_mm
     displacement[:, :, ~wall0] = 0
-    if periodic:
-        velocity = (np.roll(displacement, -1, axis=0) - np.roll(displacement, 1, axis=0)) / (2 * frame_interval_s)
-    else:
-        velocity = np.gradient(displacement, frame_interval_s, axis=0)
+    velocity = tracking_velocity(displacement, frame_interval_s, periodic=periodic)
     return Tracking(displacement.astype(np.float32), velocity.astype(np.float32))

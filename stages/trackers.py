@@ -3,11 +3,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from elastomap.stages.track import TrackSettings, track_flow, track_velocity, unwrap_velocity
+from elastomap.stages.track import Tracking, TrackSettings, track_flow, track_velocity, unwrap_velocity
+from elastomap.stages.track_windows import compose_window, tracking_velocity
+
+MAGNITUDE_TRACKERS = ("flow", "register")
 
 
 def track_sequence(magnitude: np.ndarray, velocity: np.ndarray | None, venc_mm_s: float | None, times: np.ndarray,
-                   spacing_mm, masks: np.ndarray, settings: TrackSettings, *, periodic: bool = False, progress=None):
+                   spacing_mm, masks: np.ndarray, settings: TrackSettings, *, periodic: bool = False, filling: tuple[int, int] | None = None,
+                   progress=None):
     """The tracker of ``settings`` on a sequence, after unwrapping phase-encoded velocity.
 
     Parameters
@@ -22,17 +26,18 @@ def track_sequence(magnitude: np.ndarray, velocity: np.ndarray | None, venc_mm_s
         The wall in each frame.
     periodic : bool
         The sequence is one ED-triggered beat (the register tracker closes the cycle).
+    filling : (first, last) frames of a beat's passive filling, or None
+        A magnitude-only tracker tracks that window once more from its own first frame
+        (``stages.track_windows``): its fraction of a millimetre of motion is then not the difference of
+        two systolic estimates' errors.
     """
     dt = float(times[1] - times[0])
     unwrapped = velocity
     if velocity is not None and venc_mm_s is not None:
         unwrapped = unwrap_velocity(velocity, masks, venc_mm_s)
-    if settings.tracker == "flow":
-        return track_flow(magnitude, masks, dt, spacing_mm, progress=progress)
-    if settings.tracker == "register":
-        from elastomap.stages.track_register import track_register  # kornia and torch: only for this tracker
-
-        return track_register(magnitude, masks, dt, spacing_mm, periodic=periodic, progress=progress)
+    if settings.tracker in MAGNITUDE_TRACKERS:
+        return track_magnitude(settings.tracker, magnitude, masks, dt, spacing_mm, periodic=periodic, filling=filling,
+                               progress=progress)
     if velocity is None:
         raise ValueError(f"the {settings.tracker} tracker needs phase-contrast velocity frames "
                          "(velocity_x/, velocity_y/); use --tracker register or flow for magnitude-only studies")
@@ -41,3 +46,26 @@ def track_sequence(magnitude: np.ndarray, velocity: np.ndarray | None, venc_mm_s
     from elastomap.stages.track_fused import track_fused  # kornia and torch: only for this tracker
 
     return track_fused(magnitude, unwrapped, masks, dt, spacing_mm)
+
+
+def track_magnitude(tracker: str, magnitude: np.ndarray, masks: np.ndarray, dt: float, spacing_mm, *, periodic: bool,
+                    filling: tuple[int, int] | None, progress=None) -> Tracking:
+    """A magnitude-only tracker (``flow`` or ``register``) on the sequence and, given a filling window of
+    at least two frames, once more on that window from its first frame (see ``track_sequence``)."""
+    def run(frames: slice, closed: bool, report):
+        if tracker == "flow":
+            return track_flow(magnitude[frames], masks[frames], dt, spacing_mm, progress=report)
+        from elastomap.stages.track_register import track_register  # kornia and torch: only for this tracker
+
+        return track_register(magnitude[frames], masks[frames], dt, spacing_mm, periodic=closed, progress=report)
+
+    tracked = run(slice(None), periodic, progress)
+    if filling is None or filling[1] - filling[0] < 1:
+        return tracked
+    first, last = (int(f) for f in filling)
+    window = run(slice(first, last + 1), False, None)
+    displacement = compose_window(tracked.displacement, window.displacement, first, spacing_mm, masks[first])
+    displacement[:, :, ~np.asarray(masks[0], bool)] = 0
+    velocity = (tracking_velocity(displacement, dt, periodic=periodic) if tracker == "register"
+                else np.gradient(displacement, dt, axis=0))
+    return Tracking(displacement.astype(np.float32), velocity.astype(np.float32))
