@@ -10,7 +10,10 @@ with the reference mask and the phantom's true motion (``--use-mask --truth-moti
 separates tracking error from identification error. And NPFSI and EKF once more on the tracked
 motion without the spatial prior (``prior_length_mm`` 0: the paper's independent elements), so
 that the prior's effect on the AUC is printed beside it (issue 8). And LS on the output error
-(``--ls-residual output``, method ``ls-output`` here) on the tracked and the true motion.
+(``--ls-residual output``, method ``ls-output`` here) on the tracked and the true motion. And NPFSI from
+the magnitude images alone, with each magnitude-only tracker (motion ``flow`` and ``register``; the
+``register`` one needs the [torch] extra), side by side (issue 20: register >= flow on every study).
+``--motion`` runs only the named motions (tracked, truth, flow, register).
 
 Targets (issue 5): NPFSI and EKF auc >= 0.90 and ratio within 25 % of ratio_true on the
 tracked motion; auc >= 0.97 on the true motion. LS and FSDI are reported as they are.
@@ -40,6 +43,7 @@ assert all(name.removeprefix("realistic_").startswith(wall_region(p["infarct_cen
 METHODS = ("npfsi", "ekf", "ls", "fsdi")
 TARGET_METHODS = ("npfsi", "ekf")
 OUTPUT_LS = "ls-output"  # LS on the output error (--ls-residual output), reported beside the paper's LS
+MAGNITUDE_ONLY = ("flow", "register")
 
 
 def verdict(method: str, motion: str, infarct: dict) -> str:
@@ -59,7 +63,19 @@ def runs() -> list[tuple[str, str, str, dict]]:
     truth = [(m, "truth", "6 mm", {"method": m, **truth_motion}) for m in TARGET_METHODS]
     no_prior = [(m, "tracked", "none", {"method": m, "prior_length_mm": 0.0}) for m in TARGET_METHODS]
     output = [(OUTPUT_LS, "tracked", "6 mm", output_ls), (OUTPUT_LS, "truth", "6 mm", {**output_ls, **truth_motion})]
-    return tracked + truth + no_prior + output
+    magnitude_only = [("npfsi", tracker, "6 mm", {"method": "npfsi", "tracker": tracker}) for tracker in MAGNITUDE_ONLY]
+    return tracked + truth + no_prior + output + magnitude_only
+
+
+def magnitude_only_comparison(rows: list[dict]) -> list[str]:
+    """Per study: NPFSI's auc from the magnitude images with each magnitude-only tracker."""
+    lines = []
+    for study in dict.fromkeys(r["study"] for r in rows):
+        auc = {r["motion"]: r["auc"] for r in rows if r["study"] == study and r["motion"] in MAGNITUDE_ONLY}
+        if len(auc) == len(MAGNITUDE_ONLY):
+            lines.append(f"{study:<48}" + "  ".join(f"{t} {auc[t]:.3f}" for t in MAGNITUDE_ONLY)
+                         + ("" if auc["register"] >= auc["flow"] else "  (register below flow)"))
+    return lines
 
 
 def prior_effect(rows: list[dict]) -> list[str]:
@@ -76,7 +92,10 @@ def prior_effect(rows: list[dict]) -> list[str]:
 def markdown_table(rows: list[dict]) -> str:
     """One line per study: auc / ratio (true ratio) for each method, motion and prior."""
     columns = ([(m, "tracked", "6 mm") for m in METHODS] + [(m, "truth", "6 mm") for m in TARGET_METHODS]
-               + [(m, "tracked", "none") for m in TARGET_METHODS] + [(OUTPUT_LS, motion, "6 mm") for motion in ("tracked", "truth")])
+               + [(m, "tracked", "none") for m in TARGET_METHODS] + [(OUTPUT_LS, motion, "6 mm") for motion in ("tracked", "truth")]
+               + [("npfsi", tracker, "6 mm") for tracker in MAGNITUDE_ONLY])
+    present = {(r["method"], r["motion"], r["prior"]) for r in rows}
+    columns = [c for c in columns if c in present]
     head = "| study | " + " | ".join(f"{m.upper()} {motion}" + (", no prior" if prior == "none" else "")
                                      for m, motion, prior in columns) + " |"
     lines = [head, "|---" * (len(columns) + 1) + "|"]
@@ -96,6 +115,8 @@ def main() -> int:
     parser.add_argument("--out", default="/tmp/elastomap_eval_pipeline", help="work folder")
     parser.add_argument("--json", help="write the rows as JSON")
     parser.add_argument("--markdown", help="write a compact table (auc / ratio per study and method) as Markdown")
+    parser.add_argument("--motion", nargs="+", choices=("tracked", "truth", *MAGNITUDE_ONLY),
+                        help="only the runs of these motions (default: all)")
     args = parser.parse_args()
     work = Path(args.out)
     studies = {"sample, inferolateral (45 deg, 80 deg)": ROOT / "sample_data" / "phantom_default"}
@@ -111,6 +132,8 @@ def main() -> int:
     print("-" * len(header))
     for label, path in studies.items():
         for method, motion, prior, options in runs():
+            if args.motion and motion not in args.motion:
+                continue
             out = work / "runs" / path.name / (f"{method}_{motion}" + ("_no_prior" if prior == "none" else ""))
             start = time.perf_counter()
             run_pipeline(path, out, log=None, **options)
@@ -124,8 +147,12 @@ def main() -> int:
             print(f"{label:<48}{method:<10}{motion:<8}{prior:<6}{infarct['auc']:7.3f}{infarct['dice']:7.3f}{infarct['ratio']:7.2f}"
                   f"{infarct['ratio_true']:6.2f}{seconds:6.1f}  {row['verdict']}"
                   + ("  (diverged: " + report["reason"] + ")" if report["diverged"] else ""), flush=True)
-    print("\nThe spatial prior (prior_length_mm 6) against none, NPFSI and EKF on the tracked motion:")
-    print("\n".join(prior_effect(rows)))
+    if not args.motion or "tracked" in args.motion:
+        print("\nThe spatial prior (prior_length_mm 6) against none, NPFSI and EKF on the tracked motion:")
+        print("\n".join(prior_effect(rows)))
+    if magnitude_only_comparison(rows):
+        print("\nNPFSI from the magnitude images alone, the infarct auc per magnitude-only tracker:")
+        print("\n".join(magnitude_only_comparison(rows)))
     missed = [r for r in rows if r["verdict"] == "MISSED"]
     print(f"\n{len(rows) - len(missed)} of {len(rows)} rows ok or reported; {len(missed)} missed the targets")
     if args.json:

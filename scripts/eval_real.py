@@ -8,9 +8,11 @@ endocardium Dice at ED and at end-systole (ES), and the mean distance (mm) of th
 and epicardial contours at ED from the expert's, fully automatic (the contoured slices are
 segmented as one stack, the LV located jointly by ``stages.segment.segment_stack``); per patient
 and pooled medians, the slices where the LV was found (``LV_FOUND_DICE``), and the segmentation
-time per slice. Tracking: the ED endocardial contour carried to ES by the image-motion tracker
-(``flow``: this study has no phase-contrast maps), Dice and mean contour distance against the
-expert ES contour, beside the Dice of the ED contour left in place. Targets (issue 18, per patient):
+time per slice. Tracking: the ED endocardial contour carried to ES by the magnitude-only trackers
+(these studies have no phase-contrast maps), Dice and mean contour distance against the expert ES
+contour, beside the Dice of the ED contour left in place: ``flow`` on a band about the expert ED
+endocardium, and ``register`` (with the [torch] extra) as the product runs it, on every frame's
+segmented wall, the beat from the expert's ED frame on. Targets (issue 18, per patient):
 median myocardium Dice >= 0.80, endocardium Dice >= 0.90 at ED and >= 0.85 at ES, contour distance
 <= 2 mm; tracked-contour Dice >= 0.85.
 
@@ -47,6 +49,7 @@ import elastomap.stages.segment as segment_module
 from elastomap.stages.report import dice  # noqa: E402
 from elastomap.stages.segment import SegmentSettings, segment, segment_stack  # noqa: E402
 from elastomap.stages.track import track_flow  # noqa: E402
+from elastomap.stages.track_windows import extend_nearest  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 # The LV counts as found on a slice when the segmented ED pool and the expert's overlap by at least
@@ -55,7 +58,7 @@ LV_FOUND_DICE = 0.5
 
 
 def read_slices(folder: Path) -> dict:
-    """{slice location: (image numbers in phase order, frames (T, H, W), spacing mm)}."""
+    """{slice location: (image numbers in phase order, frames (T, H, W), spacing mm, frame interval s)}."""
     groups: dict = {}
     for path in folder.glob("*.dcm"):
         ds = pydicom.dcmread(path)
@@ -64,8 +67,9 @@ def read_slices(folder: Path) -> dict:
     for location, items in groups.items():
         items.sort(key=lambda item: item[0])
         frames = np.stack([item[2].pixel_array.astype(np.float64) for item in items])
+        interval = float(np.median(np.diff([item[0] for item in items]))) / 1000.0 if len(items) > 1 else 1.0
         out[location] = ([item[1] for item in items], frames / np.percentile(frames, 99.5),
-                         float(items[0][2].PixelSpacing[0]))
+                         float(items[0][2].PixelSpacing[0]), interval)
     return out
 
 
@@ -98,7 +102,7 @@ def perturbed_scores(data: Path, slices: dict) -> None:
     print(f"\n{'segmentation of altered copies':<28} {'myo ED':>7} {'endo ED':>8} {'endo ES':>8} {'failed':>7}")
     for label, (zoom, noise, (gain, offset)) in PERTURBATIONS.items():
         rows, failed = [], 0
-        for numbers, frames, spacing in (slices[k] for k in sorted(slices)):
+        for numbers, frames, spacing, _ in (slices[k] for k in sorted(slices)):
             ed = next((n for n in numbers if contour(data, n, "o") is not None), None)
             es = next((n for n in numbers if n != ed and contour(data, n, "i") is not None), None)
             if ed is None or es is None:
@@ -126,14 +130,15 @@ def perturbed_scores(data: Path, slices: dict) -> None:
 
 
 def contoured_slices(data: Path, slices: dict) -> list:
-    """(location, image numbers, frames, spacing mm, ED image number, ES image number) of every slice
-    with an expert epicardium (ED) and a second endocardium (ES), base to apex as the locations sort."""
+    """(location, image numbers, frames, spacing mm, ED image number, ES image number, frame interval s) of
+    every slice with an expert epicardium (ED) and a second endocardium (ES), base to apex as the locations
+    sort."""
     out = []
-    for location, (numbers, frames, spacing) in sorted(slices.items()):
+    for location, (numbers, frames, spacing, interval) in sorted(slices.items()):
         ed = next((n for n in numbers if contour(data, n, "o") is not None), None)
         es = next((n for n in numbers if n != ed and contour(data, n, "i") is not None), None)
         if ed is not None and es is not None:
-            out.append((location, numbers, frames, spacing, ed, es))
+            out.append((location, numbers, frames, spacing, ed, es, interval))
     return out
 
 
@@ -267,19 +272,51 @@ def leave_one_patient_out(patients: list, workers: int) -> None:
     print(f"chosen on all {len(names)}: {LOPO_GRID[best]} (the shipped default should be this one); with it: " +
           ", ".join(f"{n} {medians[best, n][0]:.3f}" for n in names) + f"; phantoms' least Dice {phantom_min_dice(LOPO_GRID[best]):.3f}")
 
-def evaluate_patient(data: Path) -> np.ndarray:
+def register_available() -> bool:
+    try:
+        import kornia  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError:
+        print("note: torch/kornia not installed: the register tracker is skipped (pip install -e \".[torch]\")")
+        return False
+    return True
+
+
+def carried_contour(points: np.ndarray, displacement: np.ndarray, wall: np.ndarray, spacing: float, shape) -> np.ndarray:
+    """The mask (H, W) of the contour ``points`` (K, 2) px (x, y) moved by ``displacement`` (2, H, W) mm,
+    which is read at the points from the nearest wall pixel where a point lies just off ``wall``."""
+    field = extend_nearest(displacement, wall) / spacing
+    u = [ndimage.map_coordinates(field[c], [points[:, 1], points[:, 0]], order=1) for c in (0, 1)]
+    return polygon2mask(shape, np.column_stack([points[:, 1] + u[1], points[:, 0] + u[0]]))
+
+
+def register_tracked(frames: np.ndarray, seg, k_ed: int, k_es: int, points: np.ndarray, spacing: float,
+                     interval_s: float) -> np.ndarray:
+    """The expert ED endocardium carried to ES by the register tracker on the segmented wall (the beat
+    rolled to start at ED, closed over the cycle as the product runs a cine)."""
+    from elastomap.stages.track_register import track_register
+
+    order = np.roll(np.arange(len(frames)), -k_ed)
+    masks = np.asarray(seg.myocardium, bool)[order]
+    moved = track_register(frames[order], masks, interval_s, (spacing, spacing), periodic=True)
+    t_es = int(np.nonzero(order == k_es)[0][0])
+    return carried_contour(points, moved.displacement[t_es], masks[0], spacing, frames.shape[1:])
+
+
+def evaluate_patient(data: Path, with_register: bool = False) -> np.ndarray:
     """Print one patient's per-slice table and median; rows (location, myo ED, endo ED, endo ES, contour
-    distance ED mm, tracked Dice, tracked distance mm, untracked Dice), zeros where segmentation failed."""
+    distance ED mm, tracked Dice, tracked distance mm, untracked Dice, register-tracked Dice, its distance
+    mm), zeros where segmentation failed (NaN for the register columns, which need it)."""
     slices = read_slices(data / "dicom")
     rows = []
     print(f"\n{data.name}")
     print(f"{'slice':>8} {'ED':>4} {'ES':>4} {'myo ED':>7} {'endo ED':>8} {'endo ES':>8} {'dist ED':>8} {'tracked':>8} "
-          f"{'dist mm':>8} {'untracked':>9}")
+          f"{'dist mm':>8} {'untracked':>9} {'register':>9} {'dist mm':>8}")
     contoured = contoured_slices(data, slices)
     started = time.perf_counter()
     segmentations = segment_stack([item[2] for item in contoured], spacing_mm=contoured[0][3])
     per_slice = (time.perf_counter() - started) / len(contoured)
-    for (location, numbers, frames, spacing, ed, es), seg in zip(contoured, segmentations):
+    for (location, numbers, frames, spacing, ed, es, interval), seg in zip(contoured, segmentations):
         shape = frames.shape[1:]
         masks = lambda n, kind: polygon2mask(shape, contour(data, n, kind)[:, ::-1])  # noqa: E731
         endo_ed, endo_es = masks(ed, "i"), masks(es, "i")
@@ -296,16 +333,20 @@ def evaluate_patient(data: Path) -> np.ndarray:
         tracked = [dice(carried, endo_es), mean_contour_distance(carried, endo_es) * spacing, dice(endo_ed, endo_es)]
         if isinstance(seg, ValueError):
             print(f"{location:8.2f} {ed:4d} {es:4d}  segmentation failed: {seg}")
-            rows.append((location, 0.0, 0.0, 0.0, np.nan, *tracked))
+            rows.append((location, 0.0, 0.0, 0.0, np.nan, *tracked, np.nan, np.nan))
             continue
+        registered = [np.nan, np.nan]
+        if with_register:
+            moved = register_tracked(frames, seg, k_ed, k_es, points, spacing, interval)
+            registered = [dice(moved, endo_es), mean_contour_distance(moved, endo_es) * spacing]
         scores = segmentation_scores(data, seg, numbers, ed, es, spacing)
-        rows.append((location, *scores, *tracked))
+        rows.append((location, *scores, *tracked, *registered))
         print(f"{location:8.2f} {ed:4d} {es:4d} {scores[0]:7.3f} {scores[1]:8.3f} {scores[2]:8.3f} {scores[3]:8.2f} "
-              f"{tracked[0]:8.3f} {tracked[1]:8.2f} {tracked[2]:9.3f}")
+              f"{tracked[0]:8.3f} {tracked[1]:8.2f} {tracked[2]:9.3f} {registered[0]:9.3f} {registered[1]:8.2f}", flush=True)
     table = np.array(rows)
     median = np.nanmedian(table[:, 1:], axis=0)
     print(f"{'median':>18} {median[0]:7.3f} {median[1]:8.3f} {median[2]:8.3f} {median[3]:8.2f} {median[4]:8.3f} "
-          f"{median[5]:8.2f} {median[6]:9.3f}")
+          f"{median[5]:8.2f} {median[6]:9.3f} {median[7]:9.3f} {median[8]:8.2f}")
     frames = contoured[0][2]
     print(f"segmentation: {per_slice:.2f} s per slice of {frames.shape[0]} frames at {frames.shape[1]} x {frames.shape[2]} "
           f"({os.cpu_count()} cores; target <= 3 s at 256 x 256 on 2)")
@@ -328,16 +369,17 @@ def main() -> int:
     if args.lopo:
         leave_one_patient_out(patients, args.workers)
         return 0
-    tables = {p.name: evaluate_patient(p) for p in patients}
+    with_register = register_available()
+    tables = {p.name: evaluate_patient(p, with_register) for p in patients}
     print(f"\n{'patient':<22} {'slices':>6} {'LV found':>8} {'myo ED':>7} {'endo ED':>8} {'endo ES':>8} {'dist ED mm':>10} "
-          f"{'tracked':>8}")
+          f"{'flow':>8} {'register':>9}")
     for name, table in {**tables, "pooled": np.vstack(list(tables.values()))}.items():
         median = np.nanmedian(table[:, 1:], axis=0)
         found = int(np.count_nonzero(table[:, 2] >= LV_FOUND_DICE))
         print(f"{name:<22} {len(table):6d} {found:8d} {median[0]:7.3f} {median[1]:8.3f} {median[2]:8.3f} {median[3]:10.2f} "
-              f"{median[4]:8.3f}")
+              f"{median[4]:8.3f} {median[7]:9.3f}")
     print("targets (issue 18, per patient, medians): myocardium ED >= 0.80, endocardium ED >= 0.90 and ES >= 0.85, "
-          "contour distance <= 2 mm, the LV found on every contoured slice; tracked >= 0.85")
+          "contour distance <= 2 mm, the LV found on every contoured slice; tracked >= 0.85 (issue 20: register >= 0.94)")
     if args.perturb:
         for patient in patients:
             print(f"\n{patient.name}")
