@@ -48,13 +48,6 @@ TORCH_MISSING = ("the register tracker needs torch and kornia: install the [torc
 
 
 PRE_BLUR_PX = 0.7
-# The band about the segmented frame-0 wall whose pixels the image term counts: the edges' partial volume
-# (1.5 mm) and the segmenter's own boundary error on real cine (median contour distance 1.5-3.7 mm on the
-# three shared patients, 2.6 mm pooled), so that the true blood-muscle edge is inside it. Measured (the
-# expert ED endocardium carried to ES, Dice against the expert ES contour): 1.5 mm -> 4 mm raised it on all
-# three patients (0.913 -> 0.929, 0.914 -> 0.919, 0.936 -> 0.944); on phantoms, whose segmentation is near
-# exact, the beat's peak-systole error stayed (1.656 -> 1.642 mm) and the filling one rose (0.101 -> 0.107 mm).
-IMAGE_BAND_MM = 4.0
 
 
 @dataclass(frozen=True)
@@ -67,7 +60,7 @@ class RegisterSettings:
         bulk modulus is ~100x its shear modulus, so a 1 % volume change costs more than any strain)
     contour_std_px : scatter of a segmented boundary between frames (0.5 px: the masks' pixel grid)
     window_mm : Gaussian window of the local intensity fit on tagged sequences (3 mm: half a tag period)
-    margin_mm : the field is solved this far beyond the frame-0 wall (the image band, IMAGE_BAND_MM)
+    margin_mm : the field is solved this far beyond the frame-0 wall (the edges' partial volume)
     levels_mm : control-grid spacings, coarse to fine
     iterations : L-BFGS iterations per level
     """
@@ -181,9 +174,9 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
     rows, cols = crop_box(wall0, margin_px)
     h, w = rows.stop - rows.start, cols.stop - cols.start
     near = ndimage.binary_dilation(wall0, iterations=margin_px)
-    # The image term counts the segmented wall and a band about it (IMAGE_BAND_MM): farther out the pool's
-    # blood and the surroundings do not move with the wall.
-    edges = ndimage.binary_dilation(wall0, iterations=max(1, int(round(IMAGE_BAND_MM / pixel_mm))))
+    # The image term counts the wall and its edges' partial volume (1.5 mm out): beyond that the
+    # pool's blood and the surroundings do not move with the wall.
+    edges = ndimage.binary_dilation(wall0, iterations=max(1, int(round(1.5 / pixel_mm))))
     scale = float(np.percentile(magnitude, 99.5)) or 1.0
     noise = image_noise(magnitude[:, rows, cols], ~near[rows, cols]) / scale
     noise = max(noise, 1e-3)  # a noise-free rendering: the priors still need a finite data weight
