@@ -10,7 +10,9 @@ the nodes (the phantom's truth with ``--motion truth``, the velocity tracker's b
 elements, then per path the median wall time over ``--repeats`` runs (identification alone), the infarct's
 auc of the element moduli (by the mesh's regions: the infarct mask at the centroids), the ratio of the
 regions' medians (truth 3) and the matrix-free paths' conjugate-gradient iterations; then each path's fitted
-log-log slope of time against elements. Dense paths: NPFSI (the pipeline's default) and the
+log-log slope of time against elements. The matrix-free paths run twice down to ``--filter-down-to``: as
+shipped (the data-informed preconditioner once a solve is slow) and with the prior's preconditioner alone
+(``prior pc``), the reference. Dense paths: NPFSI (the pipeline's default) and the
 output-error LS with the dense Gaussian-kernel prior, run down to ``--dense-down-to`` mm (they grow as
 about Ne^2.6: 193 s at 1 mm for NPFSI).
 """
@@ -28,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+PRIOR_ONLY = "prior pc"  # the reference: conjugate gradients preconditioned by the prior alone
 SAMPLE = ROOT / "sample_data" / "phantom_default"
 
 
@@ -55,10 +58,10 @@ def run_path(name: str, problem, settings):
     from elastomap.stages.identify.output_error_scale import identify_static_filter_matrix_free, identify_static_output_gn
     from elastomap.stages.identify.static import identify_static
 
-    if name == "gauss-newton-krylov":
-        return identify_static_output_gn(problem, settings)
-    if name == "npfsi (matrix-free)":
-        return identify_static_filter_matrix_free("npfsi", problem, settings)
+    if name.startswith("gauss-newton-krylov"):
+        return identify_static_output_gn(problem, settings, precondition=PRIOR_ONLY not in name)
+    if name.startswith("npfsi (matrix-free"):
+        return identify_static_filter_matrix_free("npfsi", problem, settings, precondition=PRIOR_ONLY not in name)
     if name == "dense output-error LS":
         return identify_static("ls", problem, replace(settings, ls_residual="output"))
     return identify_static("npfsi", problem, settings)
@@ -80,7 +83,7 @@ def main() -> int:
     settings = identifier_settings(dict(RUN_DEFAULTS))
     print(f"sample study, {args.motion} motion; medians of {args.repeats} runs; machine: "
           f"{__import__('platform').processor() or 'cpu'} x {__import__('os').cpu_count()}")
-    print(f"{'h mm':>5} {'elements':>8}  {'path':<24} {'seconds':>8} {'auc':>6} {'ratio':>6}  notes")
+    print(f"{'h mm':>5} {'elements':>8}  {'path':<36} {'seconds':>8} {'auc':>6} {'ratio':>6}  notes")
     timings: dict[str, list] = {}
     with tempfile.TemporaryDirectory() as work:
         for h in args.sizes:
@@ -88,18 +91,20 @@ def main() -> int:
             model = ElasticModel.build(mesh, nu=RUN_DEFAULTS["poisson"], density=MYOCARDIUM_DENSITY_KG_MM3)
             problem = pressure_problem(model, U, pressure)
             infarct = mesh.regions == 1
-            paths = (["npfsi (matrix-free)"] if h >= args.filter_down_to else []) + ["gauss-newton-krylov"] + (
+            paths = (["npfsi (matrix-free)", f"npfsi (matrix-free, {PRIOR_ONLY})"] if h >= args.filter_down_to else []) + [
+                "gauss-newton-krylov"] + ([f"gauss-newton-krylov ({PRIOR_ONLY})"] if h >= args.filter_down_to else []) + (
                 ["npfsi (dense)", "dense output-error LS"] if h >= args.dense_down_to else [])
             for name in paths:
                 seconds, result = [], None
-                for _ in range(args.repeats if name in ("gauss-newton-krylov", "npfsi (matrix-free)") else 1):
+                for _ in range(1 if "dense" in name else args.repeats):
                     start = time.perf_counter()
                     result = run_path(name, problem, settings)
                     seconds.append(time.perf_counter() - start)
                 auc, ratio = scores(result.E, infarct)
                 iterations = result.diagnostics.get("cg_iterations")
-                note = f"CG iterations {min(iterations)}-{max(iterations)}" if iterations else ""
-                print(f"{h:5g} {mesh.n_elements:8d}  {name:<24} {statistics.median(seconds):8.2f} {auc:6.3f} {ratio:6.2f}  {note}",
+                note = (f"CG iterations {min(iterations)}-{max(iterations)}, {sum(iterations)} in all, "
+                        f"{result.diagnostics.get('preconditioner_builds', 0)} data-preconditioner builds" if iterations else "")
+                print(f"{h:5g} {mesh.n_elements:8d}  {name:<36} {statistics.median(seconds):8.2f} {auc:6.3f} {ratio:6.2f}  {note}",
                       flush=True)
                 timings.setdefault(name, []).append((mesh.n_elements, statistics.median(seconds)))
     for name, points in timings.items():

@@ -147,3 +147,45 @@ def test_the_blocked_matrix_free_filter_finds_the_infarct_as_the_dense_filter_do
     # One pass over four frames leaves both filters short of the true 3 (2.21 and 2.14), by the same amount.
     assert roc_auc(free.E, infarct) > 0.99 and roc_auc(dense.E, infarct) > 0.99
     assert ratio[0] == pytest.approx(ratio[1], abs=0.2) and ratio[0] > 2.0
+
+
+def test_the_batched_gauss_newton_columns_equal_the_products_one_by_one(ring):
+    model, E, _, U = ring
+    problem = pressure_problem(model, U, PRESSURE)
+    state = Linearisation(problem, E * 0.9, measured_rows(problem), 3.0)
+    V = np.random.default_rng(4).normal(size=(model.mesh.n_elements, 3))
+    expected = np.column_stack([state.normal(V[:, j]) for j in range(3)])
+    np.testing.assert_allclose(3.0 * state.normal_columns(V), expected, rtol=1e-10, atol=1e-10 * np.abs(expected).max())
+
+
+def test_the_data_preconditioner_is_the_exact_inverse_when_the_data_have_low_rank(ring):
+    from elastomap.stages.identify.linalg import factor_positive_definite
+    from elastomap.stages.identify.output_error_scale import DataPreconditioner
+
+    model = ring[0]
+    Q = matern_precision(model.mesh, 6.0, 37.5)
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(model.mesh.n_elements, 6)) * 0.05  # generalised eigenvalues ~1e2: well conditioned
+    data = DataPreconditioner(lambda V: A @ (A.T @ V), Q, factor_positive_definite(Q), rank=12)
+    v = rng.normal(size=model.mesh.n_elements)
+    for c in (1.0, 7.0):
+        x = data.solve(v, c)
+        np.testing.assert_allclose(c * (Q @ x) + A @ (A.T @ x), v, rtol=1e-10, atol=1e-10 * np.abs(v).max())
+
+
+def test_the_data_preconditioner_cuts_the_filters_iterations_and_keeps_its_estimate(ring, monkeypatch):
+    from elastomap.stages.identify.output_error_scale import identify_static_filter_matrix_free
+
+    # The ring's four frames never reach the shipped threshold: built after the first frame here; each frame
+    # solved tightly, so that the two preconditioners' solutions are the same filter's.
+    monkeypatch.setattr("elastomap.stages.identify.output_error_scale.REBUILD_AFTER_ITERATIONS", 2)
+    monkeypatch.setattr("elastomap.stages.identify.output_error_scale.FILTER_CG_TOLERANCE", 1e-6)
+    model, E, _, U = ring
+    noisy = U + 0.002 * np.random.default_rng(8).normal(size=U.shape)
+    problem = pressure_problem(model, noisy, PRESSURE)
+    settings = WallSettings(theta0=75.0, prior_length=6.0)
+    plain = identify_static_filter_matrix_free("npfsi", problem, settings, precondition=False)
+    fast = identify_static_filter_matrix_free("npfsi", problem, settings)
+    assert fast.diagnostics["preconditioner_builds"] >= 1
+    assert sum(fast.diagnostics["cg_iterations"]) < 0.5 * sum(plain.diagnostics["cg_iterations"])
+    assert np.abs(fast.E - plain.E).max() < 1e-4 * np.abs(plain.E - 75.0).max()

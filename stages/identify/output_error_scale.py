@@ -41,6 +41,12 @@ CG_MAX_ITERATIONS = 300
 DAMPING_START = 1.0      # Levenberg-Marquardt damping, in units of the prior's precision
 DAMPING_FLOOR = 1e-3
 DAMPING_TRIES = 12
+# The data-informed preconditioner (``DataPreconditioner``): its rank, and the conjugate-gradient count
+# beyond which the filter builds it again from the frame just solved (the data's information has grown).
+PRECONDITIONER_RANK = 40
+OVERSAMPLING = 10  # extra probes of the randomised range finder, and its subspace iterations
+POWER_ITERATIONS = 1
+REBUILD_AFTER_ITERATIONS = 25
 
 
 class Linearisation:
@@ -91,6 +97,17 @@ class Linearisation:
         """r sum_k H_k^T H_k v: the Gauss-Newton matrix of the data term times v."""
         return self.r * self.component_adjoint(self.component_tangents(v) @ self.mixing)
 
+    def normal_columns(self, V: np.ndarray, mixing: np.ndarray | None = None) -> np.ndarray:
+        """sum_ij T_i^T M_ij T_j V for the columns of V (Ne, p) at once, M the components' ``mixing`` (r, r)
+        (default this linearisation's, so that r x this is ``normal`` column by column): two solves with
+        r p right-hand sides, one factor."""
+        mixing = self.mixing if mixing is None else mixing
+        rank, p = len(self.G), V.shape[1]
+        tangents = -self.model.solve(np.hstack([G @ V for G in self.G])).reshape(-1, rank, p)
+        mixed = np.einsum("mip,ij->mjp", tangents, mixing).reshape(-1, rank * p)
+        solved = self.model.solve(mixed).reshape(-1, rank, p)
+        return -sum(G.T @ solved[:, j] for j, G in enumerate(self.G))
+
 
 def conjugate_gradients(matvec, rhs: np.ndarray, preconditioner, tolerance: float) -> tuple[np.ndarray, int]:
     """Preconditioned CG on the symmetric positive-definite operator ``matvec`` (Ne,) -> (Ne,), to a relative
@@ -104,6 +121,54 @@ def conjugate_gradients(matvec, rhs: np.ndarray, preconditioner, tolerance: floa
     return solution, count[0]
 
 
+class DataPreconditioner:
+    """An approximate inverse of c Q + D, Q the prior's precision (Ne, Ne) and D (Ne, Ne) the data's
+    Gauss-Newton matrix, known only by its products with blocks of columns.
+
+    Q alone preconditions the Gauss-Newton systems well while the prior dominates; as frames add data, D's
+    leading directions take over and prior-preconditioned conjugate gradients need hundreds of iterations.
+    Those directions are few (the data inform the moduli's smooth patterns first), so they are found once,
+    as the leading generalised eigenpairs D v = l Q v by a randomised range finder in Q's metric (a block
+    product of ``rank + OVERSAMPLING`` columns for the range and each subspace iteration, one for the
+    Rayleigh-Ritz step), and then
+
+        (c Q + Q V diag(l) V^T Q)^-1 = (Q^-1 - V diag(l / (c + l)) V^T) / c,    V^T Q V = I,
+
+    is exact on those directions and Q^-1 / c on the rest. Applying it costs one prior solve.
+    """
+
+    def __init__(self, data_columns, Q: sp.spmatrix, prior_factor, rank: int, seed: int = 0,
+                 power_iterations: int = POWER_ITERATIONS):
+        ne = Q.shape[0]
+        width = min(rank + OVERSAMPLING, ne)
+        Y = np.random.default_rng(seed).standard_normal((ne, width))
+        # Subspace iteration on Q^-1 D, each pass Q-orthonormalised: without it the range of slowly
+        # decaying spectra is caught poorly and the preconditioner can be worse than the prior alone.
+        for _ in range(1 + power_iterations):
+            Y = self.q_orthonormal(prior_factor.solve(data_columns(Y)), Q)
+        ritz = Y.T @ data_columns(Y)
+        values, vectors = np.linalg.eigh(0.5 * (ritz + ritz.T))
+        top = np.argsort(values)[::-1][:rank]
+        top = top[values[top] > 0]
+        self.V, self.values = Y @ vectors[:, top], values[top]
+        self.prior_factor = prior_factor
+
+    @staticmethod
+    def q_orthonormal(Y: np.ndarray, Q: sp.spmatrix) -> np.ndarray:
+        """A basis of Y's columns with V^T Q V = I (Cholesky QR in Q's metric, twice: one pass squares the
+        basis's condition number)."""
+        for _ in range(2):
+            gram = Y.T @ (Q @ Y)
+            eigenvalues, vectors = np.linalg.eigh(0.5 * (gram + gram.T))
+            keep = eigenvalues > 1e-12 * eigenvalues[-1]
+            Y = Y @ (vectors[:, keep] / np.sqrt(eigenvalues[keep]))
+        return Y
+
+    def solve(self, v: np.ndarray, c: float = 1.0) -> np.ndarray:
+        """(c Q + D)^-1 v, approximately (see the class docstring)."""
+        return (self.prior_factor.solve(v) - self.V @ (self.values / (c + self.values) * (self.V.T @ v))) / c
+
+
 def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matrix:
     """The moduli's prior precision at scale: the Matérn one of ``settings.prior_length`` (mm) and std
     ``prior_std`` x theta0, or, for a length of 0 (the paper's independent elements), its diagonal."""
@@ -114,7 +179,7 @@ def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matri
 
 
 def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *, prior: sp.spmatrix | None = None,
-                              progress=None) -> IdentificationResult:
+                              precondition: bool = True, progress=None) -> IdentificationResult:
     """Output-error LS at scale (module docstring); ``prior`` the precision (Ne, Ne), by default the Matérn
     one of ``settings.prior_length`` and ``settings.prior_std`` x theta0.
 
@@ -122,6 +187,8 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
     g: a large mu is a short step towards the prior's shape, and the prior-preconditioned conjugate
     gradients stay exact for the damped part. A step is taken when the objective falls by at least a quarter
     of what the quadratic model predicts (mu shrinks), else mu grows and the step is solved again.
+    After a solve of more than ``REBUILD_AFTER_ITERATIONS``, the data's leading directions at the next
+    iterate join the preconditioner (``DataPreconditioner``; ``precondition`` False keeps the prior's alone).
     """
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
@@ -134,16 +201,26 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
     theta = theta0.copy()
     state = Linearisation(problem, theta, y, r)
     objective = state.chi2 + float((theta - theta0) @ (Q @ (theta - theta0)))
-    history, cg_iterations, mu = [], [], DAMPING_START
+    history, cg_iterations, mu, builds = [], [], DAMPING_START, 0
     diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u, "ls_residual": "output",
                    "solver": "gauss-newton-krylov", "prior": "matern"}
+    preconditioner, slow = None, False  # the prior's alone until a solve is slow (``DataPreconditioner``)
     for it in range(settings.max_iterations):
         rhs = state.gradient() - Q @ (theta - theta0)  # minus half the objective's gradient
+        if slow and precondition:
+            # Built at this iterate: the Gauss-Newton matrix moves with theta, and one of an earlier iterate
+            # was measured to precondition worse than the prior alone (300 iterations against 86).
+            preconditioner = DataPreconditioner(lambda V: state.r * state.normal_columns(V), Q, prior_factor,
+                                                PRECONDITIONER_RANK)
+            builds += 1
         accepted = None
         for _ in range(DAMPING_TRIES):
-            step, iterations = conjugate_gradients(lambda v, mu=mu: state.normal(v) + (1.0 + mu) * (Q @ v), rhs,
-                                                   lambda v, mu=mu: prior_factor.solve(v) / (1.0 + mu), CG_TOLERANCE)
+            step, iterations = conjugate_gradients(
+                lambda v, mu=mu: state.normal(v) + (1.0 + mu) * (Q @ v), rhs,
+                (lambda v, mu=mu: prior_factor.solve(v) / (1.0 + mu)) if preconditioner is None
+                else (lambda v, mu=mu: preconditioner.solve(v, 1.0 + mu)), CG_TOLERANCE)
             cg_iterations.append(iterations)
+            slow = iterations > REBUILD_AFTER_ITERATIONS
             candidate = np.clip(theta + step, lo, hi)
             taken = candidate - theta
             predicted = 2.0 * float(rhs @ taken) - float(taken @ (state.normal(taken) + Q @ taken))
@@ -162,7 +239,7 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
             break
     reason = check_estimate(theta, int(problem.frames[-1]), 0)
     m = len(state.residual)
-    diagnostics.update(diverged=bool(reason), reason=reason, cg_iterations=cg_iterations,
+    diagnostics.update(diverged=bool(reason), reason=reason, cg_iterations=cg_iterations, preconditioner_builds=builds,
                        chi2_per_measurement=state.chi2 / (len(problem.frames) * m),
                        at_bounds=int(np.count_nonzero((theta <= lo) | (theta >= hi))))
     history = np.array(history) if history else theta[None, :]
@@ -182,7 +259,7 @@ def frame_blocks(count: int, growth: int = 2) -> list[range]:
 
 
 def identify_static_filter_matrix_free(method: str, problem: StaticProblem, settings: WallSettings, *,
-                                       prior: sp.spmatrix | None = None, growth: int = 2,
+                                       prior: sp.spmatrix | None = None, growth: int = 2, precondition: bool = True,
                                        progress=None) -> IdentificationResult:
     """EKF / NPFSI in information form (``static._filter``) without the dense Ne x Ne information: frame by
     frame, theta_k = theta_{k-1} + Lambda_k^-1 r H_k^T (y_k - h_k) with Lambda_k = Q + g r sum_{j<=k} H_j^T H_j
@@ -190,7 +267,9 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
     solved by prior-preconditioned conjugate gradients. The dense filter keeps each H_j at its own frame's
     estimate (``growth`` 1 reproduces it); here the frames' information is kept in blocks growing in length
     (``frame_blocks``), each re-linearised at the estimate while it fills and frozen at its last frame's, so
-    that a product costs two solves per block (about log of the frames)."""
+    that a product costs two solves per block (about log of the frames). ``precondition``: once a frame's
+    solve takes more than ``REBUILD_AFTER_ITERATIONS``, the next frames' are preconditioned with the data's
+    leading directions as well (``DataPreconditioner``); False keeps the prior alone."""
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
     r = 1.0 / (sigma_u**2 * (1.0 + settings.process_std**2))
@@ -201,6 +280,7 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     y = measured_rows(problem)
     theta, history, cg_iterations, frozen = theta0.copy(), [], [], []
+    preconditioner, rebuilt = prior_factor.solve, 0
     for block in frame_blocks(len(problem.frames), growth):
         for i in block:
             state = Linearisation(problem, theta, y, r)
@@ -209,8 +289,12 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
             rhs = r * state.component_adjoint(state.residual[:, i:i + 1] * state.C[i][None, :])
             step, iterations = conjugate_gradients(lambda v, kept=kept: Q @ v + gain * r * sum(
                 lin.component_adjoint(lin.component_tangents(v) @ mixing) for lin, mixing in kept), rhs,
-                prior_factor.solve, FILTER_CG_TOLERANCE)
+                preconditioner, FILTER_CG_TOLERANCE)
             cg_iterations.append(iterations)
+            if iterations > REBUILD_AFTER_ITERATIONS and precondition:
+                data = DataPreconditioner(lambda V, kept=kept: gain * r * sum(
+                    lin.normal_columns(V, mixing) for lin, mixing in kept), Q, prior_factor, PRECONDITIONER_RANK)
+                preconditioner, rebuilt = data.solve, rebuilt + 1
             theta = np.clip(theta + step, lo, hi)
             history.append(theta.copy())
             if progress is not None:
@@ -218,6 +302,6 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
         frozen.append(kept[-1])
     reason = check_estimate(theta, int(problem.frames[-1]), 0)
     diagnostics = {"diverged": bool(reason), "reason": reason, "noise_std": sigma_u, "solver": "matrix-free filter",
-                   "prior": "matern", "cg_iterations": cg_iterations,
+                   "prior": "matern", "cg_iterations": cg_iterations, "preconditioner_builds": rebuilt,
                    "at_bounds": int(np.count_nonzero((theta <= lo) | (theta >= hi)))}
     return IdentificationResult(method, theta, np.array(history), diagnostics, settings.to_dict())
