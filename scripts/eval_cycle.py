@@ -1,6 +1,6 @@
 """Both maps of a heart beat: stiffness (filling) and contractility (systole) on fresh cycle phantoms.
 
-    python scripts/eval_cycle.py [--out DIR] [--workers N] [--markdown FILE] [--json FILE]
+    python scripts/eval_cycle.py [--out DIR] [--workers N] [--markdown FILE] [--json FILE] [--runs RUN ...]
 
 Fresh ED-triggered cycle phantoms (``elastomap phantom --cycle``; seeds the tests do not use): several
 infarct positions, widths and stiffness ratios, SNR 15-25 dB, with and without tags, realistic
@@ -115,12 +115,14 @@ def main() -> int:
     parser.add_argument("--out", default="/tmp/elastomap_eval_cycle", help="work folder (studies and runs are kept)")
     parser.add_argument("--workers", type=int, default=2, help="parallel processes (one study-run each)")
     parser.add_argument("--json", help="write the rows as JSON")
-    parser.add_argument("--markdown", help="write the table as Markdown")
+    parser.add_argument("--markdown", help="write the table as Markdown (all runs only)")
+    parser.add_argument("--runs", nargs="+", choices=list(RUNS), default=list(RUNS), help="only these runs")
     args = parser.parse_args()
     work = Path(args.out)
     # Each study's velocity run first renders it; the other runs of that study wait for it in a second wave.
-    first = [(name, "velocity", work) for name in PHANTOMS]
-    rest = [(name, run, work) for name in PHANTOMS for run in RUNS if run != "velocity"]
+    leading = "velocity" if "velocity" in args.runs else args.runs[0]
+    first = [(name, leading, work) for name in PHANTOMS]
+    rest = [(name, run, work) for name in PHANTOMS for run in args.runs if run != leading]
     header = (f"{'study':<38}{'run':<10}{'stiff auc':>10}{'ratio':>7}{'true':>6}{'contr auc':>10}{'ratio':>7}"
               f"{'|u| auc':>9}{'s':>7}")
     print(header)
@@ -138,7 +140,7 @@ def main() -> int:
     print("\n".join(lines))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
-    if args.markdown:
+    if args.markdown and set(args.runs) == set(RUNS):
         Path(args.markdown).write_text(markdown_table(rows))
     return 1 if any(line.endswith("MISSED") for line in lines) else 0
 

@@ -47,7 +47,7 @@ MAGNITUDE_ONLY = ("flow", "register")
 
 
 def verdict(method: str, motion: str, infarct: dict) -> str:
-    if method not in TARGET_METHODS:
+    if method not in TARGET_METHODS or motion in MAGNITUDE_ONLY:  # issue 5's targets are the velocity tracker's
         return "reported"
     if motion == "truth":
         return "ok" if infarct["auc"] >= 0.97 else "MISSED"

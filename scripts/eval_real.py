@@ -11,8 +11,8 @@ and pooled medians, the slices where the LV was found (``LV_FOUND_DICE``), and t
 time per slice. Tracking: the ED endocardial contour carried to ES by the magnitude-only trackers
 (these studies have no phase-contrast maps), Dice and mean contour distance against the expert ES
 contour, beside the Dice of the ED contour left in place: ``flow`` on a band about the expert ED
-endocardium, and ``register`` (with the [torch] extra) as the product runs it, on every frame's
-segmented wall, the beat from the expert's ED frame on. Targets (issue 18, per patient):
+endocardium, then ``flow`` and ``register`` (with the [torch] extra) as the product runs them, on every
+frame's segmented wall (``flow seg``, ``register``), the beat from the expert's ED frame on. Targets (issue 18, per patient):
 median myocardium Dice >= 0.80, endocardium Dice >= 0.90 at ED and >= 0.85 at ES, contour distance
 <= 2 mm; tracked-contour Dice >= 0.85.
 
@@ -290,28 +290,32 @@ def carried_contour(points: np.ndarray, displacement: np.ndarray, wall: np.ndarr
     return polygon2mask(shape, np.column_stack([points[:, 1] + u[1], points[:, 0] + u[0]]))
 
 
-def register_tracked(frames: np.ndarray, seg, k_ed: int, k_es: int, points: np.ndarray, spacing: float,
-                     interval_s: float) -> np.ndarray:
-    """The expert ED endocardium carried to ES by the register tracker on the segmented wall (the beat
-    rolled to start at ED, closed over the cycle as the product runs a cine)."""
-    from elastomap.stages.track_register import track_register
+def product_tracked(tracker: str, frames: np.ndarray, seg, k_ed: int, k_es: int, points: np.ndarray, spacing: float,
+                    interval_s: float) -> np.ndarray:
+    """The expert ED endocardium carried to ES by ``tracker`` as the product runs it: on every frame's segmented
+    wall, the beat rolled to start at ED (closed over the cycle for the register tracker)."""
+    from elastomap.stages.track import TrackSettings
+    from elastomap.stages.trackers import track_sequence
 
     order = np.roll(np.arange(len(frames)), -k_ed)
     masks = np.asarray(seg.myocardium, bool)[order]
-    moved = track_register(frames[order], masks, interval_s, (spacing, spacing), periodic=True)
+    times = interval_s * np.arange(len(frames))
+    moved = track_sequence(frames[order], None, None, times, (spacing, spacing), masks, TrackSettings(tracker=tracker),
+                           periodic=True)
     t_es = int(np.nonzero(order == k_es)[0][0])
     return carried_contour(points, moved.displacement[t_es], masks[0], spacing, frames.shape[1:])
 
 
 def evaluate_patient(data: Path, with_register: bool = False) -> np.ndarray:
     """Print one patient's per-slice table and median; rows (location, myo ED, endo ED, endo ES, contour
-    distance ED mm, tracked Dice, tracked distance mm, untracked Dice, register-tracked Dice, its distance
-    mm), zeros where segmentation failed (NaN for the register columns, which need it)."""
+    distance ED mm, tracked Dice, tracked distance mm, untracked Dice, then Dice and distance mm of the flow
+    and the register tracker as the product runs them), zeros where segmentation failed (NaN for the
+    product's trackers, which need it)."""
     slices = read_slices(data / "dicom")
     rows = []
     print(f"\n{data.name}")
     print(f"{'slice':>8} {'ED':>4} {'ES':>4} {'myo ED':>7} {'endo ED':>8} {'endo ES':>8} {'dist ED':>8} {'tracked':>8} "
-          f"{'dist mm':>8} {'untracked':>9} {'register':>9} {'dist mm':>8}")
+          f"{'dist mm':>8} {'untracked':>9} {'flow seg':>9} {'dist mm':>8} {'register':>9} {'dist mm':>8}")
     contoured = contoured_slices(data, slices)
     started = time.perf_counter()
     segmentations = segment_stack([item[2] for item in contoured], spacing_mm=contoured[0][3])
@@ -333,20 +337,24 @@ def evaluate_patient(data: Path, with_register: bool = False) -> np.ndarray:
         tracked = [dice(carried, endo_es), mean_contour_distance(carried, endo_es) * spacing, dice(endo_ed, endo_es)]
         if isinstance(seg, ValueError):
             print(f"{location:8.2f} {ed:4d} {es:4d}  segmentation failed: {seg}")
-            rows.append((location, 0.0, 0.0, 0.0, np.nan, *tracked, np.nan, np.nan))
+            rows.append((location, 0.0, 0.0, 0.0, np.nan, *tracked, np.nan, np.nan, np.nan, np.nan))
             continue
-        registered = [np.nan, np.nan]
-        if with_register:
-            moved = register_tracked(frames, seg, k_ed, k_es, points, spacing, interval)
-            registered = [dice(moved, endo_es), mean_contour_distance(moved, endo_es) * spacing]
+        product = []
+        for tracker in ("flow", "register"):
+            if tracker == "register" and not with_register:
+                product += [np.nan, np.nan]
+                continue
+            moved = product_tracked(tracker, frames, seg, k_ed, k_es, points, spacing, interval)
+            product += [dice(moved, endo_es), mean_contour_distance(moved, endo_es) * spacing]
         scores = segmentation_scores(data, seg, numbers, ed, es, spacing)
-        rows.append((location, *scores, *tracked, *registered))
+        rows.append((location, *scores, *tracked, *product))
         print(f"{location:8.2f} {ed:4d} {es:4d} {scores[0]:7.3f} {scores[1]:8.3f} {scores[2]:8.3f} {scores[3]:8.2f} "
-              f"{tracked[0]:8.3f} {tracked[1]:8.2f} {tracked[2]:9.3f} {registered[0]:9.3f} {registered[1]:8.2f}", flush=True)
+              f"{tracked[0]:8.3f} {tracked[1]:8.2f} {tracked[2]:9.3f} {product[0]:9.3f} {product[1]:8.2f} {product[2]:9.3f} "
+              f"{product[3]:8.2f}", flush=True)
     table = np.array(rows)
     median = np.nanmedian(table[:, 1:], axis=0)
     print(f"{'median':>18} {median[0]:7.3f} {median[1]:8.3f} {median[2]:8.3f} {median[3]:8.2f} {median[4]:8.3f} "
-          f"{median[5]:8.2f} {median[6]:9.3f} {median[7]:9.3f} {median[8]:8.2f}")
+          f"{median[5]:8.2f} {median[6]:9.3f} {median[7]:9.3f} {median[8]:8.2f} {median[9]:9.3f} {median[10]:8.2f}")
     frames = contoured[0][2]
     print(f"segmentation: {per_slice:.2f} s per slice of {frames.shape[0]} frames at {frames.shape[1]} x {frames.shape[2]} "
           f"({os.cpu_count()} cores; target <= 3 s at 256 x 256 on 2)")
@@ -372,12 +380,12 @@ def main() -> int:
     with_register = register_available()
     tables = {p.name: evaluate_patient(p, with_register) for p in patients}
     print(f"\n{'patient':<22} {'slices':>6} {'LV found':>8} {'myo ED':>7} {'endo ED':>8} {'endo ES':>8} {'dist ED mm':>10} "
-          f"{'flow':>8} {'register':>9}")
+          f"{'flow':>8} {'flow seg':>9} {'register':>9}")
     for name, table in {**tables, "pooled": np.vstack(list(tables.values()))}.items():
         median = np.nanmedian(table[:, 1:], axis=0)
         found = int(np.count_nonzero(table[:, 2] >= LV_FOUND_DICE))
         print(f"{name:<22} {len(table):6d} {found:8d} {median[0]:7.3f} {median[1]:8.3f} {median[2]:8.3f} {median[3]:10.2f} "
-              f"{median[4]:8.3f} {median[7]:9.3f}")
+              f"{median[4]:8.3f} {median[7]:9.3f} {median[9]:9.3f}")
     print("targets (issue 18, per patient, medians): myocardium ED >= 0.80, endocardium ED >= 0.90 and ES >= 0.85, "
           "contour distance <= 2 mm, the LV found on every contoured slice; tracked >= 0.85 (issue 20: register >= 0.94)")
     if args.perturb:
