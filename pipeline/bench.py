@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -78,8 +79,16 @@ def run_rect_methods(
     options.update(initial_state=settings.initial_state, process_std=settings.process_std,
                    regressor_motion=settings.regressor_motion)
     start = time.perf_counter()
+    if show_progress and prior != "none":
+        # No bar: the level's and the weight's searches have no count known in advance (minutes at h = 2).
+        print(f"choosing the {prior} prior's level and weight (the evidence along W, and the partition refit) ...",
+              file=sys.stderr, flush=True)
     prepared = prepare_prior(problem, settings, for_filters=any(m != "ls" for m in methods))
     prior_seconds = time.perf_counter() - start
+    if show_progress and prior != "none":
+        weight = prepared.choice.weight if prepared.choice is not None else None
+        print(f"... in {prior_seconds:.0f} s: level {prepared.level:.1f} kPa" + (f", W = {weight:.3g}" if weight else ""),
+              file=sys.stderr, flush=True)
     runs = []
     for method in methods:
         bar = ProgressBar(f"{method} {noise} {snr_db:g} dB", enabled=show_progress)

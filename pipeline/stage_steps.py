@@ -21,7 +21,7 @@ from elastomap.pipeline.progress import ProgressBar
 from elastomap.stages.fem.mesh import Mesh
 from elastomap.stages.segment import SegmentSettings, segment
 from elastomap.stages.track import TrackSettings
-from elastomap.stages.trackers import track_sequence
+from elastomap.stages.trackers import MAGNITUDE_TRACKERS, track_sequence
 from elastomap.stages.wall_mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
 
 NOMINAL_FILLING_WARNING = ("the study has no cavity pressure curve (meta.json pressure_kpa): the free wall is loaded by a "
@@ -222,16 +222,20 @@ def _track_compute(ctx: RunContext, folder: Path) -> dict:
     settings, masks = _track_settings(ctx), ctx.products["masks"]
     bar = ProgressBar(f"track ({settings.tracker})", enabled=ctx.show_progress)
     sequence, phases = ctx.sequence, ctx.products["phases"]
+    filling = phases.filling if phases.has_systole else None
     tracked = track_sequence(sequence.magnitude, sequence.velocity, sequence.venc_mm_s, sequence.times, sequence.spacing_mm,
-                             masks, settings, periodic=phases.has_systole, filling=phases.filling if phases.has_systole else None,
-                             progress=bar)
+                             masks, settings, periodic=phases.has_systole, filling=filling, progress=bar)
     bar.close()
     np.save(folder / "displacement.npy", tracked.displacement)
     np.save(folder / "velocity.npy", tracked.velocity)
     from elastomap.pipeline.stage_figures import debug_track  # matplotlib: only when a stage is computed
 
     debug_track(folder / "track.png", ctx.sequence, masks, tracked.displacement)
-    return {"peak_mm": float(np.hypot(*tracked.displacement[:, :, masks[0]].transpose(1, 0, 2)).max())}
+    retracked = list(filling) if filling is not None and settings.tracker in MAGNITUDE_TRACKERS else None
+    if retracked:
+        ctx.say(f"track: the filling window (frames {retracked[0]}-{retracked[1]}) tracked again from its first frame")
+    return {"peak_mm": float(np.hypot(*tracked.displacement[:, :, masks[0]].transpose(1, 0, 2)).max()),
+            "filling_window_retracked": retracked}
 
 
 def _track_read(ctx: RunContext) -> str:
