@@ -11,7 +11,9 @@ of the endpoint error (mm) over the frame-0 wall and all frames (the cycle's pea
 largest error of the end frame's (cycle: peak systole's) circumferential and radial strain averaged over
 six 60-degree sectors, and the tracker's time; then the medians per kind. Targets (issue 20, medians):
 untagged filling, magnitude only, mean <= 0.10 mm, p95 <= 0.30 mm, sector strain <= 0.01; tagged mean
-<= 0.05 mm; cycle peak-systole error <= 0.5 mm and <= 0.5 x the flow tracker's.
+<= 0.05 mm; cycle peak-systole error <= 0.5 mm and <= 0.5 x the flow tracker's. On a beat the magnitude
+trackers' filling window is also scored as the pipeline uses it (tracked again from its first frame,
+``stages.track_windows``) beside the difference of the end-diastole-referenced motion.
 """
 from __future__ import annotations
 
@@ -72,7 +74,7 @@ def evaluate(study: Path) -> list[dict]:
     from elastomap.pipeline.load import load_study
     from elastomap.stages.segment import segment
     from elastomap.stages.track import TrackSettings
-    from elastomap.stages.trackers import track_sequence
+    from elastomap.stages.trackers import MAGNITUDE_TRACKERS, track_sequence
 
     sequence = load_study(study)
     meta = json.loads((study / "meta.json").read_text())
@@ -101,7 +103,32 @@ def evaluate(study: Path) -> list[dict]:
         r = rows[-1]
         print(f"{study.name:<14}{name:<10}{r['mean']:>9.3f}{r['p95']:>9.3f}{r['frame_mean']:>12.3f}{r['strain']:>12.4f}"
               f"{seconds:>9.1f}", flush=True)
+        if periodic and name in MAGNITUDE_TRACKERS:
+            first, last = filling_window(sequence, masks)
+            retracked = track_sequence(sequence.magnitude, sequence.velocity, sequence.venc_mm_s, sequence.times,
+                                       sequence.spacing_mm, masks, TrackSettings(tracker=name), periodic=True,
+                                       filling=(first, last)).displacement.astype(np.float64)
+            r["filling_from_ed"] = window_error(tracked.displacement.astype(np.float64), truth, first, last, both)
+            r["filling_retracked"] = window_error(retracked, truth, first, last, both)
+            print(f"{'':<14}{'':<10}filling window {first}-{last}: error {r['filling_from_ed']:.3f} mm from end-diastole, "
+                  f"{r['filling_retracked']:.3f} mm tracked from its first frame (the product's path)", flush=True)
     return rows
+
+
+def filling_window(sequence, masks: np.ndarray) -> tuple[int, int]:
+    """The filling window the pipeline would find (``stages.phases``, meta.json's hints first)."""
+    from elastomap.stages.phases import cavity_areas, detect_phases
+
+    hints = sequence.cycle or {}
+    phases = detect_phases(cavity_areas(masks, sequence.spacing_mm), sequence.times, phase=hints.get("phase"),
+                           ed_frame=hints.get("ed_frame"), es_frame=hints.get("es_frame"))
+    return phases.filling
+
+
+def window_error(displacement: np.ndarray, truth: np.ndarray, first: int, last: int, wall: np.ndarray) -> float:
+    """Mean endpoint error (mm) over ``wall`` and frames first+1..last of the motion from frame ``first``."""
+    error = (displacement[first + 1:last + 1] - displacement[first]) - (truth[first + 1:last + 1] - truth[first])
+    return float(np.hypot(error[:, 0], error[:, 1])[:, wall].mean())
 
 
 def main(argv=None):
