@@ -15,7 +15,8 @@ One Gauss-Newton iteration therefore costs one sparse factorisation of K(theta);
 load shape (one for a cavity pressure, whatever the number of frames: ``Linearisation``); each
 Hessian-vector product (sum_k r H_k^T H_k + Q) v two.
 The step solves that system, damped along the prior (Levenberg-Marquardt), by conjugate gradients
-preconditioned with Q (one sparse factorisation, the prior's own scale), the moduli projected onto their
+preconditioned with Q (one sparse factorisation, the prior's own scale) and, once the data dominate, with
+their leading directions as well (``DataPreconditioner``), the moduli projected onto their
 bounds.
 Nothing of size Ne x Ne or dofs x Ne is formed: the cost per iteration grows with the factor's fill and the
 conjugate-gradient iterations, not with Ne^2.
@@ -41,10 +42,11 @@ CG_MAX_ITERATIONS = 300
 DAMPING_START = 1.0      # Levenberg-Marquardt damping, in units of the prior's precision
 DAMPING_FLOOR = 1e-3
 DAMPING_TRIES = 12
-# The data-informed preconditioner (``DataPreconditioner``): its rank, and the conjugate-gradient count
-# beyond which the filter builds it again from the frame just solved (the data's information has grown).
+# The data-informed preconditioner (``DataPreconditioner``): its rank, the range finder's extra probes and
+# subspace iterations, and the conjugate-gradient count beyond which it is built again (the data's
+# information has grown, or theta has moved).
 PRECONDITIONER_RANK = 40
-OVERSAMPLING = 10  # extra probes of the randomised range finder, and its subspace iterations
+OVERSAMPLING = 10
 POWER_ITERATIONS = 1
 REBUILD_AFTER_ITERATIONS = 25
 
