@@ -101,13 +101,71 @@ def _draw_phases(ax, phases) -> None:
 
 
 def debug_track(path, sequence, masks, displacement) -> None:
-    """Displacement of the last frame (``displacement`` (T, 2, H, W), mm) as arrows in the reference wall."""
-    fig, axes = _figure(1, 6.0)
+    """The tracked motion (``displacement`` (T, 2, H, W), mm, Lagrangian on the reference wall ``masks[0]``):
+    the last frame's as arrows; the reference wall's edges carried to the frame of largest motion over that
+    frame's image, beside that frame's own segmented edges when ``masks`` (T', H, W) holds it; and the
+    residual there, that frame sampled at the carried points less the reference frame, inside the wall."""
+    fig, axes = _figure(3, 6.0)
     t = len(displacement) - 1
+    wall = np.asarray(masks[0], bool)
     _image_panel(axes[0], sequence.magnitude[0], sequence)
-    gain = draw_displacement_arrows(axes[0], displacement[t], masks[0], sequence.spacing_mm)
+    gain = draw_displacement_arrows(axes[0], displacement[t], wall, sequence.spacing_mm)
     axes[0].set_title(f"displacement frame {t} ({arrow_caption(gain)})", fontsize="medium")
+    moved = np.hypot(displacement[:, 0], displacement[:, 1])[:, wall].mean(axis=1) if wall.any() else np.zeros(len(displacement))
+    peak = int(np.argmax(moved))
+    _image_panel(axes[1], sequence.magnitude[peak], sequence)
+    if len(masks) > peak:
+        for line in _edges_mm(np.asarray(masks[peak], bool), sequence.spacing_mm):
+            axes[1].plot(line[:, 0], line[:, 1], color="c", lw=0.8)
+    for line in _carried_edges_mm(wall, displacement[peak], sequence.spacing_mm):
+        axes[1].plot(line[:, 0], line[:, 1], color="y", lw=1.2, ls="--")
+    axes[1].set_title(f"frame {peak}: reference edges carried (yellow), its segmented edges (cyan)", fontsize="medium")
+    residual = _residual(sequence.magnitude, displacement[peak], peak, wall, sequence.spacing_mm)
+    scale = float(np.mean(np.abs(sequence.magnitude[0][wall]))) if wall.any() else 1.0
+    art = _image_panel(axes[2], np.where(wall, np.abs(residual), np.nan), sequence, cmap="magma")
+    fig.colorbar(art, ax=axes[2], shrink=0.8, label="|residual| (image units)")
+    rms = float(np.sqrt(np.nanmean(residual[wall] ** 2))) if wall.any() else 0.0
+    axes[2].set_title(f"frame {peak} warped back less frame 0: rms {100 * rms / max(scale, 1e-12):.1f} % of the wall's "
+                      "intensity", fontsize="medium")
     _save(fig, path)
+
+
+def _edges_mm(mask, spacing_mm) -> list:
+    """The boundary polylines (K, 2) of ``mask`` (H, W) in mm (x, y)."""
+    from skimage.measure import find_contours
+
+    row_mm, col_mm = spacing_mm
+    return [np.column_stack([line[:, 1] * col_mm, line[:, 0] * row_mm]) for line in find_contours(mask.astype(float), 0.5)]
+
+
+def _carried_edges_mm(wall, displacement, spacing_mm) -> list:
+    """The reference wall's boundary polylines moved by ``displacement`` (2, H, W) mm (read from the nearest
+    wall pixel where an edge point lies just off the wall), in mm (x, y)."""
+    from scipy.ndimage import map_coordinates
+    from skimage.measure import find_contours
+
+    from elastomap.stages.track_windows import extend_nearest
+
+    if not wall.any():
+        return []
+    row_mm, col_mm = spacing_mm
+    field = extend_nearest(np.asarray(displacement, np.float64), wall)
+    lines = []
+    for line in find_contours(wall.astype(float), 0.5):
+        u = [map_coordinates(field[c], line.T, order=1, mode="nearest") for c in (0, 1)]
+        lines.append(np.column_stack([line[:, 1] * col_mm + u[0], line[:, 0] * row_mm + u[1]]))
+    return lines
+
+
+def _residual(magnitude, displacement, frame, wall, spacing_mm) -> np.ndarray:
+    """(H, W): frame ``frame`` sampled at each reference point moved by ``displacement`` (2, H, W) mm, less frame 0."""
+    from scipy.ndimage import map_coordinates
+
+    row_mm, col_mm = spacing_mm
+    rows, cols = np.mgrid[:wall.shape[0], :wall.shape[1]].astype(np.float64)
+    warped = map_coordinates(np.asarray(magnitude[frame], np.float64),
+                             [rows + displacement[1] / row_mm, cols + displacement[0] / col_mm], order=1, mode="nearest")
+    return warped - np.asarray(magnitude[0], np.float64)
 
 
 def debug_sample(path, sequence, nodes, triangles, U) -> None:

@@ -278,3 +278,31 @@ def test_phantom_preview_outlines_the_infarct_in_the_colour_its_title_names(tmp_
     (outline,) = panel.collections  # the infarct's contour, the only line drawn over the map
     named = next(name for name in ("red", "cyan", "yellow", "white") if f"outlined in {name}" in panel.get_title())
     np.testing.assert_allclose(colors.to_rgb(outline.get_edgecolor()[0]), colors.to_rgb(named))
+
+
+def test_the_track_picture_carries_the_reference_edges_onto_the_frame_and_shows_no_residual_for_the_true_motion(
+        tmp_path, saved):
+    """A ring moved by one pixel to the right and two down: the carried reference edges are that frame's own
+    edges, and the frame sampled at the carried points is the reference again (zero residual inside)."""
+    rows, cols = np.mgrid[:SHAPE[0], :SHAPE[1]]
+    radius = np.hypot((rows - 20) * SPACING[0], (cols - 22) * SPACING[1])
+    wall = (radius > 6) & (radius < 11)
+    texture = np.random.default_rng(0).random(SHAPE)
+    reference = np.where(wall, 0.5 + 0.5 * texture, 0.1)
+    moved = np.roll(reference, (2, 1), axis=(0, 1))
+    magnitude = np.stack([reference, moved]).astype(np.float32)
+    seq = ImageSequence(magnitude, None, SPACING, np.array([0.0, 0.04]), None, None, None, "shifted ring")
+    displacement = np.zeros((2, 2, *SHAPE), np.float32)
+    displacement[1, 0][wall], displacement[1, 1][wall] = 1 * SPACING[1], 2 * SPACING[0]
+    stage_figures.debug_track(tmp_path / "track.png", seq, np.stack([wall, np.roll(wall, (2, 1), axis=(0, 1))]),
+                              displacement)
+    (fig,) = saved
+    _, carried_panel, residual_panel = image_axes(fig)
+    own = [line.get_xydata() for line in carried_panel.lines if line.get_color() == "c"]
+    carried = [line.get_xydata() for line in carried_panel.lines if line.get_color() == "y"]
+    assert len(own) == len(carried) == 2  # the endo- and the epicardium
+    for line in carried:
+        distance = min(np.abs(np.sort(line, axis=0) - np.sort(other, axis=0)).max() for other in own if len(other) == len(line))
+        assert distance < 1e-6
+    shown = residual_panel.images[-1].get_array()
+    assert np.nanmax(np.abs(np.asarray(shown.filled(np.nan)))) < 1e-6
