@@ -21,7 +21,7 @@ from elastomap.pipeline.progress import ProgressBar
 from elastomap.stages.fem.mesh import Mesh
 from elastomap.stages.segment import SegmentSettings, segment
 from elastomap.stages.track import TrackSettings
-from elastomap.stages.trackers import MAGNITUDE_TRACKERS, track_sequence
+from elastomap.stages.trackers import FILLING_RETRACKED, track_sequence
 from elastomap.stages.wall_mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
 
 NOMINAL_FILLING_WARNING = ("the study has no cavity pressure curve (meta.json pressure_kpa): the free wall is loaded by a "
@@ -213,9 +213,12 @@ def _track_settings(ctx: RunContext) -> TrackSettings:
 def _track_key(ctx: RunContext) -> str:
     if ctx.settings["tracker"] == "auto" and ctx.sequence.velocity is None:
         ctx.say("note: the study has no velocity maps (magnitude only): tracking with --tracker flow")
-    # A beat's filling window is tracked again from its own first frame by the magnitude trackers
-    # (``stages.trackers.track_magnitude``): a key of its own, so a folder tracked before is not reused.
-    return fingerprint("track", ctx.keys["segment"], asdict(_track_settings(ctx)), "filling window re-tracked")
+    settings = _track_settings(ctx)
+    # A beat's filling window is tracked again from its own first frame by the register tracker
+    # (``stages.trackers.FILLING_RETRACKED``): a key of its own, so a folder tracked before is not reused.
+    if settings.tracker in FILLING_RETRACKED:
+        return fingerprint("track", ctx.keys["segment"], asdict(settings), "filling window re-tracked")
+    return fingerprint("track", ctx.keys["segment"], asdict(settings))
 
 
 def _track_compute(ctx: RunContext, folder: Path) -> dict:
@@ -231,7 +234,7 @@ def _track_compute(ctx: RunContext, folder: Path) -> dict:
     from elastomap.pipeline.stage_figures import debug_track  # matplotlib: only when a stage is computed
 
     debug_track(folder / "track.png", ctx.sequence, masks, tracked.displacement)
-    retracked = list(filling) if filling is not None and settings.tracker in MAGNITUDE_TRACKERS else None
+    retracked = list(filling) if filling is not None and settings.tracker in FILLING_RETRACKED else None
     if retracked:
         ctx.say(f"track: the filling window (frames {retracked[0]}-{retracked[1]}) tracked again from its first frame")
     return {"peak_mm": float(np.hypot(*tracked.displacement[:, :, masks[0]].transpose(1, 0, 2)).max()),

@@ -7,6 +7,12 @@ from elastomap.stages.track import Tracking, TrackSettings, track_flow, track_ve
 from elastomap.stages.track_windows import compose_window, tracking_velocity
 
 MAGNITUDE_TRACKERS = ("flow", "register")
+# The trackers whose filling window is tracked again from its own first frame (``track_magnitude``). Not
+# ``flow``: its filling-window error fell on 5 of 6 cycle phantoms too (0.243 -> 0.192 mm, ...), but its
+# stiffness auc did not follow (median 0.66 -> 0.67) and the shared real patient's stiffness spread rose
+# (median 9.2 -> 11.8 over its nine slices, the default command's slice 11.5 -> 19.6); register's stiffness
+# auc rose with it (0.374 -> 0.690 on the inferolateral cycle phantom).
+FILLING_RETRACKED = ("register",)
 
 
 def track_sequence(magnitude: np.ndarray, velocity: np.ndarray | None, venc_mm_s: float | None, times: np.ndarray,
@@ -27,7 +33,7 @@ def track_sequence(magnitude: np.ndarray, velocity: np.ndarray | None, venc_mm_s
     periodic : bool
         The sequence is one ED-triggered beat (the register tracker closes the cycle).
     filling : (first, last) frames of a beat's passive filling, or None
-        A magnitude-only tracker tracks that window once more from its own first frame
+        The trackers of ``FILLING_RETRACKED`` track that window once more from its own first frame
         (``stages.track_windows``): its fraction of a millimetre of motion is then not the difference of
         two systolic estimates' errors.
     """
@@ -36,8 +42,8 @@ def track_sequence(magnitude: np.ndarray, velocity: np.ndarray | None, venc_mm_s
     if velocity is not None and venc_mm_s is not None:
         unwrapped = unwrap_velocity(velocity, masks, venc_mm_s)
     if settings.tracker in MAGNITUDE_TRACKERS:
-        return track_magnitude(settings.tracker, magnitude, masks, dt, spacing_mm, periodic=periodic, filling=filling,
-                               progress=progress)
+        return track_magnitude(settings.tracker, magnitude, masks, dt, spacing_mm, periodic=periodic,
+                               filling=filling if settings.tracker in FILLING_RETRACKED else None, progress=progress)
     if velocity is None:
         raise ValueError(f"the {settings.tracker} tracker needs phase-contrast velocity frames "
                          "(velocity_x/, velocity_y/); use --tracker register or flow for magnitude-only studies")
@@ -51,7 +57,8 @@ def track_sequence(magnitude: np.ndarray, velocity: np.ndarray | None, venc_mm_s
 def track_magnitude(tracker: str, magnitude: np.ndarray, masks: np.ndarray, dt: float, spacing_mm, *, periodic: bool,
                     filling: tuple[int, int] | None, progress=None) -> Tracking:
     """A magnitude-only tracker (``flow`` or ``register``) on the sequence and, given a filling window of
-    at least two frames, once more on that window from its first frame (see ``track_sequence``)."""
+    at least two frames, once more on that window from its first frame (``track_sequence`` gives one to the
+    trackers of ``FILLING_RETRACKED``)."""
     def run(frames: slice, closed: bool, report):
         if tracker == "flow":
             return track_flow(magnitude[frames], masks[frames], dt, spacing_mm, progress=report)

@@ -56,11 +56,11 @@ def test_the_velocity_of_a_beat_is_closed_over_the_cycle():
     np.testing.assert_allclose(velocity[:, 0, 1, 1], exact, atol=1e-12)
 
 
-def test_a_magnitude_tracker_tracks_the_filling_window_again_from_its_first_frame(monkeypatch):
+def test_the_register_tracker_tracks_the_filling_window_again_from_its_first_frame_and_flow_does_not(monkeypatch):
     T, first, last = 7, 4, 6
     calls = []
 
-    def fake_flow(magnitude, masks, dt, spacing_mm, progress=None):
+    def fake_register(magnitude, masks, dt, spacing_mm, periodic=False, progress=None):
         calls.append(len(magnitude))
         # The whole sequence: 1 mm per frame along x; the window: 0.1 mm per frame from its start.
         step = 1.0 if len(magnitude) == T else 0.1
@@ -68,9 +68,12 @@ def test_a_magnitude_tracker_tracks_the_filling_window_again_from_its_first_fram
         displacement[:, 0] = step * np.arange(len(magnitude))[:, None, None]
         return Tracking(displacement, np.zeros_like(displacement))
 
-    monkeypatch.setattr(trackers, "track_flow", fake_flow)
+    import elastomap.stages.track_register as register
+
+    monkeypatch.setattr(register, "track_register", fake_register)
+    monkeypatch.setattr(trackers, "track_flow", fake_register)
     masks = np.repeat(ring()[None], T, axis=0)
-    args = (np.zeros((T, H, W)), None, None, np.arange(T) * 0.04, SPACING, masks, TrackSettings(tracker="flow"))
+    args = (np.zeros((T, H, W)), None, None, np.arange(T) * 0.04, SPACING, masks, TrackSettings(tracker="register"))
     tracked = trackers.track_sequence(*args, periodic=True, filling=(first, last))
     assert calls == [T, last - first + 1]
     wall = ring()
@@ -79,3 +82,6 @@ def test_a_magnitude_tracker_tracks_the_filling_window_again_from_its_first_fram
     calls.clear()
     trackers.track_sequence(*args, periodic=False, filling=None)
     assert calls == [T]
+    calls.clear()
+    trackers.track_sequence(*args[:-1], TrackSettings(tracker="flow"), periodic=True, filling=(first, last))
+    assert calls == [T]  # flow: its filling window is not tracked again (``trackers.FILLING_RETRACKED``)
