@@ -12,8 +12,9 @@ largest error of the end frame's (cycle: peak systole's) circumferential and rad
 six 60-degree sectors, and the tracker's time; then the medians per kind. Targets (issue 20, medians):
 untagged filling, magnitude only, mean <= 0.10 mm, p95 <= 0.30 mm, sector strain <= 0.01; tagged mean
 <= 0.05 mm; cycle peak-systole error <= 0.5 mm and <= 0.5 x the flow tracker's. On a beat the magnitude
-trackers' filling window is also scored as the pipeline uses it (tracked again from its first frame,
-``stages.track_windows``) beside the difference of the end-diastole-referenced motion.
+trackers' filling window is also scored tracked again from its own first frame (``stages.track_windows``;
+the product's path for the trackers of ``stages.trackers.FILLING_RETRACKED``) beside the difference of the
+end-diastole-referenced motion.
 """
 from __future__ import annotations
 
@@ -74,7 +75,7 @@ def evaluate(study: Path) -> list[dict]:
     from elastomap.pipeline.load import load_study
     from elastomap.stages.segment import segment
     from elastomap.stages.track import TrackSettings
-    from elastomap.stages.trackers import MAGNITUDE_TRACKERS, track_sequence
+    from elastomap.stages.trackers import FILLING_RETRACKED, MAGNITUDE_TRACKERS, track_magnitude, track_sequence
 
     sequence = load_study(study)
     meta = json.loads((study / "meta.json").read_text())
@@ -105,13 +106,14 @@ def evaluate(study: Path) -> list[dict]:
               f"{seconds:>9.1f}", flush=True)
         if periodic and name in MAGNITUDE_TRACKERS:
             first, last = filling_window(sequence, masks)
-            retracked = track_sequence(sequence.magnitude, sequence.velocity, sequence.venc_mm_s, sequence.times,
-                                       sequence.spacing_mm, masks, TrackSettings(tracker=name), periodic=True,
-                                       filling=(first, last)).displacement.astype(np.float64)
+            dt = float(sequence.times[1] - sequence.times[0])
+            retracked = track_magnitude(name, sequence.magnitude, masks, dt, sequence.spacing_mm, periodic=True,
+                                        filling=(first, last)).displacement.astype(np.float64)
             r["filling_from_ed"] = window_error(tracked.displacement.astype(np.float64), truth, first, last, both)
             r["filling_retracked"] = window_error(retracked, truth, first, last, both)
+            product = "the second" if name in FILLING_RETRACKED else "the first"
             print(f"{'':<14}{'':<10}filling window {first}-{last}: error {r['filling_from_ed']:.3f} mm from end-diastole, "
-                  f"{r['filling_retracked']:.3f} mm tracked from its first frame (the product's path)", flush=True)
+                  f"{r['filling_retracked']:.3f} mm tracked from its first frame ({product} is the product's path)", flush=True)
     return rows
 
 
