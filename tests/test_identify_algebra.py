@@ -105,3 +105,13 @@ def test_fsdi_step_equals_dense_reference():
     S2, t2 = ref.fsdi_step(Sigma, theta, J, r, 3.0)
     np.testing.assert_allclose(t1, t2, rtol=1e-12)
     np.testing.assert_allclose(S1, S2, rtol=1e-12)
+
+
+def test_a_motion_block_without_definiteness_fails_the_existence_condition_not_with_a_raw_linalg_error():
+    """With --process-std 0 the states' information block can lose definiteness; the NPFSI update must
+    report the existence condition's failure (which the filter turns into FAILED), not crash."""
+    nx, ne = 4, 2
+    Sigma = np.eye(nx + ne)
+    Sigma[1, 1] = -1e-3  # the motion block indefinite
+    with pytest.raises(ExistenceError):
+        npfsi_update(np.zeros(nx + ne), Sigma, np.zeros(nx), np.ones(nx), 0.5)

@@ -90,7 +90,13 @@ def marginal_information_gain(Sigma: np.ndarray, R_inv: np.ndarray) -> np.ndarra
     """
     nx = len(R_inv)
     Sxx, Sxt = Sigma[:nx, :nx], Sigma[:nx, nx:]
-    before = la.solve_triangular(la.cholesky(Sxx, lower=True), Sxt, lower=True)
+    try:
+        before = la.solve_triangular(la.cholesky(Sxx, lower=True), Sxt, lower=True)
+    except la.LinAlgError:
+        # The motion's information block lost definiteness (seen with --process-std 0, which leaves the
+        # states no process noise): the filter cannot go on, which is the existence condition's failure.
+        raise ExistenceError("the motion states' block of the information matrix is not positive definite "
+                             "(with --process-std 0 the states have no process noise; try 0.01)") from None
     Sxx_post = Sxx.copy()
     Sxx_post[np.diag_indices(nx)] += R_inv
     after = la.solve_triangular(la.cholesky(Sxx_post, lower=True), Sxt, lower=True)
