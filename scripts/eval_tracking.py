@@ -102,8 +102,11 @@ def evaluate(study: Path) -> list[dict]:
                      "frame": frame, "frame_mean": float(epe[frame].mean()),
                      "strain": float(np.abs(strain - true_strain).max()), "seconds": seconds})
         r = rows[-1]
+        r["frame_radial"], r["frame_along_wall"] = radial_and_along_wall(d[frame], centre, both)
         print(f"{study.name:<14}{name:<10}{r['mean']:>9.3f}{r['p95']:>9.3f}{r['frame_mean']:>12.3f}{r['strain']:>12.4f}"
               f"{seconds:>9.1f}", flush=True)
+        print(f"{'':<14}{'':<10}frame {frame}: mean |error| {r['frame_radial']:.3f} mm radial, {r['frame_along_wall']:.3f} mm "
+              "along the wall", flush=True)
         if periodic and name in MAGNITUDE_TRACKERS:
             first, last = filling_window(sequence, masks)
             dt = float(sequence.times[1] - sequence.times[0])
@@ -115,6 +118,16 @@ def evaluate(study: Path) -> list[dict]:
             print(f"{'':<14}{'':<10}filling window {first}-{last}: error {r['filling_from_ed']:.3f} mm from end-diastole, "
                   f"{r['filling_retracked']:.3f} mm tracked from its first frame ({product} is the product's path)", flush=True)
     return rows
+
+
+def radial_and_along_wall(error: np.ndarray, centre_xy, wall: np.ndarray) -> tuple[float, float]:
+    """Mean absolute radial and along-wall (tangential) parts (mm) of an error field (2, H, W) over ``wall``,
+    about ``centre_xy`` (px)."""
+    rows, cols = np.mgrid[:wall.shape[0], :wall.shape[1]]
+    angle = np.arctan2(rows - centre_xy[1], cols - centre_xy[0])
+    radial = error[0] * np.cos(angle) + error[1] * np.sin(angle)
+    along = -error[0] * np.sin(angle) + error[1] * np.cos(angle)
+    return float(np.abs(radial[wall]).mean()), float(np.abs(along[wall]).mean())
 
 
 def filling_window(sequence, masks: np.ndarray) -> tuple[int, int]:
