@@ -211,7 +211,7 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
         rhs = state.gradient() - Q @ (theta - theta0)  # minus half the objective's gradient
         if slow and precondition:
             # Built at this iterate: the Gauss-Newton matrix moves with theta, and one of an earlier iterate
-            # was measured to precondition worse than the prior alone (300 iterations against 86).
+            # preconditioned worse than the prior alone (the sample at 3 mm: 300 iterations where it took 86).
             preconditioner = DataPreconditioner(lambda V: state.r * state.normal_columns(V), Q, prior_factor,
                                                 PRECONDITIONER_RANK)
             builds += 1
