@@ -34,6 +34,7 @@ from scipy import ndimage
 
 from elastomap.stages.masked_fields import extend_beyond_mask, local_linear_fit
 from elastomap.stages.names import TRACKERS
+from elastomap.stages.track_windows import tracking_velocity
 
 
 @dataclass(frozen=True)
@@ -162,7 +163,7 @@ def track_flow(
         if progress is not None:
             progress(t, T - 1)
     displacement[:, :, ~wall] = 0
-    velocity = np.gradient(displacement, frame_interval_s, axis=0)
+    velocity = tracking_velocity(displacement, frame_interval_s, periodic=False)
     return Tracking(displacement.astype(np.float32), velocity.astype(np.float32))
 
 

@@ -73,6 +73,6 @@ def track_magnitude(tracker: str, magnitude: np.ndarray, masks: np.ndarray, dt: 
     window = run(slice(first, last + 1), False, None)
     displacement = compose_window(tracked.displacement, window.displacement, first, spacing_mm, masks[first])
     displacement[:, :, ~np.asarray(masks[0], bool)] = 0
-    velocity = (tracking_velocity(displacement, dt, periodic=periodic) if tracker == "register"
-                else np.gradient(displacement, dt, axis=0))
+    # Each tracker's own rule: register closes a beat, flow differences one-sided at the ends.
+    velocity = tracking_velocity(displacement, dt, periodic=periodic and tracker == "register")
     return Tracking(displacement.astype(np.float32), velocity.astype(np.float32))
