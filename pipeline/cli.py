@@ -142,8 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="state process noise of EKF and NPFSI relative to the measurement noise (default: 0.01 "
                       "with --prior or --ls-residual output, else 0.1)")
     rect.add_argument("--regressor-motion", choices=("filtered", "model"), default=None,
-                      help="the motion EKF and NPFSI take the moduli derivative on: their own state (the paper's) or "
-                      "the model's noise-free motion at the previous pass's estimate (default: model with --prior or "
+                      help="what EKF and NPFSI linearise their model about: their own state and estimate (the paper's) "
+                      "or the model's noise-free motion at the previous pass's estimate (default: model with --prior or "
                       "--ls-residual output, else filtered)")
     rect.add_argument("--ls-residual", choices=("equation", "output"), default="equation",
                       help="what LS fits: the paper's equation error or the measurements against the model's motion")

@@ -396,6 +396,35 @@ def test_the_transition_takes_its_moduli_derivative_on_the_regressor_motion(rect
     assert np.allclose(Jt, clean_Jt, rtol=0, atol=1e-12 * np.abs(clean_Jt).max())
 
 
+def test_an_ekf_pass_linearised_about_the_reference_is_the_gauss_newton_step_of_the_output_error(rect_30db_small,
+                                                                                                monkeypatch):
+    # Linearised about the model's motion at the reference (here the pass's start), the augmented system is
+    # linear, so with the start known and no process noise the Kalman filter is the batch solution: one
+    # Gauss-Newton step of the output error with the prior, by the dense tangents (``output_error``), a
+    # second implementation. The "rest" start's std (REST_STD, 1 % of the noise) frees x0 a little, which
+    # moves a step from this far start by 9 % of its length: it is made negligible here.
+    import scipy.linalg as la
+
+    import elastomap.stages.identify.priors as priors_module
+    from elastomap.stages.identify.ekf import identify_ekf
+    from elastomap.stages.identify.output_error import output_error_normal_equations
+    from elastomap.stages.identify.output_error_dynamic import noise_and_start
+    from elastomap.stages.identify.settings import PriorChoice
+
+    monkeypatch.setattr(priors_module, "REST_STD", 1e-7)
+    _, problem = rect_30db_small
+    settings = IdentifierSettings(theta0=70.0, prior="smooth", prior_weight=30.0, process_std=0.0, passes=1)
+    assert settings.regressor_motion == "model" and settings.initial_state == "rest"
+    start = np.full(problem.n_elements, settings.theta0)
+    sigma_u, sigma_v, x0 = noise_and_start(problem, settings)
+    F, g, _ = output_error_normal_equations(problem, start, x0, sigma_u, sigma_v, settings.substeps)
+    Q0 = priors_module.parameter_information(problem.model.mesh, settings, 30.0).toarray()
+    step = la.solve(F + Q0, g)
+    E = identify_ekf(problem, settings, prior=PriorChoice(30.0)).E
+    assert np.abs(step).max() > 10.0  # a long step, far from linear in the moduli
+    assert np.abs(E - (start + step)).max() <= 1e-7 * np.abs(step).max()
+
+
 def test_the_models_motion_as_regressor_undoes_the_dilution_of_the_contrast_by_noise(small_rect):
     # Noise in the regressor biases the moduli towards the prior's level (regression dilution); the
     # model's noise-free motion is an instrument free of it. 20 dB on the coarse mesh, W from the data

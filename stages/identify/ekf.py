@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from elastomap.stages.identify.filtering import DEFAULT_PASSES, Diverged, PassStart, filter_passes, regressor_motion, transition
+from elastomap.stages.identify.filtering import DEFAULT_PASSES, Diverged, PassStart, filter_passes, reference_motion, transition
 from elastomap.stages.identify.ls_regularised import choose_prior
 from elastomap.stages.identify.parametrisation import ModulusParametrisation
 from elastomap.stages.identify.priors import error_std, initial_state_prior, parameter_information
@@ -97,7 +97,7 @@ def identify_ekf(
         nonlocal P, Q0, motion
         Q0 = param.information(parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at, prior.edge_weights))
         P = la.block_diag(np.diag(P0x), la.inv(Q0.toarray()))
-        motion = regressor_motion(problem, settings, x0, start.reference)
+        motion = reference_motion(problem, settings, x0, start.reference)
         return np.concatenate([x0, param.parameter(start.start)])
 
     def update(k: int, z: np.ndarray, pass_index: int) -> np.ndarray:

@@ -1,5 +1,5 @@
 """What the recursive identifiers (EKF, NPFSI) share: their passes, the model's transition with its
-Jacobian blocks, the motion their regressor is evaluated on, and the existence failure's message."""
+Jacobian blocks, the motion they are linearised about, and the existence failure's message."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -8,7 +8,7 @@ from typing import Callable
 import numpy as np
 
 from elastomap.stages.identify.bridge import NewmarkBridge, model_motion
-from elastomap.stages.identify.modal import modal_transition
+from elastomap.stages.identify.modal import ModalTransition, modal_transition
 from elastomap.stages.identify.problem import IdentificationProblem
 from elastomap.stages.identify.settings import check_estimate
 
@@ -29,21 +29,62 @@ def existence_failure(frame: int, pass_index: int) -> str:
             "raise gamma or lower error_weight")
 
 
-def transition(problem: IdentificationProblem, k: int, z: np.ndarray, substeps: int, motion=None):
+@dataclass(frozen=True)
+class ReferenceMotion:
+    """The model's noise-free motion at the reference moduli, which the filters linearise about.
+
+    Attributes
+    ----------
+    theta : ndarray, shape (Ne,)
+        The reference moduli, kPa (the previous pass's estimate; the first pass: the output-error LS
+        estimate that chose W).
+    U, V : ndarray, shape (n_frames, nf)
+        The model's free-dof displacement (mm) and velocity (mm/s) at ``theta`` from the initial state.
+    step : ModalTransition
+        The Newmark frame transition at ``theta`` and its Jacobians.
+    """
+
+    theta: np.ndarray
+    U: np.ndarray
+    V: np.ndarray
+    step: ModalTransition
+
+
+def transition(problem: IdentificationProblem, k: int, z: np.ndarray, substeps: int,
+               reference: ReferenceMotion | None = None):
     """Mean and Jacobian blocks of the Newmark prediction from frame k: (x^-, Jx, Jt), in the
     model's modal coordinates (``modal``; the plain tangent sweep is ``dense_reference.ekf_transition``).
-    ``motion`` (U, V) (n_frames, nf): Jt on its frame k instead of the state's (``regressor_motion``)."""
+
+    Without ``reference``, the paper's extended filter: the model at the state's own moduli
+    ``z[2 nf:]``, its Jacobians on the state's motion. With it, the model linearised about the
+    reference motion (``reference_motion``):
+
+        x^-_{k+1} = f(x_k, theta_ref) + Jt_ref,k (theta - theta_ref),
+
+    Jx and Jt at theta_ref, Jt on the reference's frame k. f is linear in x for fixed moduli, so the
+    augmented system is then exactly linear in z and the filter is the Kalman (H-infinity) filter of
+    that linear model: with the known start at rest and no process noise a pass is the Gauss-Newton
+    step of the output error from theta_ref (tested), and its passes iterate it. Taking the mean at
+    the running estimate while the Jacobians come from the reference (as before) left every modulus
+    biased low, most the stiff one (h = 2, 30 dB Poisson, seed 9, hard disc 105 kPa: EKF 99.2,
+    NPFSI 101.4, linearised 104.9 and 105.0; the region-constant maximum likelihood 104.9).
+    """
     nf = problem.n_free
-    regressor = None if motion is None else (motion[0][k], motion[1][k])
-    return modal_transition(NewmarkBridge(problem, z[2 * nf :], substeps), k, z[:nf], z[nf : 2 * nf], regressor)
+    if reference is None:
+        return modal_transition(NewmarkBridge(problem, z[2 * nf :], substeps), k, z[:nf], z[nf : 2 * nf])
+    x, Jx, Jt = reference.step(k, z[:nf], z[nf : 2 * nf], (reference.U[k], reference.V[k]))
+    return x + Jt @ (z[2 * nf :] - reference.theta), Jx, Jt
 
 
-def regressor_motion(problem: IdentificationProblem, settings, x0: np.ndarray, reference: np.ndarray):
-    """The motion the filters' Jt is evaluated on (``IdentifierSettings.regressor_motion``): None for
-    the filter's own state, else the model's noise-free motion at ``reference`` (Ne,) kPa from x0."""
+def reference_motion(problem: IdentificationProblem, settings, x0: np.ndarray,
+                     reference: np.ndarray) -> ReferenceMotion | None:
+    """What the filters linearise about (``IdentifierSettings.regressor_motion``): None for the filter's
+    own state, else the model's noise-free motion at ``reference`` (Ne,) kPa from x0 (2 nf,)."""
     if settings.regressor_motion != "model":
         return None
-    return model_motion(problem, reference, x0, settings.substeps)
+    theta = np.array(reference, dtype=np.float64)
+    U, V = model_motion(problem, theta, x0, settings.substeps)
+    return ReferenceMotion(theta, U, V, ModalTransition(NewmarkBridge(problem, theta, settings.substeps)))
 
 
 class Diverged(Exception):
@@ -65,7 +106,7 @@ class PassStart:
         The estimate the TV edge weights are taken at (the first pass: the LS estimate that chose
         W, where there is one); None for the other priors.
     reference : ndarray, shape (Ne,)
-        The estimate the regressor's model motion is simulated at (``regressor_motion``).
+        The estimate the filter is linearised about (``reference_motion``).
     """
 
     index: int

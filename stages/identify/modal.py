@@ -91,6 +91,40 @@ def contract_modal_forces(mode_stiffness: np.ndarray, dofs: np.ndarray, weighted
     return np.einsum("ieb,...ieb->...ie", mode_stiffness, weighted[..., dofs])
 
 
+class ModalTransition:
+    """Mean and Jacobian of ``bridge.advance`` from frame k (``__call__``), with what depends on the
+    moduli alone (the modes, the scalar recursions' coefficients, Jx, the modes' element forces)
+    computed once: a filter linearised about a fixed reference calls it every frame with the same
+    bridge (``filtering.transition``). Jx does not depend on k (the frame interval is constant)."""
+
+    def __init__(self, bridge: NewmarkBridge):
+        problem = bridge.problem
+        self.bridge = bridge
+        lam, self.modes = mass_modes(bridge)
+        self.coefficients = c = modal_coefficients(lam, bridge.h, bridge.substeps, problem.alpha, problem.beta)
+        mass_modes_t = self.modes.T * bridge.m[None, :]  # Phi^T M, (nf, nf)
+        nf = len(lam)
+        self.Jx = np.empty((2 * nf, 2 * nf))
+        for rows, (first, second) in ((slice(0, nf), ("uu", "uv")), (slice(nf, 2 * nf), ("vu", "vv"))):
+            self.Jx[rows, :nf] = self.modes @ (c[first][:, None] * mass_modes_t)
+            self.Jx[rows, nf:] = self.modes @ (c[second][:, None] * mass_modes_t)
+        modes_full = np.zeros((nf, problem.model.n_dofs))
+        modes_full[:, problem.free] = self.modes.T
+        self.mode_stiffness = mode_element_stiffness(bridge, modes_full)
+
+    def __call__(self, k: int, u_f: np.ndarray, v_f: np.ndarray, regressor: tuple[np.ndarray, np.ndarray] | None = None):
+        """(x^- (2nf,), Jx (2nf, 2nf), Jt (2nf, Ne)) from the free-dof state (u_f, v_f) (nf,) each at frame k;
+        with ``regressor`` (u, v) (nf,) each, Jt on that motion from frame k (``modal_transition``)."""
+        bridge, c = self.bridge, self.coefficients
+        moved = bridge.advance(k, u_f, v_f, trajectory=True)
+        w = moved.trajectory if regressor is None else bridge.advance(k, *regressor, trajectory=True).trajectory
+        # w (S+1, n_dofs): u_s + beta v_s
+        forces = contract_modal_forces(self.mode_stiffness, bridge.problem.model.dofs,
+                                       np.stack([c["force_u"], c["force_v"]]) @ w)
+        Jt = -np.vstack([self.modes @ forces[0], self.modes @ forces[1]])
+        return np.concatenate([moved.u_end, moved.v_end]), self.Jx.copy(), Jt
+
+
 def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.ndarray,
                      regressor: tuple[np.ndarray, np.ndarray] | None = None):
     """Mean and Jacobian of ``bridge.advance`` from frame k: (x^- (2nf,), Jx (2nf, 2nf), Jt (2nf, Ne)).
@@ -98,24 +132,7 @@ def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.nda
     Equal to the tangent sweep of ``advance(..., sensitivities=True, state_tangent=True)``
     to round-off (tested), at a fraction of its cost (module docstring). With ``regressor``
     (u, v) (nf,) each, Jt is evaluated on that motion from frame k instead of (u_f, v_f): Jt is
-    linear in the motion, and the filters give it the model's noise-free motion (``settings``'
-    ``regressor_motion``).
+    linear in the motion, and the filters give it the model's noise-free motion
+    (``filtering.reference_motion``).
     """
-    problem = bridge.problem
-    moved = bridge.advance(k, u_f, v_f, trajectory=True)
-    w = moved.trajectory if regressor is None else bridge.advance(k, *regressor, trajectory=True).trajectory
-    lam, modes = mass_modes(bridge)
-    c = modal_coefficients(lam, bridge.h, bridge.substeps, problem.alpha, problem.beta)
-    mass_modes_t = modes.T * bridge.m[None, :]  # Phi^T M, (nf, nf)
-    nf = len(lam)
-    Jx = np.empty((2 * nf, 2 * nf))
-    for rows, (first, second) in ((slice(0, nf), ("uu", "uv")), (slice(nf, 2 * nf), ("vu", "vv"))):
-        Jx[rows, :nf] = modes @ (c[first][:, None] * mass_modes_t)
-        Jx[rows, nf:] = modes @ (c[second][:, None] * mass_modes_t)
-    modes_full = np.zeros((nf, problem.model.n_dofs))
-    modes_full[:, problem.free] = modes.T
-    # w (S+1, n_dofs): u_s + beta v_s
-    forces = contract_modal_forces(mode_element_stiffness(bridge, modes_full), problem.model.dofs,
-                                   np.stack([c["force_u"], c["force_v"]]) @ w)
-    Jt = -np.vstack([modes @ forces[0], modes @ forces[1]])
-    return np.concatenate([moved.u_end, moved.v_end]), Jx, Jt
+    return ModalTransition(bridge)(k, u_f, v_f, regressor)

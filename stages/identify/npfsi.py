@@ -71,7 +71,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from elastomap.stages.identify.filtering import DEFAULT_PASSES, Diverged, PassStart, existence_failure, filter_passes, regressor_motion
+from elastomap.stages.identify.filtering import DEFAULT_PASSES, Diverged, PassStart, existence_failure, filter_passes, reference_motion
 from elastomap.stages.identify.filtering import transition as model_transition
 from elastomap.stages.identify.linalg import ExistenceError
 from elastomap.stages.identify.ls_regularised import choose_prior
@@ -192,17 +192,18 @@ def identify_npfsi(
     if prior.weight is not None:
         diagnostics.update(prior.diagnostics)
     downweighted = []
-    factor = Sigma = Sigma_post = Q0 = motion = None
+    factor = Sigma = Sigma_post = Q0 = motion = reference_lu = None
 
     def begin_pass(start: PassStart) -> np.ndarray:
-        nonlocal Sigma, Q0, motion
+        nonlocal Sigma, Q0, motion, reference_lu
+        reference_lu = None
         Q0 = param.information(parameter_information(problem.model.mesh, settings, prior.weight, start.tv_weights_at, prior.edge_weights))
         Sigma = la.block_diag(np.diag(1.0 / P0x), Q0.toarray())
-        motion = regressor_motion(problem, settings, x0, start.reference)
+        motion = reference_motion(problem, settings, x0, start.reference)
         return np.concatenate([x0, param.parameter(start.start)])
 
     def update(k: int, z: np.ndarray, pass_index: int) -> np.ndarray:
-        nonlocal Sigma, Sigma_post, factor
+        nonlocal Sigma, Sigma_post, factor, reference_lu
         if k > 0:  # the prediction from frame k - 1
             modulus = param.modulus(z[nx:])
             if measured:
@@ -213,7 +214,10 @@ def identify_npfsi(
                 x_pred, Jx, Gamma = model_transition(problem, k - 1, np.concatenate([z[:nx], modulus]), settings.substeps,
                                                      motion)
                 z = np.concatenate([x_pred, z[nx:]])
-                lu = la.lu_factor(Jx)
+                # Linearised about a fixed reference, Jx is the same every frame: factored once a pass.
+                lu = reference_lu if reference_lu is not None else la.lu_factor(Jx)
+                if motion is not None:
+                    reference_lu = lu
                 Sigma = npfsi_predict(Sigma_post, Gamma * param.slope(z[nx:]), W_inv,
                                       lambda X: la.lu_solve(lu, X.T, trans=1).T)
         y = problem.measurement(k)

@@ -102,14 +102,16 @@ class IdentifierSettings:
         What LS fits when ``prior`` is set or this is ``"output"``: the paper's equation
         error or the measurements against the model's motion (``ls_regularised``).
     regressor_motion : {"filtered", "model"} or None
-        The motion on which the EKF and NPFSI (``npfsi_regressor="estimate"``) evaluate the
-        transition's derivative with respect to the moduli: the filter's own state (the paper's),
-        or the model's noise-free motion from the initial state at the previous pass's estimate
-        (the first pass: the output-error LS estimate that chose W). The filtered state carries
-        measurement noise, and noise in a regressor biases its coefficients towards the prior
-        (regression dilution, growing with the noise variance); the model's motion is an
-        instrument free of it (the bootstrap instrumental variable: Young 1976,
-        doi:10.1080/00207177608922186; Soderstrom and Stoica 1983). None: ``"model"`` with a
+        What the EKF and NPFSI (``npfsi_regressor="estimate"``) linearise their transition about: the
+        filter's own state and estimate (the paper's extended filters), or the model's noise-free
+        motion from the initial state at the previous pass's estimate (the first pass: the
+        output-error LS estimate that chose W), the mean and both Jacobians
+        (``filtering.transition``). The filtered state carries measurement noise, and noise in a
+        regressor biases its coefficients towards the prior (regression dilution, growing with the
+        noise variance); the model's motion is an instrument free of it (the bootstrap instrumental
+        variable: Young 1976, doi:10.1080/00207177608922186; Soderstrom and Stoica 1983). Linearised
+        about it, the augmented system is linear and a pass is a Gauss-Newton step of the output
+        error. None: ``"model"`` with a
         spatial prior or the output-error LS (``PRIOR_COMPANIONS``) where NPFSI's regressor is
         its estimate, else ``"filtered"``.
     """
