@@ -8,7 +8,9 @@ For every spacing h, side by side in one run (median seconds of ``--repeats``):
   the gradient by the tangents of every modulus in modal coordinates (only up to
   ``--dense-max-elements``);
 * matrix-free (``output_error_dynamic``): the forward run, the gradient J^T R^-1 r by one adjoint
-  sweep, and one Gauss-Newton product F d by a tangent and an adjoint sweep.
+  sweep, and one Gauss-Newton product F d by a tangent and an adjoint sweep;
+* the forward run alone in modal coordinates (``modal.modal_motion``, with its eigendecomposition), which
+  the dense path and the filters' reference motion use, beside the substeps' forward run above.
 
 A Gauss-Newton-Krylov step needs one gradient and one product per conjugate-gradient iteration; the
 ratio printed is the dense evaluation's seconds over (forward + gradient + 20 products). Data: 30 dB
@@ -40,6 +42,8 @@ def timed(function, repeats: int):
 def main(argv=None) -> int:
     from elastomap.stages import rect_benchmark as rect
     from elastomap.stages.identify.output_error import output_error_normal_equations
+    from elastomap.stages.identify.bridge import NewmarkBridge
+    from elastomap.stages.identify.modal import modal_motion
     from elastomap.stages.identify.output_error_dynamic import DynamicOutputError, noise_and_start
     from elastomap.stages.identify.settings import IdentifierSettings
 
@@ -49,7 +53,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--dense-max-elements", type=int, default=1000)
     args = parser.parse_args(argv)
-    print(f"{'h':>5} {'Ne':>6} {'dense F, g':>11} {'forward':>9} {'gradient':>9} {'F d':>9} {'ratio':>7}  max |g - g_dense| / max |g|")
+    print(f"{'h':>5} {'Ne':>6} {'dense F, g':>11} {'forward':>9} {'gradient':>9} {'F d':>9} {'ratio':>7} {'modal fwd':>10} "
+          f"{'speed-up':>9}  max |g - g_dense| / max |g|")
     for h in args.h:
         data = rect.simulate(h, n_frames=args.frames)
         problem = rect.identification_problem(data, *rect.noisy_measurements(data, "gaussian", 30.0, 0))
@@ -60,6 +65,8 @@ def main(argv=None) -> int:
         forward, model = timed(lambda: DynamicOutputError(problem, theta, x0, su, sv, settings.substeps), args.repeats)
         gradient_s, g = timed(model.gradient, args.repeats)
         product_s, _ = timed(lambda: model.gauss_newton_product(direction), args.repeats)
+        modal_s, (U, _, _) = timed(lambda: modal_motion(NewmarkBridge(problem, theta, settings.substeps), x0), args.repeats)
+        assert np.abs(U - model.U).max() <= 1e-10 * np.abs(model.U).max()
         dense_text, ratio_text, agree = "-", "-", "-"
         if problem.n_elements <= args.dense_max_elements:
             dense_s, (_, g_dense, _) = timed(lambda: output_error_normal_equations(problem, theta, x0, su, sv,
@@ -68,7 +75,7 @@ def main(argv=None) -> int:
             ratio_text = f"{dense_s / (forward + gradient_s + 20 * product_s):.2f}"
             agree = f"{np.abs(g - g_dense).max() / np.abs(g_dense).max():.1e}"
         print(f"{h:>5g} {problem.n_elements:>6} {dense_text:>11} {forward:>9.2f} {gradient_s:>9.2f} {product_s:>9.2f} "
-              f"{ratio_text:>7}  {agree}", flush=True)
+              f"{ratio_text:>7} {modal_s:>10.2f} {forward / modal_s:>9.1f}  {agree}", flush=True)
     return 0
 
 

@@ -69,6 +69,31 @@ def test_modal_jacobian_equals_the_tangent_sweep(small_rect, small_problem, alph
     np.testing.assert_allclose(Jt, J[:, nx:], rtol=0, atol=1e-10 * np.abs(J[:, nx:]).max())
 
 
+@pytest.mark.parametrize("alpha, beta", [(0.0, 0.0), (3.0, 2e-3)])
+@pytest.mark.parametrize("boundary", ["function", "hermite"])
+def test_modal_motion_equals_the_newmark_substeps(small_rect, small_problem, alpha, beta, boundary):
+    """The whole run in modal coordinates against ``advance`` frame by frame, with loads, damping and the
+    prescribed dofs from the benchmark's function or the frames' Hermite interpolant."""
+    from elastomap.stages.identify.modal import modal_motion
+
+    loads = 1e-3 * np.random.default_rng(3).normal(size=(small_problem.n_frames, small_problem.model.n_dofs))
+    problem = dataclasses.replace(small_problem, alpha=alpha, beta=beta, loads=loads,
+                                  boundary_motion=small_problem.boundary_motion if boundary == "function" else None)
+    f = problem.free
+    theta = small_rect.E * np.random.default_rng(1).uniform(0.5, 2.0, len(small_rect.E))
+    bridge = NewmarkBridge(problem, theta, 7)
+    x0 = np.concatenate([small_rect.U[0, f], small_rect.V[0, f]]) + 1e-3 * np.random.default_rng(2).normal(size=2 * len(f))
+    U, V, W = modal_motion(bridge, x0, trajectory=True)
+    u, v = x0[: len(f)], x0[len(f):]
+    for k in range(problem.n_frames - 1):
+        np.testing.assert_allclose(U[k], u, rtol=0, atol=1e-10 * np.abs(small_rect.U).max())
+        np.testing.assert_allclose(V[k], v, rtol=0, atol=1e-10 * np.abs(small_rect.V).max())
+        moved = bridge.advance(k, u, v, trajectory=True)
+        np.testing.assert_allclose(W[k], moved.trajectory, rtol=0, atol=1e-10 * np.abs(moved.trajectory).max())
+        u, v = moved.u_end, moved.v_end
+    np.testing.assert_allclose(U[-1], u, rtol=0, atol=1e-10 * np.abs(small_rect.U).max())
+
+
 def test_hermite_least_squares_equals_dense_lstsq_of_the_stacked_rows(small_rect, small_problem):
     form = DiscreteForm.build(small_problem)
     rows = [form.regression(k) for k in range(small_problem.n_frames - 1)]

@@ -328,7 +328,9 @@ def test_output_error_normal_equations_in_modal_coordinates_equal_the_substep_ta
         chi2_ref += ru @ ru + rv @ rv
         F_ref += du.T @ du / sigma_u**2 + dv.T @ dv / sigma_v**2
         g_ref += du.T @ ru / sigma_u + dv.T @ rv / sigma_v
-    assert chi2 == pytest.approx(chi2_ref, rel=1e-12)
+    # The motion runs in modal coordinates here (``modal_motion``, equal to the substeps to ~1e-13 of its size);
+    # chi2 sums (y - x)^2 / sigma^2 with |x| ~ 30 sigma at 30 dB, so that round-off moves it by ~1e-11.
+    assert chi2 == pytest.approx(chi2_ref, rel=1e-10)
     assert np.abs(F - F_ref).max() <= 1e-8 * np.abs(F_ref).max()
     assert np.abs(g - g_ref).max() <= 1e-8 * np.abs(g_ref).max()
 

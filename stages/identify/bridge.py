@@ -197,16 +197,3 @@ class NewmarkBridge:
         if sensitivities:
             return BridgeResult(u_f, v_f, sum_u, sum_v, su, sv, ssum, ssum_v, path)
         return BridgeResult(u_f, v_f, sum_u, sum_v, trajectory=path)
-
-
-def model_motion(problem: IdentificationProblem, theta: np.ndarray, x0: np.ndarray, substeps: int):
-    """The model's noise-free motion at theta from the free-dof state x0 (2nf,): (U, V), each
-    (n_frames, nf), frame 0 being x0 (the Newmark substeps of ``NewmarkBridge``)."""
-    nf = problem.n_free
-    bridge = NewmarkBridge(problem, theta, substeps)
-    U, V = np.empty((problem.n_frames, nf)), np.empty((problem.n_frames, nf))
-    U[0], V[0] = x0[:nf], x0[nf:]
-    for k in range(problem.n_frames - 1):
-        moved = bridge.advance(k, U[k], V[k])
-        U[k + 1], V[k + 1] = moved.u_end, moved.v_end
-    return U, V

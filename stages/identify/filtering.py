@@ -7,8 +7,8 @@ from typing import Callable
 
 import numpy as np
 
-from elastomap.stages.identify.bridge import NewmarkBridge, model_motion
-from elastomap.stages.identify.modal import ModalTransition, modal_transition
+from elastomap.stages.identify.bridge import NewmarkBridge
+from elastomap.stages.identify.modal import ModalTransition, modal_motion, modal_transition
 from elastomap.stages.identify.problem import IdentificationProblem
 from elastomap.stages.identify.settings import check_estimate
 
@@ -83,8 +83,9 @@ def reference_motion(problem: IdentificationProblem, settings, x0: np.ndarray,
     if settings.regressor_motion != "model":
         return None
     theta = np.array(reference, dtype=np.float64)
-    U, V = model_motion(problem, theta, x0, settings.substeps)
-    return ReferenceMotion(theta, U, V, ModalTransition(NewmarkBridge(problem, theta, settings.substeps)))
+    step = ModalTransition(NewmarkBridge(problem, theta, settings.substeps))
+    U, V, _ = modal_motion(step.bridge, x0, modes=(step.lam, step.modes))
+    return ReferenceMotion(theta, U, V, step)
 
 
 class Diverged(Exception):

@@ -101,6 +101,7 @@ class ModalTransition:
         problem = bridge.problem
         self.bridge = bridge
         lam, self.modes = mass_modes(bridge)
+        self.lam = lam
         self.coefficients = c = modal_coefficients(lam, bridge.h, bridge.substeps, problem.alpha, problem.beta)
         mass_modes_t = self.modes.T * bridge.m[None, :]  # Phi^T M, (nf, nf)
         nf = len(lam)
@@ -136,3 +137,58 @@ def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.nda
     (``filtering.reference_motion``).
     """
     return ModalTransition(bridge)(k, u_f, v_f, regressor)
+
+
+def boundary_path(bridge: NewmarkBridge) -> tuple[np.ndarray, np.ndarray]:
+    """The prescribed dofs' displacement and velocity at every substep of every frame interval,
+    (n_frames - 1, substeps + 1, n_prescribed) each, as ``bridge.advance`` takes them."""
+    path = [[bridge._boundary(k, s / bridge.substeps) for s in range(bridge.substeps + 1)]
+            for k in range(bridge.problem.n_frames - 1)]
+    return (np.array([[u for u, _ in row] for row in path]), np.array([[v for _, v in row] for row in path]))
+
+
+def modal_motion(bridge: NewmarkBridge, x0: np.ndarray, *, modes: tuple | None = None, trajectory: bool = False):
+    """The model's motion from the free-dof state x0 (2 nf,) by ``bridge``'s Newmark substeps, run in modal
+    coordinates: (U, V) (n_frames, nf), frame 0 being x0, and with ``trajectory`` W (n_frames - 1,
+    substeps + 1, n_dofs), u + beta v at every substep of every interval (all dofs; as
+    ``advance(..., trajectory=True)``), else None.
+
+    The substep recursion of the module docstring with the forcing f_s = Phi^T (R_s - K_fp (u_p + beta v_p)_s)
+    of the loads and the prescribed motion: nf scalar recursions advanced together, O(nf) per substep
+    against ``advance``'s solve and sparse products (equal to round-off, tested). ``modes``: (lambda, Phi)
+    of ``mass_modes`` where already computed.
+    """
+    problem = bridge.problem
+    f, nf, n, S, h = problem.free, problem.n_free, problem.n_frames - 1, bridge.substeps, bridge.h
+    lam, Phi = mass_modes(bridge) if modes is None else modes
+    fraction = np.arange(S + 1) / S
+    loads = np.array([problem.load(k)[f] for k in range(n + 1)])  # (n + 1, nf)
+    up, vp = boundary_path(bridge)  # (n, S + 1, n_prescribed)
+    boundary = (up + problem.beta * vp).reshape(n * (S + 1), -1)
+    rhs = ((1 - fraction)[None, :, None] * loads[:-1, None] + fraction[None, :, None] * loads[1:, None]
+           - (bridge.K_fp @ boundary.T).T.reshape(n, S + 1, nf))
+    force = rhs @ Phi  # (n, S + 1, nf): Phi^T r
+    to_modal = Phi.T * bridge.m[None, :]  # Phi^-1 = Phi^T M
+    xu, xv = to_modal @ x0[:nf], to_modal @ x0[nf:]
+    damping = problem.alpha + problem.beta * lam
+    scale = 1.0 + 0.5 * h * problem.alpha + (0.5 * h * problem.beta + 0.25 * h * h) * lam
+    ends_u, ends_v, path = [xu], [xv], []
+    for k in range(n):
+        a = force[k, 0] - damping * xv - lam * xu  # the acceleration at the interval's start, as ``advance``
+        if trajectory:
+            path.append(xu + problem.beta * xv)
+        for s in range(1, S + 1):
+            u_pred, v_pred = xu + h * xv + 0.25 * h * h * a, xv + 0.5 * h * a
+            a = (force[k, s] - damping * v_pred - lam * u_pred) / scale
+            xu, xv = u_pred + 0.25 * h * h * a, v_pred + 0.5 * h * a
+            if trajectory:
+                path.append(xu + problem.beta * xv)
+        ends_u.append(xu)
+        ends_v.append(xv)
+    U, V = np.array(ends_u) @ Phi.T, np.array(ends_v) @ Phi.T
+    if not trajectory:
+        return U, V, None
+    W = np.empty((n, S + 1, problem.model.n_dofs))
+    W[:, :, f] = (np.array(path) @ Phi.T).reshape(n, S + 1, nf)
+    W[:, :, bridge.prescribed] = up + problem.beta * vp
+    return U, V, W

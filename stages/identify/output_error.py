@@ -12,7 +12,13 @@ from __future__ import annotations
 import numpy as np
 
 from elastomap.stages.identify.bridge import NewmarkBridge
-from elastomap.stages.identify.modal import contract_modal_forces, mass_modes, modal_coefficients, mode_element_stiffness
+from elastomap.stages.identify.modal import (
+    contract_modal_forces,
+    mass_modes,
+    modal_coefficients,
+    modal_motion,
+    mode_element_stiffness,
+)
 from elastomap.stages.identify.problem import IdentificationProblem
 
 
@@ -27,33 +33,30 @@ def output_error_normal_equations(
     the run, so one eigendecomposition diagonalises every substep, the frame-to-frame tangent
     recursion is a scalar one per mode, xi_{k+1} = c xi_k - (modal force of frame k), and
     du_k = Phi xi_u,k. That costs O(nf Ne) per substep against the O(nf^2 Ne) solves of pushing
-    the tangents through ``bridge``'s substeps (equal to round-off, tested).
+    the tangents through ``bridge``'s substeps (equal to round-off, tested). The motion itself runs in the
+    same coordinates (``modal.modal_motion``).
     """
     f, nf, ne = problem.free, problem.n_free, problem.n_elements
     bridge = NewmarkBridge(problem, theta, substeps)
-    u, v = x0[:nf].copy(), x0[nf:].copy()
-    F = g = None
-    if sensitivities:
-        lam, modes = mass_modes(bridge)
-        c = modal_coefficients(lam, bridge.h, bridge.substeps, problem.alpha, problem.beta)
-        modes_full = np.zeros((nf, problem.model.n_dofs))
-        modes_full[:, f] = modes.T
-        mode_stiffness = mode_element_stiffness(bridge, modes_full)
-        force_weights = np.stack([c["force_u"], c["force_v"]])  # (2, nf, substeps + 1)
-        xi_u, xi_v = np.zeros((nf, ne)), np.zeros((nf, ne))  # x0 does not depend on theta
-        F, g = np.zeros((ne, ne)), np.zeros(ne)
-    chi2 = 0.0
+    lam, modes = mass_modes(bridge)
+    U, V, W = modal_motion(bridge, x0, modes=(lam, modes), trajectory=sensitivities)
+    residual_u = (problem.U[1:, f] - U[1:]) / sigma_u
+    residual_v = (problem.V[1:, f] - V[1:]) / sigma_v
+    chi2 = float(np.sum(residual_u**2) + np.sum(residual_v**2))
+    if not sensitivities:
+        return None, None, chi2
+    c = modal_coefficients(lam, bridge.h, bridge.substeps, problem.alpha, problem.beta)
+    modes_full = np.zeros((nf, problem.model.n_dofs))
+    modes_full[:, f] = modes.T
+    mode_stiffness = mode_element_stiffness(bridge, modes_full)
+    force_weights = np.stack([c["force_u"], c["force_v"]])  # (2, nf, substeps + 1)
+    xi_u, xi_v = np.zeros((nf, ne)), np.zeros((nf, ne))  # x0 does not depend on theta
+    F, g = np.zeros((ne, ne)), np.zeros(ne)
     for k in range(problem.n_frames - 1):
-        moved = bridge.advance(k, u, v, trajectory=sensitivities)
-        u, v = moved.u_end, moved.v_end
-        ru = (problem.U[k + 1, f] - u) / sigma_u
-        rv = (problem.V[k + 1, f] - v) / sigma_v
-        chi2 += float(ru @ ru + rv @ rv)
-        if sensitivities:
-            force_u, force_v = contract_modal_forces(mode_stiffness, problem.model.dofs, force_weights @ moved.trajectory)
-            xi_u, xi_v = (c["uu"][:, None] * xi_u + c["uv"][:, None] * xi_v - force_u,
-                          c["vu"][:, None] * xi_u + c["vv"][:, None] * xi_v - force_v)
-            du, dv = modes @ xi_u, modes @ xi_v
-            F += du.T @ du / sigma_u**2 + dv.T @ dv / sigma_v**2
-            g += du.T @ ru / sigma_u + dv.T @ rv / sigma_v
-    return (0.5 * (F + F.T) if sensitivities else None), g, chi2
+        force_u, force_v = contract_modal_forces(mode_stiffness, problem.model.dofs, force_weights @ W[k])
+        xi_u, xi_v = (c["uu"][:, None] * xi_u + c["uv"][:, None] * xi_v - force_u,
+                      c["vu"][:, None] * xi_u + c["vv"][:, None] * xi_v - force_v)
+        du, dv = modes @ xi_u, modes @ xi_v
+        F += du.T @ du / sigma_u**2 + dv.T @ dv / sigma_v**2
+        g += du.T @ residual_u[k] / sigma_u + dv.T @ residual_v[k] / sigma_v
+    return 0.5 * (F + F.T), g, chi2

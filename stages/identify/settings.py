@@ -23,6 +23,9 @@ from elastomap.stages.settings_checks import check_shared_settings
 # seed 4, EKF: 100.9 kPa at 0.01, 102.4 at 0.001, the LS's 102.5) but takes the filters towards
 # NPFSI's existence limit (it fails at 0 on seeds 4 and 7), and at 0.001 the soft disc's scatter
 # grew past the target on one draw of ten (seed 5: NPFSI region RMSE 6.91 kPa against 2.24 at 0.01).
+# (Those figures predate the filters' linearisation about the reference motion, ``filtering.transition``,
+# which removed the low bias that less state noise had reduced: 30 dB Poisson, seed 9, hard disc EKF
+# 99.2 -> 104.9 kPa at 0.01.)
 PRIOR_COMPANIONS = {"initial_state": "rest", "process_std": 0.01, "regressor_motion": "model"}
 PAPER_DEFAULTS = {"initial_state": "measured", "process_std": 0.1, "regressor_motion": "filtered"}
 
