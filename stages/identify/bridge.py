@@ -90,7 +90,7 @@ class NewmarkBridge:
         self._g_rows = rows[self._g_keep]
         self._g_cols = np.broadcast_to(np.arange(problem.n_elements)[:, None], rows.shape)[self._g_keep]
 
-    def _boundary(self, k: int, p: float):
+    def boundary(self, k: int, p: float):
         """Prescribed (u_p, v_p) at fraction p of interval k."""
         P, pr = self.problem, self.prescribed
         if P.boundary_motion is not None:
@@ -138,7 +138,7 @@ class NewmarkBridge:
         P, f, pr = self.problem, self.problem.free, self.prescribed
         h = self.h
         Rk, Rk1 = P.load(k)[f], P.load(k + 1)[f]
-        up, vp = self._boundary(k, 0.0)
+        up, vp = self.boundary(k, 0.0)
         a_f = self._acceleration_rhs(Rk, u_f, v_f, up, vp) / self.m
         nf = len(f)
         lead = 2 * nf if state_tangent else 0
@@ -167,7 +167,7 @@ class NewmarkBridge:
         path = [u_prev + P.beta * v_prev] if trajectory else None
         for s in range(1, self.substeps + 1):
             p = s / self.substeps
-            up, vp = self._boundary(k, p)
+            up, vp = self.boundary(k, p)
             R = (1 - p) * Rk + p * Rk1
             u_pred = u_f + h * v_f + 0.25 * h * h * a_f
             v_pred = v_f + 0.5 * h * a_f

@@ -142,7 +142,7 @@ def modal_transition(bridge: NewmarkBridge, k: int, u_f: np.ndarray, v_f: np.nda
 def boundary_path(bridge: NewmarkBridge) -> tuple[np.ndarray, np.ndarray]:
     """The prescribed dofs' displacement and velocity at every substep of every frame interval,
     (n_frames - 1, substeps + 1, n_prescribed) each, as ``bridge.advance`` takes them."""
-    path = [[bridge._boundary(k, s / bridge.substeps) for s in range(bridge.substeps + 1)]
+    path = [[bridge.boundary(k, s / bridge.substeps) for s in range(bridge.substeps + 1)]
             for k in range(bridge.problem.n_frames - 1)]
     return (np.array([[u for u, _ in row] for row in path]), np.array([[v for _, v in row] for row in path]))
 
