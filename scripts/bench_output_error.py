@@ -41,9 +41,9 @@ def timed(function, repeats: int):
 
 def main(argv=None) -> int:
     from elastomap.stages import rect_benchmark as rect
-    from elastomap.stages.identify.output_error import output_error_normal_equations
     from elastomap.stages.identify.bridge import NewmarkBridge
     from elastomap.stages.identify.modal import modal_motion
+    from elastomap.stages.identify.output_error import output_error_normal_equations
     from elastomap.stages.identify.output_error_dynamic import DynamicOutputError, noise_and_start
     from elastomap.stages.identify.settings import IdentifierSettings
 

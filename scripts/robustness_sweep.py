@@ -7,7 +7,7 @@
 For each noise draw (seed), initial modulus theta0, noise kind and SNR each method runs exactly as
 ``elastomap bench rect --prior tv`` runs it (the data's level, the W path of the output-error LS,
 the filter with that W and the LS estimate's TV weights). The prior's companions are the defaults
-(start at rest, process_std 0.01, the regressor on the model's motion). The level and W are computed once per condition for all methods.
+(start at rest, process_std 0.01, the filters linearised about the model's motion). The level and W are computed once per condition for all methods.
 From the other starts the level is computed and, where it is bit-identical to the first start's (it
 is whenever the bounds around both starts hold it: its grid is fixed in kPa), the first start's
 cells are reused, since all after the level is a function of the data and the level. Each cell is
