@@ -38,15 +38,15 @@ class ReferenceMotion:
     theta : ndarray, shape (Ne,)
         The reference moduli, kPa (the previous pass's estimate; the first pass: the output-error LS
         estimate that chose W).
-    U, V : ndarray, shape (n_frames, nf)
-        The model's free-dof displacement (mm) and velocity (mm/s) at ``theta`` from the initial state.
+    path : ndarray, shape (n_frames - 1, substeps + 1, n_dofs)
+        The model's noise-free motion at ``theta`` from the initial state as u + beta v (mm) at every substep
+        of every frame interval (all dofs), which Jt is taken on.
     step : ModalTransition
         The Newmark frame transition at ``theta`` and its Jacobians.
     """
 
     theta: np.ndarray
-    U: np.ndarray
-    V: np.ndarray
+    path: np.ndarray
     step: ModalTransition
 
 
@@ -72,7 +72,7 @@ def transition(problem: IdentificationProblem, k: int, z: np.ndarray, substeps: 
     nf = problem.n_free
     if reference is None:
         return modal_transition(NewmarkBridge(problem, z[2 * nf :], substeps), k, z[:nf], z[nf : 2 * nf])
-    x, Jx, Jt = reference.step(k, z[:nf], z[nf : 2 * nf], (reference.U[k], reference.V[k]))
+    x, Jx, Jt = reference.step(k, z[:nf], z[nf : 2 * nf], regressor_path=reference.path[k])
     return x + Jt @ (z[2 * nf :] - reference.theta), Jx, Jt
 
 
@@ -84,8 +84,8 @@ def reference_motion(problem: IdentificationProblem, settings, x0: np.ndarray,
         return None
     theta = np.array(reference, dtype=np.float64)
     step = ModalTransition(NewmarkBridge(problem, theta, settings.substeps))
-    U, V, _ = modal_motion(step.bridge, x0, modes=(step.lam, step.modes))
-    return ReferenceMotion(theta, U, V, step)
+    _, _, path = modal_motion(step.bridge, x0, modes=(step.lam, step.modes), trajectory=True)
+    return ReferenceMotion(theta, path, step)
 
 
 class Diverged(Exception):

@@ -113,12 +113,18 @@ class ModalTransition:
         modes_full[:, problem.free] = self.modes.T
         self.mode_stiffness = mode_element_stiffness(bridge, modes_full)
 
-    def __call__(self, k: int, u_f: np.ndarray, v_f: np.ndarray, regressor: tuple[np.ndarray, np.ndarray] | None = None):
+    def __call__(self, k: int, u_f: np.ndarray, v_f: np.ndarray, regressor: tuple[np.ndarray, np.ndarray] | None = None,
+                 *, regressor_path: np.ndarray | None = None):
         """(x^- (2nf,), Jx (2nf, 2nf), Jt (2nf, Ne)) from the free-dof state (u_f, v_f) (nf,) each at frame k;
-        with ``regressor`` (u, v) (nf,) each, Jt on that motion from frame k (``modal_transition``)."""
+        with ``regressor`` (u, v) (nf,) each, Jt on that motion from frame k (``modal_transition``), or with
+        ``regressor_path`` (substeps + 1, n_dofs) on that motion's u + beta v over the interval, already known
+        (``modal_motion``'s trajectory)."""
         bridge, c = self.bridge, self.coefficients
-        moved = bridge.advance(k, u_f, v_f, trajectory=True)
-        w = moved.trajectory if regressor is None else bridge.advance(k, *regressor, trajectory=True).trajectory
+        moved = bridge.advance(k, u_f, v_f, trajectory=regressor_path is None and regressor is None)
+        if regressor_path is not None:
+            w = regressor_path
+        else:
+            w = moved.trajectory if regressor is None else bridge.advance(k, *regressor, trajectory=True).trajectory
         # w (S+1, n_dofs): u_s + beta v_s
         forces = contract_modal_forces(self.mode_stiffness, bridge.problem.model.dofs,
                                        np.stack([c["force_u"], c["force_v"]]) @ w)
