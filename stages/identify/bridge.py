@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as la
-import scipy.sparse.linalg as spla
 from scipy.sparse import diags as sp_diags
 
+from elastomap.stages.fem.solvers import symmetric_factor
 from elastomap.stages.identify.problem import IdentificationProblem
 
 DENSE_LIMIT = 1500  # free dofs up to which the substep matrix is factorised densely
@@ -59,10 +59,13 @@ class NewmarkBridge:
     """Newmark substeps of the problem's model for one modulus estimate theta (Ne,).
 
     Builds and factorises the free-dof matrices once; :meth:`advance` then costs
-    ``substeps`` sparse triangular solves.
+    ``substeps`` sparse triangular solves. Up to ``dense_up_to`` free dofs the substep matrix is
+    factorised densely instead: the tangents of every modulus are many right-hand sides, which a dense
+    Cholesky solves on BLAS-3; one right-hand side at a time (the matrix-free sweeps) wants 0.
     """
 
-    def __init__(self, problem: IdentificationProblem, theta: np.ndarray, substeps: int):
+    def __init__(self, problem: IdentificationProblem, theta: np.ndarray, substeps: int, *,
+                 dense_up_to: int = DENSE_LIMIT):
         self.problem = problem
         self.substeps = int(substeps)
         f = problem.free
@@ -75,13 +78,12 @@ class NewmarkBridge:
         self.h = problem.dt / self.substeps
         h, a, b = self.h, problem.alpha, problem.beta
         S = sp_diags((1 + 0.5 * h * a) * m) + (0.5 * h * b + 0.25 * h * h) * self.K_ff
-        if len(f) <= DENSE_LIMIT:
+        if len(f) <= dense_up_to:
             # Small systems with many right-hand sides (the tangents): dense Cholesky runs on BLAS-3.
             factor = la.cho_factor(S.toarray())
             self.solve = lambda rhs: la.cho_solve(factor, rhs)
         else:
-            lu = spla.splu(S.tocsc())
-            self.solve = lu.solve
+            self.solve = symmetric_factor(S).solve
         # Free-row index of every element dof (-1 where prescribed), for dense G_f.
         row_of = np.full(problem.model.n_dofs, -1)
         row_of[f] = np.arange(len(f))
