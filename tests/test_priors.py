@@ -1,5 +1,6 @@
 """Spatial priors, the evidence choice of their weight, Huber updates and the log-modulus form."""
 import json
+import types
 from dataclasses import replace
 
 import numpy as np
@@ -358,14 +359,15 @@ def test_a_filter_that_diverges_with_the_chosen_weight_is_rerun_with_a_stronger_
     monkeypatch.setitem(identification._IDENTIFIERS, "ekf", diverges_below_300)
     monkeypatch.setattr(identification, "data_level", lambda problem, settings: 75.0)
     monkeypatch.setattr(identification, "choose_prior", chosen)
-    result = identification.identify("ekf", None, IdentifierSettings(prior="tv"))
+    three_elements = types.SimpleNamespace(n_elements=3)  # all the stand-ins above read of a problem
+    result = identification.identify("ekf", three_elements, IdentifierSettings(prior="tv"))
     assert not result.diagnostics["diverged"]
     assert calls == pytest.approx([100.0, 316.2278]) and result.diagnostics["prior_weight"] == pytest.approx(316.2278)
     assert result.diagnostics["prior_retries"][0]["prior_weight"] == 100.0
     assert any("diverged with W = 100" in w for w in result.diagnostics["prior_weight_warnings"])
     # A weight the user gave is not changed: the divergence is reported as it is.
     calls.clear()
-    given = identification.identify("ekf", None, IdentifierSettings(prior="tv", prior_weight=100.0))
+    given = identification.identify("ekf", three_elements, IdentifierSettings(prior="tv", prior_weight=100.0))
     assert given.diagnostics["diverged"] and calls == [100.0]
 
 

@@ -10,6 +10,7 @@ from typing import Callable
 from elastomap.stages.identify.ekf import identify_ekf
 from elastomap.stages.identify.fsdi import identify_fsdi
 from elastomap.stages.identify.ls import identify_ls
+from elastomap.stages.identify.ls_matrix_free import data_level_matrix_free, identify_ls_matrix_free, uses_matrix_free
 from elastomap.stages.identify.ls_regularised import choose_prior, data_level
 from elastomap.stages.identify.npfsi import identify_npfsi
 from elastomap.stages.identify.problem import IdentificationProblem
@@ -49,13 +50,19 @@ def identify(
     settings = settings or IdentifierSettings()
     if prepared is not None and replace(settings, theta0=prepared.settings.theta0) != prepared.settings:
         raise ValueError("prepared was made for other settings: pass prepare_prior(problem, settings) of these")
-    prepared = prepared or prepare_prior(problem, settings, for_filters=method in _FILTERS)
+    matrix_free = uses_matrix_free(method, problem, settings)
+    prepared = prepared or prepare_prior(problem, settings, for_filters=method in _FILTERS and not matrix_free)
     settings = prepared.settings
-    if method in _FILTERS:
+    if matrix_free:
+        result = identify_ls_matrix_free(problem, settings, method=method, progress=progress)
+    elif method in _FILTERS:
+        if prepared.choice is None:  # a filter the matrix-free path does not stand for (FSDI) at scale
+            prepared = replace(prepared, choice=choose_prior(problem, settings))
         result = _IDENTIFIERS[method](problem, settings, progress=progress, prior=prepared.choice)
     else:
         result = _IDENTIFIERS[method](problem, settings, progress=progress)
-    result = retry_stronger_prior(method, problem, settings, result, prepared.choice, progress=progress)
+    if not matrix_free:
+        result = retry_stronger_prior(method, problem, settings, result, prepared.choice, progress=progress)
     if prepared.level is not None:
         result.diagnostics["level_kpa"] = prepared.level
     return result
@@ -73,13 +80,16 @@ class PreparedPrior:
 
 
 def prepare_prior(problem: IdentificationProblem, settings: IdentifierSettings, *, for_filters: bool = True) -> PreparedPrior:
-    """The spatial prior's centre and, for the filters, its weight (``PreparedPrior``)."""
+    """The spatial prior's centre and, for the filters, its weight (``PreparedPrior``). Above
+    ``ls_matrix_free.MATRIX_FREE_ABOVE`` elements the level comes from forward runs alone."""
     if settings.prior == "none":
         return PreparedPrior(settings, None, PriorChoice(None))
     # The spatial prior is centred on the data's level, found globally: theta0 is then a start no more.
-    level = data_level(problem, settings)
+    at_scale = uses_matrix_free("ls", problem, replace(settings, ls_residual="output"))
+    level = (data_level_matrix_free if at_scale else data_level)(problem, settings)
     settings = replace(settings, theta0=level)
-    return PreparedPrior(settings, level, choose_prior(problem, settings) if for_filters else None)
+    # At scale the filters' weight is the matrix-free path's own choice (``identify``): no dense LS for it here.
+    return PreparedPrior(settings, level, choose_prior(problem, settings) if for_filters and not at_scale else None)
 
 
 def retry_stronger_prior(method: str, problem: IdentificationProblem, settings: IdentifierSettings,

@@ -135,13 +135,14 @@ def partition_regions(edge_weights: np.ndarray, pairs: np.ndarray, n_elements: i
     return connected_components(graph, directed=False)[1]
 
 
-def merge_unsupported_regions(regions: np.ndarray, pairs: np.ndarray, theta: np.ndarray, fisher: np.ndarray,
+def merge_unsupported_regions(regions: np.ndarray, pairs: np.ndarray, theta: np.ndarray, fisher,
                               gradient: np.ndarray, n_measurements: int) -> np.ndarray:
     """Regions (Ne,) of a partition, with every boundary the data do not support merged away.
 
     The region-constant moduli theta = B c (B the (Ne, k) indicator of ``regions``) of the data's
-    Gauss-Newton quadratic at theta (Ne,) -- Fisher information ``fisher`` (Ne, Ne), ``gradient`` g (Ne,)
-    -- solve B^T F B c = B^T (g + F theta). Two adjacent regions whose Wald statistic
+    Gauss-Newton quadratic at theta (Ne,) -- Fisher information ``fisher`` (Ne, Ne), or a callable
+    B -> F B for the matrix-free path (called once, with the first partition's k columns), ``gradient``
+    g (Ne,) -- solve B^T F B c = B^T (g + F theta). Two adjacent regions whose Wald statistic
     (c_a - c_b)^2 / var(c_a - c_b) is below log(n_measurements) (the BIC's price of the extra
     parameter) are not told apart by the data: of those pairs the one whose mean moduli theta are
     closest is merged, and the test repeated until every boundary left is supported. (h = 4, 20 dB: TV split the 4-element hard disc
@@ -149,12 +150,18 @@ def merge_unsupported_regions(regions: np.ndarray, pairs: np.ndarray, theta: np.
     """
     regions = np.unique(regions, return_inverse=True)[1]
     threshold = np.log(max(n_measurements, 2))
+    first = np.zeros((len(regions), int(regions.max()) + 1))
+    first[np.arange(len(regions)), regions] = 1.0
+    # A merged partition's indicator is the first one's columns summed, so F B follows from F B_first.
+    fisher_first = fisher(first) if callable(fisher) else fisher @ first
+    origin = regions.copy()  # each element's region of the first partition
     while True:
         k = int(regions.max()) + 1
-        B = np.zeros((len(regions), k))
-        B[np.arange(len(regions)), regions] = 1.0
-        covariance = np.linalg.pinv(B.T @ fisher @ B, hermitian=True)
-        c = covariance @ (B.T @ (gradient + fisher @ theta))
+        merge = np.zeros((first.shape[1], k))
+        merge[origin, regions] = 1.0
+        B, FB = first @ merge, fisher_first @ merge
+        covariance = np.linalg.pinv(B.T @ FB, hermitian=True)
+        c = covariance @ (B.T @ gradient + FB.T @ theta)
         a, b = regions[pairs[:, 0]], regions[pairs[:, 1]]
         adjacent = np.unique(np.sort(np.column_stack([a, b])[a != b], axis=1), axis=0)
         if len(adjacent) == 0:
@@ -168,8 +175,8 @@ def merge_unsupported_regions(regions: np.ndarray, pairs: np.ndarray, theta: np.
         unsupported = np.flatnonzero(wald < threshold)
         if len(unsupported) == 0:
             return regions
-        first = unsupported[np.argmin(np.abs(means[i[unsupported]] - means[j[unsupported]]))]
-        regions = np.unique(np.where(regions == j[first], i[first], regions), return_inverse=True)[1]
+        first_merge = unsupported[np.argmin(np.abs(means[i[unsupported]] - means[j[unsupported]]))]
+        regions = np.unique(np.where(regions == j[first_merge], i[first_merge], regions), return_inverse=True)[1]
 
 
 def prior_information(
