@@ -142,3 +142,19 @@ def test_identify_takes_the_matrix_free_path_above_its_size_and_says_so(noisy, m
     assert result.diagnostics["path"] == "matrix-free" and "npfsi" in result.diagnostics["path_reason"]
     assert result.diagnostics["level_kpa"] == pytest.approx(dense.diagnostics["level_kpa"], rel=1e-6)
     np.testing.assert_allclose(result.E, dense.E, rtol=2e-3)
+
+
+def test_methods_on_one_data_set_share_the_matrix_free_estimate(noisy, monkeypatch):
+    import elastomap.stages.identify as identification
+
+    problem, _, _ = noisy
+    monkeypatch.setattr(ls_matrix_free, "MATRIX_FREE_ABOVE", 0)
+    calls = []
+    real = identification.identify_ls_matrix_free
+    monkeypatch.setattr(identification, "identify_ls_matrix_free", lambda *a, **k: calls.append(1) or real(*a, **k))
+    settings = IdentifierSettings(prior="tv", prior_weight=100.0, theta0=75.0, substeps=SUBSTEPS)
+    prepared = identification.prepare_prior(problem, settings)
+    ekf, npfsi = (identification.identify(m, problem, settings, prepared=prepared) for m in ("ekf", "npfsi"))
+    assert len(calls) == 1
+    assert (ekf.method, npfsi.method) == ("ekf", "npfsi") and "npfsi" in npfsi.diagnostics["path_reason"]
+    np.testing.assert_array_equal(ekf.E, npfsi.E)

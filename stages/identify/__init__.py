@@ -4,13 +4,19 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import copy
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 from elastomap.stages.identify.ekf import identify_ekf
 from elastomap.stages.identify.fsdi import identify_fsdi
 from elastomap.stages.identify.ls import identify_ls
-from elastomap.stages.identify.ls_matrix_free import data_level_matrix_free, identify_ls_matrix_free, uses_matrix_free
+from elastomap.stages.identify.ls_matrix_free import (
+    data_level_matrix_free,
+    identify_ls_matrix_free,
+    matrix_free_reason,
+    uses_matrix_free,
+)
 from elastomap.stages.identify.ls_regularised import choose_prior, data_level
 from elastomap.stages.identify.npfsi import identify_npfsi
 from elastomap.stages.identify.problem import IdentificationProblem
@@ -54,7 +60,9 @@ def identify(
     prepared = prepared or prepare_prior(problem, settings, for_filters=method in _FILTERS and not matrix_free)
     settings = prepared.settings
     if matrix_free:
-        result = identify_ls_matrix_free(problem, settings, method=method, progress=progress)
+        if "estimate" not in prepared.matrix_free:
+            prepared.matrix_free["estimate"] = identify_ls_matrix_free(problem, settings, method=method, progress=progress)
+        result = as_method(prepared.matrix_free["estimate"], method)
     elif method in _FILTERS:
         if prepared.choice is None:  # a filter the matrix-free path does not stand for (FSDI) at scale
             prepared = replace(prepared, choice=choose_prior(problem, settings))
@@ -68,15 +76,26 @@ def identify(
     return result
 
 
+def as_method(result: IdentificationResult, method: str) -> IdentificationResult:
+    """The matrix-free estimate reported as ``method``'s, with the reason it stands for that method."""
+    diagnostics = copy.deepcopy(result.diagnostics)
+    diagnostics.pop("path_reason", None)
+    if method != "ls":
+        diagnostics["path_reason"] = matrix_free_reason(method)
+    return replace(result, method=method, diagnostics=diagnostics)
+
+
 @dataclass(frozen=True)
 class PreparedPrior:
     """What every method on one problem shares: the settings with theta0 set to the data's level
-    (``level``, kPa; None without a spatial prior) and the filters' ``PriorChoice`` (None until a
-    filter needs it)."""
+    (``level``, kPa; None without a spatial prior), the filters' ``PriorChoice`` (None until a
+    filter needs it) and, at scale, the matrix-free estimate that LS, the EKF and NPFSI all stand for
+    (``matrix_free``: computed by the first of them, kept for the others)."""
 
     settings: IdentifierSettings
     level: float | None = None
     choice: PriorChoice | None = None
+    matrix_free: dict = field(default_factory=dict, compare=False)
 
 
 def prepare_prior(problem: IdentificationProblem, settings: IdentifierSettings, *, for_filters: bool = True) -> PreparedPrior:

@@ -61,6 +61,12 @@ def uses_matrix_free(method: str, problem: IdentificationProblem, settings: Iden
     return method == "ekf" or (method == "npfsi" and settings.npfsi_regressor == "estimate")
 
 
+def matrix_free_reason(method: str) -> str:
+    """What ``identify.json`` says when a filter's result is this path's estimate."""
+    return (f"{method} with a spatial prior above {MATRIX_FREE_ABOVE} elements: the output error's MAP estimate, which "
+            "the filter's passes converge to, without its dense (Ne, Ne) information")
+
+
 def forward_misfit(problem: IdentificationProblem, settings: IdentifierSettings):
     """``normal_equations(theta, sensitivities=False) -> (None, None, chi2)`` of the output error by one forward
     run, for ``ls_regularised.best_level``."""
@@ -123,9 +129,7 @@ def identify_ls_matrix_free(problem: IdentificationProblem, settings: Identifier
     diagnostics = {"diverged": False, "reason": "", "noise_std": list(measurement_noise(problem, settings)),
                    "ls_residual": "output", "prior": settings.prior, "path": "matrix-free"}
     if method != "ls":
-        diagnostics["path_reason"] = (f"{method} with a spatial prior above {MATRIX_FREE_ABOVE} elements: the output "
-                                      "error's MAP estimate, which the filter's passes converge to, without its dense "
-                                      "(Ne, Ne) information")
+        diagnostics["path_reason"] = matrix_free_reason(method)
     if settings.prior_weight is None:
         def path_solve(weight, start):
             return solve_map_matrix_free(problem, settings, weight, theta0 if start is None else start.theta,
