@@ -159,8 +159,7 @@ def test_the_batched_gauss_newton_columns_equal_the_products_one_by_one(ring):
 
 
 def test_the_data_preconditioner_is_the_exact_inverse_when_the_data_have_low_rank(ring):
-    from elastomap.stages.identify.linalg import factor_positive_definite
-    from elastomap.stages.identify.output_error_scale import DataPreconditioner
+    from elastomap.stages.identify.linalg import DataPreconditioner, factor_positive_definite
 
     model = ring[0]
     Q = matern_precision(model.mesh, 6.0, 37.5)

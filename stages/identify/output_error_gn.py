@@ -15,7 +15,7 @@ With prior ``"tv"`` the weights of the neighbour pairs are refreshed at every it
 
 The preconditioner is the quasi-static Fisher information (``quasi_static_fisher``): (F_qs + c Q)^-1
 applied by an inner conjugate-gradient solve to ``INNER_TOLERANCE``, itself preconditioned by the
-leading generalised eigenpairs of F_qs against Q (``output_error_scale.DataPreconditioner``). F_qs
+leading generalised eigenpairs of F_qs against Q (``linalg.DataPreconditioner``). F_qs
 costs two static solves per motion shape and column, against the 2 x (frames x substeps) sparse
 solves of one product F v. On the benchmark (h = 1, 30 dB, one Gauss-Newton system at the truth, to 1e-3) the
 outer iterations fall from 60 (the prior alone, stopped at that cap unconverged) to 17; with the exact
@@ -29,10 +29,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from elastomap.stages.identify.linalg import factor_positive_definite
+from elastomap.stages.identify.linalg import DataPreconditioner, factor_positive_definite
 from elastomap.stages.identify.log_determinant import log_det_ratio
 from elastomap.stages.identify.output_error_dynamic import DynamicOutputError, noise_and_start
-from elastomap.stages.identify.output_error_scale import DataPreconditioner
 from elastomap.stages.identify.priors import parameter_information
 from elastomap.stages.identify.problem import IdentificationProblem
 from elastomap.stages.identify.quasi_static_fisher import QuasiStaticFisher

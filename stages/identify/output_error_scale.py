@@ -28,7 +28,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from elastomap.stages.identify.gmrf import matern_precision
-from elastomap.stages.identify.linalg import factor_positive_definite
+from elastomap.stages.identify.linalg import DataPreconditioner, factor_positive_definite
 from elastomap.stages.identify.ls_regularised import record_iteration
 from elastomap.stages.identify.settings import IdentificationResult, check_estimate
 from elastomap.stages.identify.static import StaticModel, StaticProblem, displacement_noise_std, measured_rows
@@ -42,12 +42,9 @@ CG_MAX_ITERATIONS = 300
 DAMPING_START = 1.0      # Levenberg-Marquardt damping, in units of the prior's precision
 DAMPING_FLOOR = 1e-3
 DAMPING_TRIES = 12
-# The data-informed preconditioner (``DataPreconditioner``): its rank, the range finder's extra probes and
-# subspace iterations, and the conjugate-gradient count beyond which it is built again (the data's
-# information has grown, or theta has moved).
+# The data-informed preconditioner (``linalg.DataPreconditioner``): its rank and the conjugate-gradient count
+# beyond which it is built again (the data's information has grown, or theta has moved).
 PRECONDITIONER_RANK = 40
-OVERSAMPLING = 10
-POWER_ITERATIONS = 1
 REBUILD_AFTER_ITERATIONS = 25
 
 
@@ -121,54 +118,6 @@ def conjugate_gradients(matvec, rhs: np.ndarray, preconditioner, tolerance: floa
                           M=spla.LinearOperator((n, n), matvec=preconditioner, dtype=np.float64),
                           callback=lambda _: count.__setitem__(0, count[0] + 1))
     return solution, count[0]
-
-
-class DataPreconditioner:
-    """An approximate inverse of c Q + D, Q the prior's precision (Ne, Ne) and D (Ne, Ne) the data's
-    Gauss-Newton matrix, known only by its products with blocks of columns.
-
-    Q alone preconditions the Gauss-Newton systems well while the prior dominates; as frames add data, D's
-    leading directions take over and prior-preconditioned conjugate gradients need hundreds of iterations.
-    Those directions are few (the data inform the moduli's smooth patterns first), so they are found once,
-    as the leading generalised eigenpairs D v = l Q v by a randomised range finder in Q's metric (a block
-    product of ``rank + OVERSAMPLING`` columns for the range and each subspace iteration, one for the
-    Rayleigh-Ritz step), and then
-
-        (c Q + Q V diag(l) V^T Q)^-1 = (Q^-1 - V diag(l / (c + l)) V^T) / c,    V^T Q V = I,
-
-    is exact on those directions and Q^-1 / c on the rest. Applying it costs one prior solve.
-    """
-
-    def __init__(self, data_columns, Q: sp.spmatrix, prior_factor, rank: int, seed: int = 0,
-                 power_iterations: int = POWER_ITERATIONS):
-        ne = Q.shape[0]
-        width = min(rank + OVERSAMPLING, ne)
-        Y = np.random.default_rng(seed).standard_normal((ne, width))
-        # Subspace iteration on Q^-1 D, each pass Q-orthonormalised: without it the range of slowly
-        # decaying spectra is caught poorly and the preconditioner can be worse than the prior alone.
-        for _ in range(1 + power_iterations):
-            Y = self.q_orthonormal(prior_factor.solve(data_columns(Y)), Q)
-        ritz = Y.T @ data_columns(Y)
-        values, vectors = np.linalg.eigh(0.5 * (ritz + ritz.T))
-        top = np.argsort(values)[::-1][:rank]
-        top = top[values[top] > 0]
-        self.V, self.values = Y @ vectors[:, top], values[top]
-        self.prior_factor = prior_factor
-
-    @staticmethod
-    def q_orthonormal(Y: np.ndarray, Q: sp.spmatrix) -> np.ndarray:
-        """A basis of Y's columns with V^T Q V = I (Cholesky QR in Q's metric, twice: one pass squares the
-        basis's condition number)."""
-        for _ in range(2):
-            gram = Y.T @ (Q @ Y)
-            eigenvalues, vectors = np.linalg.eigh(0.5 * (gram + gram.T))
-            keep = eigenvalues > 1e-12 * eigenvalues[-1]
-            Y = Y @ (vectors[:, keep] / np.sqrt(eigenvalues[keep]))
-        return Y
-
-    def solve(self, v: np.ndarray, c: float = 1.0) -> np.ndarray:
-        """(c Q + D)^-1 v, approximately (see the class docstring)."""
-        return (self.prior_factor.solve(v) - self.V @ (self.values / (c + self.values) * (self.V.T @ v))) / c
 
 
 def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matrix:
