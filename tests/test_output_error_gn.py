@@ -118,9 +118,13 @@ def test_the_matrix_free_path_recovers_the_regions_noise_free(monkeypatch):
     # The dense path's own test (test_priors), on 30 frames: the level, W by the evidence, TV, the partition's refit.
     short = rect.simulate(4.0, n_frames=30)
     monkeypatch.setattr(ls_matrix_free, "MATRIX_FREE_ABOVE", 0)
+    reports = []
     result = identify("ls", rect.identification_problem(short, short.U, short.V),
-                      IdentifierSettings(prior="tv", ls_residual="output", initial_state="rest"))
+                      IdentifierSettings(prior="tv", ls_residual="output", initial_state="rest"),
+                      progress=lambda done, total: reports.append((done, total)))
     assert result.diagnostics["path"] == "matrix-free"
+    assert [done for done, _ in reports] == list(range(1, len(reports) + 1)) and len(reports) >= 4
+    assert all(total > done for done, total in reports)
     assert result.diagnostics["partition_regions"] == 3
     regions, failed = rect.region_scores(result.E, short.model.mesh)
     assert not failed

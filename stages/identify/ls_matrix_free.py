@@ -49,6 +49,9 @@ from elastomap.stages.identify.weight_choice import MapFit, choose_weight
 # one BLAS thread): h = 2 (224 elements) dense 16 s against 28 s matrix-free; h = 1 (896) dense 667 s against
 # 93 s, the two estimates 0.025 kPa rms apart (one-off runs of ``solve_map`` and ``solve_map_matrix_free``).
 MATRIX_FREE_ABOVE = 500
+# The MAP solves of a typical run, for the progress bar's total (h = 2, 30 dB: 6 weights and the final solve on the
+# TV path, 9 and the final on the refit's); a longer run's total grows as it goes.
+EXPECTED_SOLVES = 17
 
 
 def uses_matrix_free(method: str, problem: IdentificationProblem, settings: IdentifierSettings) -> bool:
@@ -84,8 +87,22 @@ def data_level_matrix_free(problem: IdentificationProblem, settings: IdentifierS
     return best_level(forward_misfit(problem, replace(settings, ls_residual="output")), settings, problem.n_elements)
 
 
-def partition_refit(problem: IdentificationProblem, settings: IdentifierSettings, tv_fit: MapFit, n_measurements: int):
-    """(fit, W, diagnostics) of ``ls_regularised.refit_on_partition``, matrix-free."""
+class SolveCounter:
+    """Counts the MAP solves of a run and reports them to ``progress(done, total)`` (None: silent)."""
+
+    def __init__(self, progress=None):
+        self.progress, self.done = progress, 0
+
+    def __call__(self, fit: MapFit) -> MapFit:
+        self.done += 1
+        if self.progress is not None:
+            self.progress(self.done, max(EXPECTED_SOLVES, self.done + 1))
+        return fit
+
+
+def partition_refit(problem: IdentificationProblem, settings: IdentifierSettings, tv_fit: MapFit, n_measurements: int,
+                    counter: SolveCounter):
+    """(fit, W, diagnostics) of ``ls_regularised.refit_on_partition``, matrix-free; each MAP solve is counted."""
     pairs = neighbour_pairs(problem.model.mesh)
     cut = partition_weights(tv_fit.theta, pairs, TV_DELTA * settings.theta0)
     sigma_u, sigma_v, x0 = noise_and_start(problem, settings)
@@ -100,13 +117,13 @@ def partition_refit(problem: IdentificationProblem, settings: IdentifierSettings
     edge_weights = (regions[pairs[:, 0]] == regions[pairs[:, 1]]).astype(np.float64)
 
     def path_solve(weight, start):
-        return solve_map_matrix_free(problem, settings, weight, tv_fit.theta if start is None else start.theta,
-                                     max_iterations=PATH_ITERATIONS, step_tolerance=PATH_STEP_TOLERANCE,
-                                     edge_weights=edge_weights)
+        return counter(solve_map_matrix_free(problem, settings, weight, tv_fit.theta if start is None else start.theta,
+                                             max_iterations=PATH_ITERATIONS, step_tolerance=PATH_STEP_TOLERANCE,
+                                             edge_weights=edge_weights))
 
     choice = choose_weight(path_solve, n_measurements)
-    fit = solve_map_matrix_free(problem, settings, choice.weight, choice.fit.theta, max_iterations=settings.max_iterations,
-                                edge_weights=edge_weights, evidence=False)
+    fit = counter(solve_map_matrix_free(problem, settings, choice.weight, choice.fit.theta,
+                                        max_iterations=settings.max_iterations, edge_weights=edge_weights, evidence=False))
     path = choice.diagnostics()
     at_top = [w for w in path["prior_weight_warnings"] if w.startswith("the evidence is largest at the strongest")]
     return fit, choice.weight, {
@@ -120,7 +137,8 @@ def partition_refit(problem: IdentificationProblem, settings: IdentifierSettings
 def identify_ls_matrix_free(problem: IdentificationProblem, settings: IdentifierSettings, *, method: str = "ls",
                             progress=None) -> IdentificationResult:
     """The regularised output-error MAP estimate (module docstring) as ``method``'s result; ``settings.theta0``
-    is the prior's centre (``identify`` sets it to the data's level)."""
+    is the prior's centre (``identify`` sets it to the data's level). ``progress(done, total)`` after each MAP
+    solve (the total is the typical count, ``EXPECTED_SOLVES``)."""
     settings = replace(settings, ls_residual="output")
     ne = problem.n_elements
     n_measurements = 2 * problem.n_free * (problem.n_frames - 1)
@@ -130,23 +148,25 @@ def identify_ls_matrix_free(problem: IdentificationProblem, settings: Identifier
                    "ls_residual": "output", "prior": settings.prior, "path": "matrix-free"}
     if method != "ls":
         diagnostics["path_reason"] = matrix_free_reason(method)
+    counter = SolveCounter(progress)
     if settings.prior_weight is None:
         def path_solve(weight, start):
-            return solve_map_matrix_free(problem, settings, weight, theta0 if start is None else start.theta,
-                                         max_iterations=PATH_ITERATIONS, step_tolerance=PATH_STEP_TOLERANCE)
+            return counter(solve_map_matrix_free(problem, settings, weight, theta0 if start is None else start.theta,
+                                                 max_iterations=PATH_ITERATIONS, step_tolerance=PATH_STEP_TOLERANCE))
         choice = choose_weight(path_solve, n_measurements)
         weight = choice.weight
         diagnostics.update(choice.diagnostics())
-        fit = solve_map_matrix_free(problem, settings, weight, choice.fit.theta, max_iterations=iterations,
-                                    progress=progress, evidence=False)
+        fit = counter(solve_map_matrix_free(problem, settings, weight, choice.fit.theta, max_iterations=iterations,
+                                            evidence=False))
         if settings.prior == "tv" and settings.tv_refit:
-            fit, weight, partition = partition_refit(problem, settings, replace(fit, weight=weight), n_measurements)
+            fit, weight, partition = partition_refit(problem, settings, replace(fit, weight=weight), n_measurements,
+                                                     counter)
             diagnostics["prior_weight_warnings"] += partition.pop("refit_warnings")
             diagnostics.update(partition)
     else:
         weight = settings.prior_weight
         fit = solve_map_matrix_free(problem, settings, weight, theta0, max_iterations=iterations, progress=progress,
-                                    evidence=False)
+                                    evidence=False)  # one solve: its iterations are the progress
     theta = fit.theta
     diagnostics.update(fit.state, prior_weight=float(weight), chi2_per_measurement=fit.chi2 / n_measurements,
                        converged=fit.converged)

@@ -125,6 +125,8 @@ def solve_map_matrix_free(problem: IdentificationProblem, settings: IdentifierSe
         objective = state.chi2 + float(offset @ (Q @ offset))
         rhs = state.gradient() - Q @ offset
         hessian = state if settings.substeps <= HESSIAN_SUBSTEPS else motion(theta, HESSIAN_SUBSTEPS)
+        if hessian is not state:
+            state.paths = None  # the gradient is taken: one trajectory alive at a time (the trial's), half the memory
         preconditioner = QuasiStaticPreconditioner(QuasiStaticFisher(problem, theta, state.U, state.V, sigma_u, sigma_v),
                                                    Q, factor_positive_definite(Q))
         accepted = None
