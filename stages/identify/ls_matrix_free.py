@@ -30,6 +30,7 @@ from elastomap.stages.identify.ls_regularised import (
     PATH_STEP_TOLERANCE,
     TV_ITERATIONS,
     best_level,
+    refit_diagnostics,
 )
 from elastomap.stages.identify.output_error_dynamic import DynamicOutputError, noise_and_start
 from elastomap.stages.identify.output_error_gn import HESSIAN_SUBSTEPS, solve_map_matrix_free
@@ -124,14 +125,7 @@ def partition_refit(problem: IdentificationProblem, settings: IdentifierSettings
     choice = choose_weight(path_solve, n_measurements)
     fit = counter(solve_map_matrix_free(problem, settings, choice.weight, choice.fit.theta,
                                         max_iterations=settings.max_iterations, edge_weights=edge_weights, evidence=False))
-    path = choice.diagnostics()
-    at_top = [w for w in path["prior_weight_warnings"] if w.startswith("the evidence is largest at the strongest")]
-    return fit, choice.weight, {
-        "tv_prior_weight": float(tv_fit.weight), "prior_weight_source": "evidence along the W path, refitted on the TV "
-        "estimate's partition", "partition_cut_pairs": np.flatnonzero(edge_weights == 0).tolist(),
-        "partition_regions": int(regions.max() + 1), "partition_constant": bool(at_top),
-        "refit_weights_tried": path["prior_weights_tried"],
-        "refit_warnings": [w for w in path["prior_weight_warnings"] if w not in at_top]}
+    return fit, choice.weight, refit_diagnostics(tv_fit.weight, regions, edge_weights, choice)
 
 
 def identify_ls_matrix_free(problem: IdentificationProblem, settings: IdentifierSettings, *, method: str = "ls",

@@ -287,11 +287,17 @@ def refit_on_partition(normal_equations, problem: IdentificationProblem, setting
     choice = choose_weight(path_solve, n_measurements)
     fit = solve_map(normal_equations, problem, settings, choice.weight, choice.fit.theta,
                     max_iterations=settings.max_iterations, edge_weights=edge_weights)
+    return fit, choice.weight, refit_diagnostics(tv_weight, regions, edge_weights, choice)
+
+
+def refit_diagnostics(tv_weight: float, regions: np.ndarray, edge_weights: np.ndarray, choice) -> dict:
+    """What ``refit_on_partition`` (and its matrix-free twin) reports of a refit: the TV estimate's W, the
+    partition (its cut pairs and regions) and the refit's W path (``weight_choice.WeightChoice``)."""
     path = choice.diagnostics()
     # The evidence largest at the strongest prior is no warning here: it says that each region of the partition
     # is one level (the benchmark's truth), recorded as ``partition_constant``.
     at_top = [w for w in path["prior_weight_warnings"] if w.startswith("the evidence is largest at the strongest")]
-    return fit, choice.weight, {
+    return {
         "tv_prior_weight": float(tv_weight), "prior_weight_source": "evidence along the W path, refitted on the TV "
         "estimate's partition", "partition_cut_pairs": np.flatnonzero(edge_weights == 0).tolist(),
         "partition_regions": int(regions.max() + 1), "partition_constant": bool(at_top),
