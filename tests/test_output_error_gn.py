@@ -162,3 +162,18 @@ def test_methods_on_one_data_set_share_the_matrix_free_estimate(noisy, monkeypat
     assert len(calls) == 1
     assert (ekf.method, npfsi.method) == ("ekf", "npfsi") and "npfsi" in npfsi.diagnostics["path_reason"]
     np.testing.assert_array_equal(ekf.E, npfsi.E)
+
+
+def test_the_matrix_free_rms_error_is_the_dense_one(monkeypatch):
+    # At h = 2 (224 elements, 60 frames): the quasi-static information holds for elements small against the
+    # wavelength, as where the path runs (on the h = 4 mesh its rms error is up to 1.4x the dense one).
+    data = rect.simulate(2.0, n_frames=60)
+    problem = rect.identification_problem(data, *rect.noisy_measurements(data, "gaussian", 30.0, 3))
+    settings = IdentifierSettings(prior="tv", prior_weight=100.0, ls_residual="output")
+    dense = identify("ls", problem, settings)
+    monkeypatch.setattr(ls_matrix_free, "MATRIX_FREE_ABOVE", 0)
+    matrix_free = identify("ls", problem, settings)
+    ratio = matrix_free.std / dense.std
+    # The quasi-static information with the constant field's exact correction, 64 samples (posterior_std).
+    assert 0.85 <= np.median(ratio) <= 1.15, np.percentile(ratio, [5, 50, 95])
+    assert np.percentile(ratio, 5) >= 0.7 and np.percentile(ratio, 95) <= 1.3, np.percentile(ratio, [5, 50, 95])

@@ -11,8 +11,8 @@ The same steps as the dense path, each matrix-free:
    (``priors.merge_unsupported_regions`` on the region-constant Gauss-Newton quadratic, k products
    F B for the k regions), and the smooth prior inside each region with its W again by the evidence.
 
-No per-element std is given (a randomised estimate of the posterior covariance's diagonal is the next
-step); ``identify.json`` says ``"path": "matrix-free"``.
+The per-element std is the rms error of ``priors.error_std`` estimated without the dense covariance
+(``posterior_std``); ``identify.json`` says ``"path": "matrix-free"``.
 
 The filters with a spatial prior converge to the same estimate: one EKF pass linearised about the
 reference motion is the Gauss-Newton step of this criterion (``filtering``; tested to 1e-7). Above
@@ -30,14 +30,17 @@ from elastomap.stages.identify.ls_regularised import (
     PATH_STEP_TOLERANCE,
     TV_ITERATIONS,
     best_level,
+    partition_edge_weights,
     refit_diagnostics,
 )
 from elastomap.stages.identify.output_error_dynamic import DynamicOutputError, noise_and_start
 from elastomap.stages.identify.output_error_gn import HESSIAN_SUBSTEPS, solve_map_matrix_free
+from elastomap.stages.identify.posterior_std import rms_error_std
 from elastomap.stages.identify.priors import (
     TV_DELTA,
     merge_unsupported_regions,
     neighbour_pairs,
+    parameter_information,
     partition_regions,
     partition_weights,
 )
@@ -164,9 +167,25 @@ def identify_ls_matrix_free(problem: IdentificationProblem, settings: Identifier
     theta = fit.theta
     diagnostics.update(fit.state, prior_weight=float(weight), chi2_per_measurement=fit.chi2 / n_measurements,
                        converged=fit.converged)
+    std = rms_error_std(problem, settings, theta, *final_prior(problem, settings, theta, weight, diagnostics))
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     if not np.all(np.isfinite(theta)):
         diagnostics.update(diverged=True, reason="least-squares estimate is not finite")
     diagnostics["at_bounds"] = int(np.count_nonzero((theta <= lo) | (theta >= hi)))
-    return IdentificationResult(method, theta, theta[None, :], diagnostics, settings.to_dict())
+    return IdentificationResult(method, theta, theta[None, :], diagnostics, settings.to_dict(), std)
+
+
+def final_prior(problem: IdentificationProblem, settings: IdentifierSettings, theta: np.ndarray, weight: float,
+                diagnostics: dict):
+    """(Q, coarse space) of the estimate's prior for ``posterior_std``: the refit's partition graph and its
+    regions' indicators, else the prior at theta (TV weights there) and the constant field."""
+    pairs = neighbour_pairs(problem.model.mesh)
+    cut = diagnostics.get("partition_cut_pairs")
+    if cut is None:
+        Q = parameter_information(problem.model.mesh, settings, weight, theta if settings.prior == "tv" else None)
+        return Q, np.ones((problem.n_elements, 1))
+    edge_weights = partition_edge_weights(problem, cut)
+    regions = partition_regions(edge_weights, pairs, problem.n_elements)
+    Q = parameter_information(problem.model.mesh, settings, weight, None, edge_weights)
+    return Q, np.eye(int(regions.max()) + 1)[regions]
 

@@ -62,6 +62,14 @@ class QuasiStaticFisher:
         twice = self.factor.solve(self.factor.solve(sources))
         return self.G.T @ twice.reshape(nf, self.rank, p).transpose(1, 0, 2).reshape(self.rank * nf, p)
 
+    def sources(self, noise: np.ndarray) -> np.ndarray:
+        """G^T K^-1 e (Ne, p) for e (rank x nf, p): with e standard normal, samples whose covariance is F_qs
+        (F_qs = (K^-1 G)^T (K^-1 G), G the shapes' stacked G(b_i), K symmetric)."""
+        nf, p = self.n_free, noise.shape[1]
+        blocks = noise.reshape(self.rank, nf, p).transpose(1, 0, 2).reshape(nf, self.rank * p)
+        solved = self.factor.solve(blocks).reshape(nf, self.rank, p).transpose(1, 0, 2).reshape(self.rank * nf, p)
+        return self.G.T @ solved
+
     def product(self, d: np.ndarray) -> np.ndarray:
         """F_qs d (Ne,)."""
         return self.columns(d[:, None])[:, 0]
