@@ -179,6 +179,8 @@ def format_table(record: dict) -> str:
     beyond += [f"{key}={options[key]}" for key, default in shown if options.get(key, default) != default]
     if beyond:
         lines.append("options: " + ", ".join(beyond))
+    if diagnostics.get("path") == "matrix-free":
+        lines.append("path: matrix-free" + (f" ({diagnostics['path_reason']})" if "path_reason" in diagnostics else ""))
     for warning in record["diagnostics"].get("prior_weight_warnings", []):
         lines.append(f"warning: {warning}")
     if "poorly_identified" in record:

@@ -133,7 +133,9 @@ def test_the_matrix_free_path_recovers_the_regions_noise_free(monkeypatch):
     assert np.abs(result.E / short.E - 1).max() < 1e-3
 
 
-def test_identify_takes_the_matrix_free_path_above_its_size_and_says_so(noisy, monkeypatch):
+def test_identify_takes_the_matrix_free_path_above_its_size_and_says_so(noisy, small_rect, monkeypatch):
+    from elastomap.pipeline.bench import cell_record, format_table
+
     problem, _, _ = noisy
     # A given W: the evidence's path is the test above's.
     settings = IdentifierSettings(prior="tv", prior_weight=100.0, theta0=75.0, substeps=SUBSTEPS)
@@ -146,6 +148,9 @@ def test_identify_takes_the_matrix_free_path_above_its_size_and_says_so(noisy, m
     assert result.diagnostics["path"] == "matrix-free" and "npfsi" in result.diagnostics["path_reason"]
     assert result.diagnostics["level_kpa"] == pytest.approx(dense.diagnostics["level_kpa"], rel=1e-6)
     np.testing.assert_allclose(result.E, dense.E, rtol=2e-3)
+    record = cell_record("npfsi", small_rect, result, 1.0, noise="gaussian", snr_db=30.0, seed=1, h=4.0, theta0=75.0,
+                         options={"prior": "tv", "prior_weight": 100.0}, prior_weight=100.0)
+    assert "path: matrix-free (npfsi with a spatial prior above" in format_table(record)
 
 
 def test_methods_on_one_data_set_share_the_matrix_free_estimate(noisy, monkeypatch):
