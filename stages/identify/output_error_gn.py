@@ -39,7 +39,7 @@ from elastomap.stages.identify.settings import IdentifierSettings
 from elastomap.stages.identify.weight_choice import MapFit
 
 # Relative residual of the Gauss-Newton system: an inexact Newton step. At h = 2 (30 dB, TV, W = 91.5) 1e-3 and
-# 1e-2 gave the same MAP to 0.01 kPa in the same 11 iterations, with 226 and 170 products F v.
+# 1e-2 gave the same region means and RMSE to 0.01 kPa in the same 11 iterations, with 226 and 170 products F v.
 CG_TOLERANCE = 1e-2
 CG_MAX_ITERATIONS = 200
 INNER_TOLERANCE = 1e-2     # of the preconditioner's own solve (1e-4 saved 5 outer iterations of 22 at h = 1, cost 2x inner)
