@@ -59,3 +59,12 @@ def test_gradient_and_gauss_newton_products_equal_the_dense_modal_normal_equatio
     assert (plus - minus) / (2 * step) == pytest.approx(-2 * model.gradient() @ direction, rel=1e-7)
     np.testing.assert_allclose(model.gauss_newton_product(direction), F @ direction, rtol=0,
                                atol=1e-7 * np.abs(F @ direction).max())
+
+
+def test_a_misfit_only_run_refuses_the_sweeps(setup):
+    problem, theta, x0, su, sv = setup
+    full = DynamicOutputError(problem, theta, x0, su, sv, SUBSTEPS)
+    misfit_only = DynamicOutputError(problem, theta, x0, su, sv, SUBSTEPS, sweeps=False)
+    assert misfit_only.chi2 == full.chi2
+    with pytest.raises(ValueError, match="sweeps=False"):
+        misfit_only.gradient()

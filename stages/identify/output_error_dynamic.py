@@ -64,6 +64,8 @@ class DynamicOutputError:
         self.chi2 = float(np.sum(self.residual_u**2) + np.sum(self.residual_v**2))
 
     def _constants(self):
+        if self.paths is None:
+            raise ValueError("this motion was run without its trajectory (sweeps=False): no tangent or adjoint")
         b = self.bridge
         P = self.problem
         return b.h, 0.25 * b.h * b.h, 0.5 * b.h, P.alpha, P.beta, b.m, b.K_ff
