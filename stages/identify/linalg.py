@@ -8,12 +8,13 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from elastomap.stages.fem.solvers import symmetric_factor
+
 
 class ExistenceError(RuntimeError):
     """The H-infinity existence condition Sigma > 0 failed."""
 
 
-ORDERING = "MMD_AT_PLUS_A"
 # The data-informed preconditioner (``DataPreconditioner``): the range finder's extra probes and subspace iterations.
 OVERSAMPLING = 10
 POWER_ITERATIONS = 1
@@ -36,9 +37,7 @@ def factor_positive_definite(S: sp.spmatrix) -> spla.SuperLU:
     alike: see the module docstring).
     """
     try:
-        lu = spla.splu(
-            sp.csc_matrix(S), permc_spec=ORDERING, diag_pivot_thresh=0.0, options={"SymmetricMode": True}
-        )
+        lu = symmetric_factor(S)
     except RuntimeError as error:
         raise ExistenceError(f"the theta Schur complement is singular ({error})") from None
     if not np.array_equal(lu.perm_r, lu.perm_c):

@@ -31,18 +31,15 @@ from elastomap.stages.identify.ls_regularised import (
     TV_ITERATIONS,
     best_level,
     partition_edge_weights,
-    refit_diagnostics,
+    refit_on_partition,
 )
 from elastomap.stages.identify.output_error_dynamic import DynamicOutputError, noise_and_start
 from elastomap.stages.identify.output_error_gn import HESSIAN_SUBSTEPS, solve_map_matrix_free
 from elastomap.stages.identify.posterior_std import rms_error_std
 from elastomap.stages.identify.priors import (
-    TV_DELTA,
-    merge_unsupported_regions,
     neighbour_pairs,
     parameter_information,
     partition_regions,
-    partition_weights,
 )
 from elastomap.stages.identify.problem import IdentificationProblem
 from elastomap.stages.identify.settings import IdentificationResult, IdentifierSettings, measurement_noise
@@ -106,9 +103,8 @@ class SolveCounter:
 
 def partition_refit(problem: IdentificationProblem, settings: IdentifierSettings, tv_fit: MapFit, n_measurements: int,
                     counter: SolveCounter):
-    """(fit, W, diagnostics) of ``ls_regularised.refit_on_partition``, matrix-free; each MAP solve is counted."""
-    pairs = neighbour_pairs(problem.model.mesh)
-    cut = partition_weights(tv_fit.theta, pairs, TV_DELTA * settings.theta0)
+    """(fit, W, diagnostics) of ``ls_regularised.refit_on_partition`` with the matrix-free solver and the merge's
+    F B by products; each MAP solve is counted."""
     sigma_u, sigma_v, x0 = noise_and_start(problem, settings)
     gradient = DynamicOutputError(problem, tv_fit.theta, x0, sigma_u, sigma_v, settings.substeps).gradient()
     hessian = DynamicOutputError(problem, tv_fit.theta, x0, sigma_u, sigma_v, min(settings.substeps, HESSIAN_SUBSTEPS))
@@ -116,19 +112,12 @@ def partition_refit(problem: IdentificationProblem, settings: IdentifierSettings
     def fisher_columns(B):
         return np.column_stack([hessian.gauss_newton_product(column) for column in B.T])
 
-    regions = merge_unsupported_regions(partition_regions(cut, pairs, problem.n_elements), pairs, tv_fit.theta,
-                                        fisher_columns, gradient, n_measurements)
-    edge_weights = (regions[pairs[:, 0]] == regions[pairs[:, 1]]).astype(np.float64)
+    def solve(weight, start, *, max_iterations, step_tolerance, edge_weights, final):
+        return counter(solve_map_matrix_free(problem, settings, weight, start, max_iterations=max_iterations,
+                                             step_tolerance=step_tolerance, edge_weights=edge_weights, evidence=not final))
 
-    def path_solve(weight, start):
-        return counter(solve_map_matrix_free(problem, settings, weight, tv_fit.theta if start is None else start.theta,
-                                             max_iterations=PATH_ITERATIONS, step_tolerance=PATH_STEP_TOLERANCE,
-                                             edge_weights=edge_weights))
-
-    choice = choose_weight(path_solve, n_measurements)
-    fit = counter(solve_map_matrix_free(problem, settings, choice.weight, choice.fit.theta,
-                                        max_iterations=settings.max_iterations, edge_weights=edge_weights, evidence=False))
-    return fit, choice.weight, refit_diagnostics(tv_fit.weight, regions, edge_weights, choice)
+    return refit_on_partition(solve, problem, settings, tv_fit.theta, tv_fit.weight, fisher_columns, gradient,
+                              n_measurements)
 
 
 def identify_ls_matrix_free(problem: IdentificationProblem, settings: IdentifierSettings, *, method: str = "ls",

@@ -238,7 +238,10 @@ def identify_ls_regularised(
         fit = solve_map(normal_equations, problem, settings, weight, choice.fit.theta, max_iterations=iterations,
                         progress=progress)
         if settings.prior == "tv" and settings.tv_refit:
-            fit, weight, partition = refit_on_partition(normal_equations, problem, settings, fit, weight, n_measurements)
+            def solve(weight, start, *, final, **options):  # the dense evidence costs nothing: made for every solve
+                return solve_map(normal_equations, problem, settings, weight, start, **options)
+            F, g = fit.state[:2]
+            fit, weight, partition = refit_on_partition(solve, problem, settings, fit.theta, weight, F, g, n_measurements)
             diagnostics["prior_weight_warnings"] += partition.pop("refit_warnings")
             diagnostics.update(partition)
     else:
@@ -261,32 +264,34 @@ def identify_ls_regularised(
     return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict(), np.sqrt(cov_diag))
 
 
-def refit_on_partition(normal_equations, problem: IdentificationProblem, settings: IdentifierSettings, tv_fit: MapFit,
-                       tv_weight: float, n_measurements: int) -> tuple[MapFit, float, dict]:
-    """The TV estimate refitted on its partition (``priors``): (fit, its W, diagnostics).
+def refit_on_partition(solve, problem: IdentificationProblem, settings: IdentifierSettings, tv_theta: np.ndarray,
+                       tv_weight: float, fisher, gradient: np.ndarray, n_measurements: int) -> tuple[MapFit, float, dict]:
+    """The TV estimate tv_theta (Ne,) refitted on its partition (``priors``): (fit, its W, diagnostics).
 
-    The pairs of ``tv_fit``'s estimate that differ by more than ``priors.JUMP_DELTAS`` delta are cut,
+    The pairs of the TV estimate that differ by more than ``priors.JUMP_DELTAS`` delta are cut,
     the boundaries the data do not support merged away (``priors.merge_unsupported_regions``, on the
-    Gauss-Newton quadratic at the TV estimate); the smooth prior on the pairs inside each region gets its
-    W by the evidence along the W path (started from the TV estimate) and is solved to the full
-    tolerance. The diagnostics say how many regions remain, the TV estimate's W and the refit's path;
+    Gauss-Newton quadratic at the TV estimate: ``fisher`` F (Ne, Ne) or B -> F B, ``gradient`` g (Ne,));
+    the smooth prior on the pairs inside each region gets its W by the evidence along the W path (started
+    from the TV estimate) and is solved to the full tolerance. ``solve(weight, start, *, max_iterations,
+    step_tolerance, edge_weights, final)`` is the path's MAP solver (``solve_map``, or its matrix-free twin;
+    ``final`` marks the solve at the chosen W, whose evidence is not needed). The
+    diagnostics say how many regions remain, the TV estimate's W and the refit's path;
     ``partition_cut_pairs`` lists the pairs between regions (indices into ``priors.neighbour_pairs``),
     from which the filters rebuild the graph.
     """
     pairs = neighbour_pairs(problem.model.mesh)
-    cut = partition_weights(tv_fit.theta, pairs, TV_DELTA * settings.theta0)
-    F, g = tv_fit.state[:2]
-    regions = merge_unsupported_regions(partition_regions(cut, pairs, problem.n_elements), pairs, tv_fit.theta, F, g,
-                                        n_measurements)
+    cut = partition_weights(tv_theta, pairs, TV_DELTA * settings.theta0)
+    regions = merge_unsupported_regions(partition_regions(cut, pairs, problem.n_elements), pairs, tv_theta, fisher,
+                                        gradient, n_measurements)
     edge_weights = (regions[pairs[:, 0]] == regions[pairs[:, 1]]).astype(np.float64)
 
     def path_solve(weight, start):
-        return solve_map(normal_equations, problem, settings, weight, tv_fit.theta if start is None else start.theta,
-                         max_iterations=PATH_ITERATIONS, step_tolerance=PATH_STEP_TOLERANCE, edge_weights=edge_weights)
+        return solve(weight, tv_theta if start is None else start.theta, max_iterations=PATH_ITERATIONS,
+                     step_tolerance=PATH_STEP_TOLERANCE, edge_weights=edge_weights, final=False)
 
     choice = choose_weight(path_solve, n_measurements)
-    fit = solve_map(normal_equations, problem, settings, choice.weight, choice.fit.theta,
-                    max_iterations=settings.max_iterations, edge_weights=edge_weights)
+    fit = solve(choice.weight, choice.fit.theta, max_iterations=settings.max_iterations, step_tolerance=STEP_TOLERANCE,
+                edge_weights=edge_weights, final=True)
     return fit, choice.weight, refit_diagnostics(tv_weight, regions, edge_weights, choice)
 
 
