@@ -810,15 +810,21 @@ def _checked_and_prepared(magnitude, settings: SegmentSettings, spacing_mm: floa
     return magnitude, np.stack([_prepare(image, settings, spacing_mm) for image in magnitude])
 
 
+def edge_images(magnitude: np.ndarray, settings: SegmentSettings, spacing_mm: float) -> np.ndarray:
+    """(T, H, W): the frames of ``magnitude`` (T, H, W) smoothed lightly (``edge_smoothing_mm``), in which the
+    wall's borders are sought."""
+    # The grey closing that fills tag lines would also fill the thin dark line (chemical shift)
+    # that marks the wall's border with fat: the edge image is closed only when tagged.
+    tagged = tag_peak(magnitude[0], spacing_mm) > settings.tag_peak_ratio
+    return np.stack([_prepare(image, settings, spacing_mm, settings.edge_smoothing_mm, None if tagged else 0.0)
+                     for image in magnitude])
+
+
 def _segment_located(magnitude: np.ndarray, frames: np.ndarray, center, settings: SegmentSettings,
                      spacing_mm: float) -> Segmentation:
     """``segment`` once the sequence is checked and prepared (``_checked_and_prepared``) and the LV
     centre (row, col) px is known."""
-    # The grey closing that fills tag lines would also fill the thin dark line (chemical shift)
-    # that marks the wall's border with fat: the edge image is closed only when tagged.
-    tagged = tag_peak(magnitude[0], spacing_mm) > settings.tag_peak_ratio
-    sharp = np.stack([_prepare(image, settings, spacing_mm, settings.edge_smoothing_mm, None if tagged else 0.0)
-                      for image in magnitude])
+    sharp = edge_images(magnitude, settings, spacing_mm)
     pools, thick_wall = cycle_pools(frames, center, settings, spacing_mm)
     bounds = pool_bounds(pools, settings, spacing_mm)
     found, confidence, failures = [], np.zeros(len(frames)), {}
