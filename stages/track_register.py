@@ -60,7 +60,10 @@ class RegisterSettings:
         bulk modulus is ~100x its shear modulus, so a 1 % volume change costs more than any strain)
     contour_std_px : scatter of a segmented boundary between frames (0.5 px: the masks' pixel grid)
     window_mm : Gaussian window of the local intensity fit on tagged sequences (3 mm: half a tag period)
-    margin_mm : the field is solved this far beyond the frame-0 wall (the edges' partial volume)
+    margin_mm : the field is solved this far beyond the frame-0 wall: where the image term looks (the
+        edges' partial volume, 1.5 mm) and a pixel beyond for the strain's differences. Wider, the strain
+        prior also spans pool and surroundings, which do not move with the wall, and bends the wall's field
+        (filling phantoms: mean endpoint error 0.101 mm at 4 mm, 0.091 mm at 2 mm, ``scripts/eval_tracking.py``)
     levels_mm : control-grid spacings, coarse to fine
     iterations : L-BFGS iterations per level
     """
@@ -70,7 +73,7 @@ class RegisterSettings:
     jacobian_std: float = 0.01
     contour_std_px: float = 0.5
     window_mm: float = 3.0
-    margin_mm: float = 4.0
+    margin_mm: float = 2.0
     levels_mm: tuple = (4.0, 2.0)
     iterations: int = 150
 

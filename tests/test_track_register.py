@@ -93,7 +93,7 @@ def test_registration_beats_optical_flow_on_the_untagged_filling_phantom():
 
     registered = mean_epe(track_register(mag, masks, dt, spacing).displacement)
     flow = mean_epe(track_flow(mag, masks, dt, spacing).displacement)
-    assert registered < 0.12 and registered < 0.6 * flow  # measured 0.09 against 0.25 mm
+    assert registered < 0.12 and registered < 0.6 * flow  # measured 0.103 against 0.251 mm (0.107 with a 4 mm margin)
 
 
 def test_without_torch_the_register_tracker_says_what_to_install(monkeypatch):
