@@ -11,7 +11,8 @@ For magnitude-only (cine) studies. Unknown: the Lagrangian displacement u_t(X) o
 
 * r_t is frame t sampled at X + u_t less frame 0: a cine's tissue keeps its intensity as it moves.
   Tags fade over the cycle (T1 recovery), so on a tagged sequence r_t is frame t less a local affine
-  map of frame 0 fitted in a Gaussian window (``window_mm``), which reads no fading as motion; it is
+  map of frame 0 fitted in a Gaussian window (``window_mm``), which reads no fading as motion, summed
+  over the wall less its edge pixels (the pool's and surroundings' tags do not move with it); it is
   not used on cine, where it was measured to lose capture range on a systole (a 25-frame beat:
   endpoint error 0.61 mm plain, 0.69-1.1 mm locally normalised). s_I is the image noise (median
   absolute frame difference away from the wall).
@@ -178,8 +179,13 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
     h, w = rows.stop - rows.start, cols.stop - cols.start
     near = ndimage.binary_dilation(wall0, iterations=margin_px)
     # The image term counts the wall and its edges' partial volume (1.5 mm out): beyond that the
-    # pool's blood and the surroundings do not move with the wall.
-    edges = ndimage.binary_dilation(wall0, iterations=max(1, int(round(1.5 / pixel_mm))))
+    # pool's blood and the surroundings do not move with the wall. On a tagged sequence their tags
+    # stay where they were laid (blood flows through, the surroundings hold still), so there it
+    # counts the wall less its edge pixels, whose motion the contours carry.
+    if tagged:
+        edges = ndimage.binary_erosion(wall0)
+    else:
+        edges = ndimage.binary_dilation(wall0, iterations=max(1, int(round(1.5 / pixel_mm))))
     scale = float(np.percentile(magnitude, 99.5)) or 1.0
     noise = image_noise(magnitude[:, rows, cols], ~near[rows, cols]) / scale
     noise = max(noise, 1e-3)  # a noise-free rendering: the priors still need a finite data weight
