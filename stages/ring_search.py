@@ -34,8 +34,10 @@ def circular_path(cost: np.ndarray, max_step: int, step_cost: float = 0.0) -> np
         padded[max_step:max_step + candidates] = total
         options = windows + penalty if step_cost else windows
         choice = np.argmin(options, axis=1)
-        back[a] = np.clip(index + steps[choice], 0, candidates - 1)
+        back[a] = index + steps[choice]
         total = turns[a] + options[index, choice]
+    # A step off either end only ever wins where every option is infinite; clipped once, not per ray.
+    np.clip(back, 0, candidates - 1, out=back)
     path = np.empty(len(turns), dtype=np.int64)
     path[-1] = int(np.argmin(total))
     for a in range(len(turns) - 1, 0, -1):

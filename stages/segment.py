@@ -47,7 +47,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 from scipy.special import ndtri
-from skimage import measure
 from skimage.feature import peak_local_max
 from skimage.filters import threshold_otsu
 from skimage.morphology import convex_hull_image, disk
@@ -387,8 +386,14 @@ def roundness(mask: np.ndarray) -> float:
     """Axis ratio times solidity of a mask (H, W) bool: 1 for a disc, less for a crescent (the right
     ventricle) or a pool leaking into a neighbour. The axis ratio rather than a perimeter-based
     circularity, since trabeculae make the edge ragged."""
-    props = measure.regionprops(mask.astype(np.uint8))[0]
-    return props.axis_minor_length / max(props.axis_major_length, 1e-9) * props.solidity
+    rows, cols = np.nonzero(mask)
+    # The axis ratio from the pixels' second moments, as regionprops' axis lengths have it (4 sqrt of
+    # the inertia tensor's eigenvalues), computed directly: it is called for every candidate and frame.
+    low, high = np.linalg.eigvalsh(np.cov(np.vstack([rows, cols]).astype(np.float64), bias=True)) if len(rows) > 1 else (0.0, 0.0)
+    if high <= 0:
+        return 0.0
+    crop = mask[rows.min():rows.max() + 1, cols.min():cols.max() + 1]
+    return float(np.sqrt(max(low, 0.0) / high) * len(rows) / convex_hull_image(crop).sum())
 
 
 def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(), *, spacing_mm: float = 1.0,
