@@ -57,18 +57,21 @@ class QuasiStaticFisher:
     def columns(self, D: np.ndarray) -> np.ndarray:
         """F_qs D (Ne, p) for D (Ne, p): two solves with rank x p right-hand sides."""
         D = np.asarray(D, dtype=np.float64).reshape(self.G.shape[1], -1)
-        p, nf = D.shape[1], self.n_free
-        sources = (self.G @ D).reshape(self.rank, nf, p).transpose(1, 0, 2).reshape(nf, self.rank * p)
-        twice = self.factor.solve(self.factor.solve(sources))
-        return self.G.T @ twice.reshape(nf, self.rank, p).transpose(1, 0, 2).reshape(self.rank * nf, p)
+        return self.G.T @ self._solved_per_shape(self.G @ D, times=2)
 
     def sources(self, noise: np.ndarray) -> np.ndarray:
         """G^T K^-1 e (Ne, p) for e (rank x nf, p): with e standard normal, samples whose covariance is F_qs
         (F_qs = (K^-1 G)^T (K^-1 G), G the shapes' stacked G(b_i), K symmetric)."""
-        nf, p = self.n_free, noise.shape[1]
-        blocks = noise.reshape(self.rank, nf, p).transpose(1, 0, 2).reshape(nf, self.rank * p)
-        solved = self.factor.solve(blocks).reshape(nf, self.rank, p).transpose(1, 0, 2).reshape(self.rank * nf, p)
-        return self.G.T @ solved
+        return self.G.T @ self._solved_per_shape(noise, times=1)
+
+    def _solved_per_shape(self, stacked: np.ndarray, times: int) -> np.ndarray:
+        """K^-times applied to each shape's block of ``stacked`` (rank x nf, p), all blocks as one solve with
+        rank x p right-hand sides."""
+        nf, p = self.n_free, stacked.shape[1]
+        blocks = stacked.reshape(self.rank, nf, p).transpose(1, 0, 2).reshape(nf, self.rank * p)
+        for _ in range(times):
+            blocks = self.factor.solve(blocks)
+        return blocks.reshape(nf, self.rank, p).transpose(1, 0, 2).reshape(self.rank * nf, p)
 
     def product(self, d: np.ndarray) -> np.ndarray:
         """F_qs d (Ne,)."""
