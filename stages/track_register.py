@@ -183,8 +183,8 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
     # stay where they were laid (blood flows through, the surroundings hold still), so there it
     # counts the wall less its edge pixels, whose motion the contours carry (the whole wall where
     # it is too thin to lose them).
-    core = ndimage.binary_erosion(wall0)
     if tagged:
+        core = ndimage.binary_erosion(wall0)
         edges = core if core.any() else wall0
     else:
         edges = ndimage.binary_dilation(wall0, iterations=max(1, int(round(1.5 / pixel_mm))))
