@@ -103,6 +103,44 @@ def test_stiffness_from_filling_and_tension_from_systole_together_with_the_true_
     assert np.median(nominal.stiffness.E[~healthy]) > 2 * np.median(nominal.stiffness.E[healthy])
 
 
+def _systole(beat):
+    motion = beat.motion
+    window = slice(0, beat.es + 1)
+    model = ElasticModel.build(motion.mesh, nu=POISSON, density=DENSITY_KG_MM3)
+    return model, window, motion.pressure_kpa[window] - motion.pressure_kpa[0]
+
+
+def _relative_rms_error(tension, beat) -> float:
+    return float(np.sqrt(np.mean((tension - beat.tension_kpa) ** 2)) / beat.tension_kpa.max())
+
+
+def test_a_drifting_tracking_error_is_read_as_a_random_walk_and_its_frames_whitened(coarse_beat):
+    beat, motion = coarse_beat, coarse_beat.motion
+    model, window, rise = _systole(beat)
+    steps = np.random.default_rng(0).normal(0, 0.15, (beat.es, motion.U.shape[1]))  # velocity noise integrated
+    U = motion.U[window] + np.cumsum(np.vstack([np.zeros_like(steps[:1]), steps]), axis=0)
+    result = identify_contractility("npfsi", model, motion.E, U, rise, WallSettings())
+    assert result.diagnostics["walk_share"] > 0.95
+    # measured 0.103 (0.149 with the frames read as independent, seeds 0-2: 0.104-0.107 against 0.140-0.149)
+    assert _relative_rms_error(result.tension, beat) < 0.12
+
+
+def test_a_fit_far_outside_its_estimated_noise_is_identified_again_at_its_misfit(coarse_beat):
+    beat, motion = coarse_beat, coarse_beat.motion
+    model, window, rise = _systole(beat)
+    rng = np.random.default_rng(0)
+    # An error that grows with the motion (a tracker missing a fraction of it): the load courses cannot see it.
+    U = motion.U[window] + np.outer(beat.twitch[window], rng.normal(0, 0.5, motion.U.shape[1]))
+    U += rng.normal(0, 0.02, U.shape)
+    result = identify_contractility("npfsi", model, motion.E, U, rise, WallSettings())
+    first = result.diagnostics["noise_std_assumed_first"]
+    assert result.diagnostics["misfit_first"] > 2 * first and result.diagnostics["noise_std"] > 2 * first
+    kept = identify_contractility("npfsi", model, motion.E, U, rise, WallSettings(measurement_std=(first, 1.0)))
+    assert "misfit_first" not in kept.diagnostics  # a noise the user states is kept
+    # measured 0.16 refitted, 0.82 at the first noise
+    assert _relative_rms_error(result.tension, beat) < 0.3 < _relative_rms_error(kept.tension, beat)
+
+
 def _endo_area(beat) -> np.ndarray:
     """The cavity's area (T,) mm^2: the polygon of the moved endocardial nodes."""
     mesh, U = beat.motion.mesh, beat.motion.U
@@ -148,7 +186,7 @@ def test_the_pipeline_maps_both_stiffness_and_contractility_of_a_beat(cycle_stud
     assert contractility_map.dtype == np.float32 and contractility_map.shape == (96, 96)
     report = json.loads((out / "report" / "report.json").read_text())
     assert report["contractility_scale"] == "kPa"
-    # measured with the true motion: stiffness auc 0.995, ratio 2.57 of 3; contractility auc 0.991
+    # measured with the true motion (seed 3): stiffness auc 0.998, ratio 2.68 of 3; contractility auc 0.996
     assert report["infarct"]["auc"] > 0.95 and abs(report["infarct"]["ratio"] / 3.0 - 1) < 0.2
     assert report["infarct_contractility"]["auc"] > 0.95 and report["infarct_contractility"]["ratio"] < 0.3
     assert report["infarct_systolic_motion"]["auc"] > 0.9  # the model-free baseline: the akinetic infarct moves less

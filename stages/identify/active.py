@@ -23,6 +23,12 @@ tension that fits best, C the spatial correlation of ``static.spatial_prior_prec
 * EKF: the information filter, Lambda_k = Lambda_{k-1} + s_k^2 A^T A / r, r = sigma^2 (1 + process_std^2).
 * NPFSI: the same with the H-infinity gain 1 - error_weight / gamma^2 and its existence check.
 * FSDI: the equation error K U_k - dp_k R = s_k F a, Sigma_k = Sigma_{k-1} + (1 - gamma^-2) s_k^2 F^T F.
+
+The frames are first mixed so that they err independently (``temporal_noise``: an image tracker errs afresh
+each frame, a velocity or sequence tracker accumulates its error along the path; read as independent, a
+random walk's frames repeat each other's error and the tensions fit it). The model stays linear: the mixed
+data are (M s)_k A a. A fit whose misfit exceeds twice the estimated noise is identified again at its misfit,
+as the stiffness is (``static.MISFIT_LIMIT``).
 """
 from __future__ import annotations
 
@@ -36,6 +42,7 @@ from elastomap.stages.fem.assembly import ElasticModel, pressure_load
 from elastomap.stages.fem.mesh import boundary_edges, edges_within
 from elastomap.stages.identify.priors import error_std
 from elastomap.stages.identify.static import (
+    MISFIT_LIMIT,
     StaticModel,
     StaticProblem,
     displacement_noise_std,
@@ -43,6 +50,7 @@ from elastomap.stages.identify.static import (
     measured_rows,
     spatial_prior_precision,
 )
+from elastomap.stages.identify.temporal_noise import whitened_problem
 from elastomap.stages.wall_settings import WallSettings
 
 METHODS = ("ls", "ekf", "npfsi", "fsdi")
@@ -98,37 +106,26 @@ def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: n
     twitch = projection / projection[-1]
     frames = np.arange(1, len(U))
     a_bar = float(twitch[frames] @ projection[frames] / (twitch[frames] @ twitch[frames]))
-    sigma = displacement_noise_std(problem, settings, courses=np.column_stack([dp, twitch])[frames])
-    r_inv = 1.0 / (sigma**2 * (1.0 + settings.process_std**2))
+    # The tracking error's course in time (``temporal_noise``): the frames mixed so that they err independently.
+    courses = np.column_stack([dp, twitch])[frames]
+    white_problem, M, temporal = whitened_problem(problem, courses)
+    data = Whitened(M @ y[frames], M @ twitch[frames], equation_rows(white_problem, E)[frames] if method == "fsdi" else None)
+    sigma = displacement_noise_std(white_problem, settings, courses=M @ courses)
     prior = (settings.prior_std * a_bar) ** -2 * spatial_prior_precision(mesh.centroids(), settings.prior_length)
     a0 = np.full(mesh.n_elements, a_bar)
-    diagnostics = {"noise_std": sigma, "uniform_tension": a_bar, "diverged": False, "reason": ""}
-    passes = settings.passes or 1
-    if method == "fsdi":
-        tension = _fsdi(equation_rows(problem, E), F.toarray(), twitch, frames, sigma, prior, a0, settings, passes,
-                        progress)
-        information = None  # an equation-error filter: no posterior of the tensions (as FSDI's moduli)
-    elif method == "ls":
-        AtA = gram(A)
-        information = prior + r_inv * float(twitch[frames] @ twitch[frames]) * AtA
-        rhs = prior @ a0 + r_inv * A.T @ (twitch[frames] @ y[frames])
-        tension = la.cho_solve(la.cho_factor(information), rhs)
-    else:
-        gain = 1.0 - settings.error_weight / settings.gamma**2 if method == "npfsi" else 1.0
-        AtA = gram(A)
-        tension, information = a0.copy(), prior.copy()
-        for p in range(passes):
-            for i, k in enumerate(frames):
-                information = information + gain * r_inv * twitch[k] ** 2 * AtA
-                try:
-                    factor = la.cho_factor(information)
-                except la.LinAlgError:
-                    diagnostics.update(diverged=True, reason=f"existence condition failed at frame {k} (pass {p + 1})")
-                    return ContractilityResult(method, tension, None, twitch, diagnostics)
-                innovation = y[k] - twitch[k] * (A @ tension)
-                tension = tension + la.cho_solve(factor, r_inv * twitch[k] * (A.T @ innovation))
-                if progress is not None:
-                    progress(p * len(frames) + i + 1, passes * len(frames))
+    diagnostics = {"noise_std": sigma, "uniform_tension": a_bar, "diverged": False, "reason": "", **temporal}
+    estimate = _estimate(method, A, F, data, sigma, prior, a0, settings, progress)
+    misfit = float(np.sqrt(np.mean((data.y - np.outer(data.twitch, A @ estimate.tension)) ** 2)))
+    if not estimate.reason and settings.measurement_std is None and misfit > MISFIT_LIMIT * sigma:
+        # As for the stiffness (``wall.identify_wall``): a fit far outside the noise it estimated is identified
+        # again at its own misfit, so that the prior, not the tracking error, shapes what the data cannot decide
+        # (a noise the user states is kept).
+        diagnostics.update(noise_std_assumed_first=sigma, misfit_first=misfit, noise_std=misfit)
+        estimate = _estimate(method, A, F, data, misfit, prior, a0, settings, progress)
+    tension, information = estimate.tension, estimate.information
+    if estimate.reason:
+        diagnostics.update(diverged=True, reason=estimate.reason)
+        return ContractilityResult(method, tension, None, twitch, diagnostics)
     std = None
     if information is not None:
         std = error_std(la.cho_solve(la.cho_factor(information), np.eye(len(tension))), prior, tension - a0)
@@ -137,13 +134,58 @@ def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: n
     return ContractilityResult(method, tension, std, twitch, diagnostics)
 
 
+@dataclass(frozen=True)
+class Whitened:
+    """The systolic window's data after ``temporal_noise`` mixing: y (F, n_dofs) the active part of the motion,
+    twitch (F,), rows (F, n_dofs) the equation error's K U_k - dp_k R (FSDI only, else None)."""
+
+    y: np.ndarray
+    twitch: np.ndarray
+    rows: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class _Estimate:
+    tension: np.ndarray
+    information: np.ndarray | None  # None for FSDI (an equation-error filter has no posterior)
+    reason: str = ""  # why the filter stopped, when it did
+
+
+def _estimate(method, A, F, data: Whitened, sigma, prior, a0, settings, progress) -> _Estimate:
+    """The tensions by ``method`` at noise std ``sigma`` (module docstring)."""
+    r_inv = 1.0 / (sigma**2 * (1.0 + settings.process_std**2))
+    passes = settings.passes or 1
+    twitch = data.twitch
+    if method == "fsdi":
+        return _Estimate(_fsdi(data.rows, F.toarray(), twitch, sigma, prior, a0, settings, passes, progress), None)
+    AtA = gram(A)
+    if method == "ls":
+        information = prior + r_inv * float(twitch @ twitch) * AtA
+        rhs = prior @ a0 + r_inv * A.T @ (twitch @ data.y)
+        return _Estimate(la.cho_solve(la.cho_factor(information), rhs), information)
+    gain = 1.0 - settings.error_weight / settings.gamma**2 if method == "npfsi" else 1.0
+    tension, information = a0.copy(), prior.copy()
+    for p in range(passes):
+        for k in range(len(twitch)):
+            information = information + gain * r_inv * twitch[k] ** 2 * AtA
+            try:
+                factor = la.cho_factor(information)
+            except la.LinAlgError:
+                return _Estimate(tension, None, f"existence condition failed at frame {k + 1} (pass {p + 1})")
+            innovation = data.y[k] - twitch[k] * (A @ tension)
+            tension = tension + la.cho_solve(factor, r_inv * twitch[k] * (A.T @ innovation))
+            if progress is not None:
+                progress(p * len(twitch) + k + 1, passes * len(twitch))
+    return _Estimate(tension, information)
+
+
 def equation_rows(problem: StaticProblem, E: np.ndarray) -> np.ndarray:
     """The equation error's data K(E) U_k - dp_k R, (T, n_dofs): the forces the tensions must balance."""
     K = problem.model.stiffness(E)
     return (K @ problem.U.T).T - problem.loads
 
 
-def _fsdi(rows, F, twitch, frames, sigma, prior, a0, settings, passes, progress):
+def _fsdi(rows, F, twitch, sigma, prior, a0, settings, passes, progress):
     """FSDI's tensions (Ne,) from the equation error rows_k = s_k F a (module docstring); its Sigma starts at
     the prior scaled to the rows' noise."""
     scale = sigma * float(np.sqrt(np.mean(np.sum(F**2, axis=0))))
@@ -151,10 +193,10 @@ def _fsdi(rows, F, twitch, frames, sigma, prior, a0, settings, passes, progress)
     FtF = gram(F)
     tension = a0.copy()
     for p in range(passes):
-        for i, k in enumerate(frames):
+        for k in range(len(twitch)):
             Sigma = Sigma + (1.0 - settings.gamma**-2) * twitch[k] ** 2 * FtF
             residual = twitch[k] * (F @ tension) - rows[k]
             tension = tension - la.cho_solve(la.cho_factor(Sigma), twitch[k] * (F.T @ residual))
             if progress is not None:
-                progress(p * len(frames) + i + 1, passes * len(frames))
+                progress(p * len(twitch) + k + 1, passes * len(twitch))
     return tension

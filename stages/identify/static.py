@@ -64,6 +64,9 @@ from elastomap.stages.identify.settings import IdentificationResult, PriorChoice
 from elastomap.stages.wall_settings import WallSettings
 
 MODES = ("pressure", "boundary")
+# A fit whose rms misfit exceeds twice the noise it assumed is refitted at its misfit: white noise of the
+# assumed size leaves a misfit of about that size (a little less: the parameters absorb some).
+MISFIT_LIMIT = 2.0
 
 
 @dataclass(frozen=True)
@@ -282,6 +285,11 @@ def correlated_count(residual: np.ndarray, nodes: np.ndarray) -> float:
     return float(max(1.0, 1.0 + np.mean(np.where(others, rho[bins], 0.0).sum(axis=1))))
 
 
+def load_course(problem: StaticProblem) -> np.ndarray:
+    """The time course (F, 1) of the problem's one load shape (the cavity pressure) over its frames."""
+    return np.linalg.svd(problem.loads[problem.frames], full_matrices=False)[0][:, :1]
+
+
 def displacement_noise_std(problem: StaticProblem, settings: WallSettings, courses: np.ndarray | None = None) -> float:
     """sigma_U: given, or the larger of the data's noise and the model error floor ``model_error`` x the
     rms measured displacement.
@@ -301,8 +309,7 @@ def displacement_noise_std(problem: StaticProblem, settings: WallSettings, cours
     rms = float(np.sqrt(np.mean(series**2))) or 1.0
     estimate = None
     if courses is None and problem.loads is not None:
-        loads = problem.loads[problem.frames]
-        courses = np.linalg.svd(loads, full_matrices=False)[0][:, :1]  # one load shape (the pressure): its course
+        courses = load_course(problem)
     if courses is not None:
         estimate = load_shape_noise_std(series, courses)
         if estimate is not None and problem.mode == "pressure":

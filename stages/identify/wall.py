@@ -14,13 +14,17 @@ from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.fem.mesh import Mesh
 from elastomap.stages.identify.output_error_scale import identify_static_filter_matrix_free, identify_static_output_gn
 from elastomap.stages.identify.settings import IdentificationResult
-from elastomap.stages.identify.static import StaticModel, identify_static, measured_rows, pressure_problem, rms_misfit
+from elastomap.stages.identify.static import (
+    MISFIT_LIMIT,
+    StaticModel,
+    identify_static,
+    measured_rows,
+    pressure_problem,
+    rms_misfit,
+)
 from elastomap.stages.wall_settings import WallSettings
 
 MYOCARDIUM_DENSITY_KG_MM3 = 1.05e-6
-# A fit whose rms misfit exceeds twice the noise it assumed is refitted at its misfit: white noise of the
-# assumed size leaves a misfit of about that size (a little less: the moduli absorb some).
-MISFIT_LIMIT = 2.0
 # The measurement noise is estimated from 4th temporal differences (problem.estimate_noise_std): 6 frames at least.
 MIN_NOISE_FRAMES = 6
 RELATIVE_WARNING = ("the study has no cavity pressure curve (meta.json pressure_kpa): only relative stiffness "
