@@ -114,7 +114,7 @@ def _show_magnitude(ax, magnitude, spacing) -> None:
     ax.set_ylabel("y (mm)")
 
 
-def _zoom(ax, region, spacing, margin_mm: float = MARGIN_MM) -> None:
+def zoom_to(ax, region, spacing, margin_mm: float = MARGIN_MM) -> None:
     """Limit the view to the bounding box of ``region`` (H, W) bool plus a margin, within the image."""
     left, right, bottom, top = _extent(region.shape, spacing)
     rows, cols = np.nonzero(region)
@@ -256,7 +256,7 @@ def _write_map(path, magnitude, spacing_mm, named_map, label, cmap, title, *, in
         _draw_contours(ax, mask, spacing, color=INFARCT_COLOR, linewidth=1.5, label="infarct")
         if mask.any():
             ax.legend(loc="upper right", fontsize="small", framealpha=0.6)
-    _zoom(ax, np.isfinite(value_map), spacing)
+    zoom_to(ax, np.isfinite(value_map), spacing)
     ax.set_title(_title_lines(title, scores_text(scores, scores_skipped)), fontsize="medium")
     return _save(fig, path, OVERLAY_DPI)
 
@@ -498,7 +498,7 @@ def write_summary(path, *, magnitude, spacing_mm, endo_mm, epi_mm, displacement,
         ax_e.set_title("(e) infarct mask and wall")
 
     for ax in (ax_a, ax_b, ax_c, ax_d, ax_e):
-        _zoom(ax, view, spacing)
+        zoom_to(ax, view, spacing)
 
     draw_convergence(ax_f, history, element_labels, label=label, truth_kpa=truth_kpa if scale == "absolute" else None)
     ax_f.set_title("(f) convergence of the modulus")
@@ -568,7 +568,7 @@ def write_uncertainty(path, magnitude, spacing_mm, stiffness_map, std_map, *, su
             _draw_contours(ax, mask, spacing, color=INFARCT_COLOR, linewidth=1.5, label="infarct")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="upper right", fontsize="small", framealpha=0.6)
-        _zoom(ax, np.isfinite(stiffness_map), spacing)
+        zoom_to(ax, np.isfinite(stiffness_map), spacing)
     fig.suptitle(f"uncertainty: median std / E {100 * summary['median_relative_std']:.1f} % per element, "
                  f"{100 * summary['poorly_identified_fraction']:.0f} % of the elements poorly identified "
                  f"(std > {threshold_pct:.0f} % of E)")

@@ -17,6 +17,7 @@ from elastomap.pipeline.figures import (
     draw_convergence,
     draw_displacement_arrows,
     stiffness_label,
+    zoom_to,
 )
 from elastomap.stages.fem.mesh import Mesh
 
@@ -101,18 +102,18 @@ def _draw_phases(ax, phases) -> None:
 
 
 def debug_track(path, sequence, masks, displacement) -> None:
-    """The tracked motion (``displacement`` (T, 2, H, W), mm, Lagrangian on the reference wall ``masks[0]``):
-    the last frame's as arrows; the reference wall's edges carried to the frame of largest motion over that
+    """The tracked motion (``displacement`` (T, 2, H, W), mm, Lagrangian on the reference wall ``masks[0]``), zoomed
+    to the wall: the frame of largest motion's as arrows; the reference wall's edges carried to that
     frame's image, beside that frame's own segmented edges when ``masks`` (T', H, W) holds it; and the
     residual there, that frame sampled at the carried points less the reference frame, inside the wall."""
     fig, axes = _figure(3, 6.0)
-    t = len(displacement) - 1
     wall = np.asarray(masks[0], bool)
-    _image_panel(axes[0], sequence.magnitude[0], sequence)
-    gain = draw_displacement_arrows(axes[0], displacement[t], wall, sequence.spacing_mm)
-    axes[0].set_title(f"displacement frame {t} ({arrow_caption(gain)})", fontsize="medium")
     moved = np.hypot(displacement[:, 0], displacement[:, 1])[:, wall].mean(axis=1) if wall.any() else np.zeros(len(displacement))
+    # The frame of largest motion: a beat's last frame is back at end-diastole, a filling's its largest anyway.
     peak = int(np.argmax(moved))
+    _image_panel(axes[0], sequence.magnitude[0], sequence)
+    gain = draw_displacement_arrows(axes[0], displacement[peak], wall, sequence.spacing_mm)
+    axes[0].set_title(f"displacement frame {peak} ({arrow_caption(gain)})", fontsize="medium")
     _image_panel(axes[1], sequence.magnitude[peak], sequence)
     if len(masks) > peak:
         for line in _edges_mm(np.asarray(masks[peak], bool), sequence.spacing_mm):
@@ -127,6 +128,8 @@ def debug_track(path, sequence, masks, displacement) -> None:
     rms = float(np.sqrt(np.nanmean(residual[wall] ** 2))) if wall.any() else 0.0
     axes[2].set_title(f"frame {peak} warped back less frame 0: rms {100 * rms / max(scale, 1e-12):.1f} % of the wall's "
                       "intensity", fontsize="medium")
+    for ax in axes:  # the heart, not the whole field of view
+        zoom_to(ax, wall, sequence.spacing_mm)
     _save(fig, path)
 
 
