@@ -1,6 +1,7 @@
 """Every tracker side by side against fresh phantoms' truth: endpoint error, sector strain, time.
 
-    python scripts/eval_tracking.py [--seeds 50 51 52] [--kinds filling tagged cycle] [--out results/eval_tracking]
+    python scripts/eval_tracking.py [--seeds 50 51 52] [--kinds filling tagged cycle] [--trackers NAME ...]
+                                    [--out results/eval_tracking]
     python scripts/eval_tracking.py STUDY [STUDY ...]      (existing phantom folders instead)
 
 Fresh phantoms (seeds the tests do not use) are rendered under ``--out``: ``filling`` (untagged passive
@@ -71,7 +72,7 @@ def trackers_available(has_velocity: bool) -> list[str]:
     return names + ["register"]
 
 
-def evaluate(study: Path) -> list[dict]:
+def evaluate(study: Path, only: list[str] | None = None) -> list[dict]:
     from elastomap.pipeline.load import load_study
     from elastomap.stages.segment import segment
     from elastomap.stages.track import TrackSettings
@@ -90,7 +91,7 @@ def evaluate(study: Path) -> list[dict]:
     centre = np.array(params["center_mm"]) / np.array(sequence.spacing_mm)[::-1]
     true_strain = sector_strains(truth[frame], truth_wall, centre, sequence.spacing_mm)
     rows = []
-    for name in trackers_available(sequence.velocity is not None):
+    for name in [t for t in trackers_available(sequence.velocity is not None) if only is None or t in only]:
         start = time.perf_counter()
         tracked = track_sequence(sequence.magnitude, sequence.velocity, sequence.venc_mm_s, sequence.times,
                                  sequence.spacing_mm, masks, TrackSettings(tracker=name), periodic=periodic)
@@ -152,12 +153,13 @@ def main(argv=None):
     parser.add_argument("--seeds", type=int, nargs="+", default=[50, 51, 52])
     parser.add_argument("--kinds", nargs="+", choices=tuple(KINDS), default=list(KINDS))
     parser.add_argument("--out", type=Path, default=Path("results") / "eval_tracking")
+    parser.add_argument("--trackers", nargs="+", help="only these trackers (default: every one the study allows)")
     args = parser.parse_args(argv)
     studies = args.studies or [render(args.out, kind, seed) for kind in args.kinds for seed in args.seeds]
     print(f"{'study':<14}{'tracker':<10}{'mean mm':>9}{'p95 mm':>9}{'frame* mm':>12}{'strain err':>12}{'time s':>9}")
     print("(frame*: the end of filling, or peak systole of a beat; strain err: the worst of six sectors' circumferential "
           "and radial strain at that frame)")
-    rows = [row for study in studies for row in evaluate(study)]
+    rows = [row for study in studies for row in evaluate(study, args.trackers)]
     print("\nmedians per kind and tracker")
     kinds = sorted({row["study"].rsplit("_", 1)[0] for row in rows})
     for kind in kinds:

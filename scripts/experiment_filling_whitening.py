@@ -26,7 +26,7 @@ from elastomap.stages.identify.temporal_noise import whitened_problem
 from elastomap.stages.report import infarct_metrics, rasterize_elements
 
 
-def filling_scores(run: Path, study: Path, method: str, whiten: bool) -> dict:
+def filling_scores(run: Path, study: Path, method: str, whiten: bool, overrides: dict | None = None) -> dict:
     """The filling window's stiffness auc / ratio of one eval_cycle run (its mesh and sampled motion)."""
     mesh = load_mesh(run / "mesh" / "mesh.npz")
     U = np.load(run / "sample" / "kinematics.npz")["U"]
@@ -35,7 +35,7 @@ def filling_scores(run: Path, study: Path, method: str, whiten: bool) -> dict:
     pressure = np.asarray(meta["pressure_kpa"], dtype=np.float64)
     first, last = phases["filling"]
     U, pressure = U[first:last + 1] - U[first], pressure[first:last + 1] - pressure[first]
-    settings = {key: RUN_DEFAULTS[key] for key in IDENTIFY_KEYS} | {"method": method, "ls_residual": "output"}
+    settings = {key: RUN_DEFAULTS[key] for key in IDENTIFY_KEYS} | {"method": method, "ls_residual": "output"} | (overrides or {})
     if whiten:
         model = ElasticModel.build(mesh, nu=settings["poisson"], density=wall.MYOCARDIUM_DENSITY_KG_MM3)
         problem, M, _ = whitened_problem(pressure_problem(model, U, pressure))
@@ -51,6 +51,8 @@ def main() -> None:
     parser.add_argument("--work", default="/tmp/elastomap_eval_cycle", help="eval_cycle.py's work folder")
     parser.add_argument("--tracker", default="velocity", help="which eval_cycle run's motion")
     parser.add_argument("--methods", nargs="+", default=["npfsi", "ls"])
+    parser.add_argument("--prior-std", type=float, help="the prior's relative std (default the product's)")
+    parser.add_argument("--passes", type=int, help="the filters' passes (default the method's own)")
     args = parser.parse_args()
     work = Path(args.work)
     runs = sorted(p for p in (work / "runs").glob(f"*/{args.tracker}") if (p / "sample" / "kinematics.npz").exists())
@@ -60,7 +62,8 @@ def main() -> None:
     for run in runs:
         study = work / "studies" / run.parent.name
         for method in args.methods:
-            cells = [filling_scores(run, study, method, whiten) for whiten in (False, True)]
+            overrides = {k: v for k, v in (("prior_std", args.prior_std), ("passes", args.passes)) if v is not None}
+            cells = [filling_scores(run, study, method, whiten, overrides) for whiten in (False, True)]
             print(f"{run.parent.name:<36} {method:<6} " + "".join(
                 f"{c['auc']:>13.3f} / {c['ratio']:.2f}" for c in cells), flush=True)
 

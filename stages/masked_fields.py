@@ -25,7 +25,8 @@ def local_linear_fit(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> tu
     ----------
     field : ndarray, shape (C, H, W)
         Channels of the field; values outside ``mask`` are ignored.
-    mask : ndarray of bool, shape (H, W)
+    mask : ndarray of bool, shape (H, W), or of float >= 0: the certainty of each pixel's value (Knutsson and
+        Westin's weights, e.g. inverse noise variances); only its relative size matters.
     sigma_px : float
         Gaussian scale in pixels (> 0).
 
@@ -40,6 +41,10 @@ def local_linear_fit(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> tu
         raise ValueError(f"sigma_px must be > 0, got {sigma_px}")
     field = np.asarray(field, dtype=np.float64)
     m = np.asarray(mask, dtype=np.float64)
+    if np.any(m < 0):
+        raise ValueError("the mask's certainties must be >= 0")
+    if np.any(m > 0):
+        m = m / m[m > 0].mean()  # a certainty's scale drops out (a bool mask's is 1); MIN_SUPPORT keeps its meaning
     H, W = m.shape
     rows, cols = np.mgrid[:H, :W].astype(np.float64)
     blur = lambda a: ndimage.gaussian_filter(a, sigma_px, mode="constant")  # noqa: E731

@@ -59,7 +59,7 @@ class Tracking:
 
 
 def masked_smooth(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.ndarray:
-    """Field (2, H, W) smoothed within the mask and continued linearly just beyond it.
+    """Field (2, H, W) smoothed within the mask (bool, or float certainties) and continued linearly just beyond it.
 
     First-order normalised convolution (``masked_fields``): unbiased for linear fields at the
     wall's edge, where a plain masked average would pull the edge towards the interior.
@@ -67,7 +67,7 @@ def masked_smooth(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.nd
     """
     if sigma_px > 0:
         return local_linear_fit(field, mask, sigma_px)[0]
-    return extend_beyond_mask(field, mask)
+    return extend_beyond_mask(field, np.asarray(mask) > 0)
 
 
 def trusted_interior(mask: np.ndarray, erosion_px: int) -> np.ndarray:
@@ -85,14 +85,22 @@ def sample_field(field: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.nd
 
 def track_velocity(
     velocity: np.ndarray, masks: np.ndarray, frame_interval_s: float, spacing_mm=(1.0, 1.0), settings=TrackSettings(),
-    *, progress=None,
+    *, magnitude: np.ndarray | None = None, progress=None,
 ) -> Tracking:
     """Integrate pixel trajectories of the frame-0 wall through the velocity maps.
+
+    Each frame's velocity is smoothed within the wall by a normalised convolution weighted by the pixels'
+    certainty: a phase-contrast velocity is the phase of a complex signal M exp(i pi v / VENC) plus noise of
+    std s per channel, so its noise std is about VENC s / (pi |M|), and the inverse-variance weight |M|^2
+    (given ``magnitude``) lets the dark pixels (tag lines, signal voids, coil-shading lows) speak as little
+    as they know; without it every wall pixel counts alike.
 
     Parameters
     ----------
     velocity : (T, 2, H, W) mm/s, component 0 along columns (x), 1 along rows (y).
     masks : (T, H, W) bool wall mask of every frame (Eulerian).
+    magnitude : (T, H, W), optional
+        The magnitude frames the velocity was measured with (any scale).
     progress : callable, optional
         ``progress(done, total)`` after each frame step.
     """
@@ -108,6 +116,11 @@ def track_velocity(
     # Edge pixels mix the wall's phase with the blood's or the background's (partial volume):
     # drop them and let the first-order fit continue the interior's field to the edge.
     trusted = [trusted_interior(masks[t], settings.edge_erosion_px) for t in range(T)]
+    if magnitude is not None:
+        magnitude = np.asarray(magnitude, dtype=np.float64)
+        if magnitude.shape != (T, H, W):
+            raise ValueError(f"magnitude must have shape {(T, H, W)} to match the velocity, got {magnitude.shape}")
+        trusted = [trusted[t] * magnitude[t] ** 2 for t in range(T)]
     smoothed = [masked_smooth(velocity[t], trusted[t], sigma) for t in range(T)]
     rows0, cols0 = np.nonzero(masks[0])
     r, c = rows0.astype(np.float64), cols0.astype(np.float64)

@@ -36,7 +36,7 @@ def track_fused(
     import torch.nn.functional as F
     from kornia.filters import gaussian_blur2d, spatial_gradient
 
-    start = track_velocity(velocity, masks, frame_interval_s, spacing_mm, TrackSettings())
+    start = track_velocity(velocity, masks, frame_interval_s, spacing_mm, TrackSettings(), magnitude=magnitude)
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     T, _, H, W = velocity.shape
     dt = frame_interval_s

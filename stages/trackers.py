@@ -48,7 +48,7 @@ def track_sequence(magnitude: np.ndarray, velocity: np.ndarray | None, venc_mm_s
         raise ValueError(f"the {settings.tracker} tracker needs phase-contrast velocity frames "
                          "(velocity_x/, velocity_y/); use --tracker register or flow for magnitude-only studies")
     if settings.tracker == "velocity":
-        return track_velocity(unwrapped, masks, dt, spacing_mm, settings, progress=progress)
+        return track_velocity(unwrapped, masks, dt, spacing_mm, settings, magnitude=magnitude, progress=progress)
     from elastomap.stages.track_fused import track_fused  # kornia and torch: only for this tracker
 
     return track_fused(magnitude, unwrapped, masks, dt, spacing_mm)

@@ -37,6 +37,23 @@ def test_a_uniform_velocity_is_integrated_exactly():
     assert np.all(out.displacement[:, :, ~wall] == 0)
 
 
+def test_dark_pixels_weigh_as_little_as_their_phase_knows():
+    # A tagged wall: the magnitude dips to 5 % on the tag lines, and a phase-contrast velocity's noise is
+    # VENC s / (pi |M|) there (the phase of M exp(i phi) plus noise of std s). Truth: a uniform velocity.
+    masks = ring()
+    cols = np.arange(64)
+    magnitude = np.broadcast_to(0.05 + 0.95 * np.cos(np.pi * cols / 6.0) ** 2, (6, 64, 64))
+    rng = np.random.default_rng(0)
+    v = 3.0 + 2.0 * rng.standard_normal((6, 2, 64, 64)) / magnitude[:, None]
+    errors = []
+    for given in (None, magnitude):
+        out = track_velocity(v, masks, 0.05, magnitude=given)
+        errors.append(np.abs(out.displacement[-1, :, masks[0]] - 3.0 * 0.25).mean())
+    assert errors[1] < 0.5 * errors[0], errors  # measured 0.18 against 0.53 mm
+    with pytest.raises(ValueError, match="magnitude"):
+        track_velocity(v, masks, 0.05, magnitude=magnitude[:5])
+
+
 def test_masks_of_the_wrong_shape_are_rejected():
     with pytest.raises(ValueError, match="masks"):
         track_velocity(np.zeros((6, 2, 64, 64)), ring(T=5), 0.05)
