@@ -100,7 +100,7 @@ def track_velocity(
     velocity : (T, 2, H, W) mm/s, component 0 along columns (x), 1 along rows (y).
     masks : (T, H, W) bool wall mask of every frame (Eulerian).
     magnitude : (T, H, W), optional
-        The magnitude frames the velocity was measured with (any scale).
+        The magnitude frames of the same acquisition as the velocity (any scale; not a separate cine).
     progress : callable, optional
         ``progress(done, total)`` after each frame step.
     """

@@ -109,7 +109,7 @@ def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: n
     # The tracking error's course in time (``temporal_noise``): the frames mixed so that they err independently.
     courses = np.column_stack([dp, twitch])[frames]
     white_problem, M, temporal = whitened_problem(problem, courses)
-    data = Whitened(M @ y[frames], M @ twitch[frames], equation_rows(white_problem, E)[frames] if method == "fsdi" else None)
+    data = _WhitenedData(M @ y[frames], M @ twitch[frames], equation_rows(white_problem, E)[frames] if method == "fsdi" else None)
     sigma = displacement_noise_std(white_problem, settings, courses=M @ courses)
     prior = (settings.prior_std * a_bar) ** -2 * spatial_prior_precision(mesh.centroids(), settings.prior_length)
     a0 = np.full(mesh.n_elements, a_bar)
@@ -135,7 +135,7 @@ def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: n
 
 
 @dataclass(frozen=True)
-class Whitened:
+class _WhitenedData:
     """The systolic window's data after ``temporal_noise`` mixing: y (F, n_dofs) the active part of the motion,
     twitch (F,), rows (F, n_dofs) the equation error's K U_k - dp_k R (FSDI only, else None)."""
 
@@ -151,7 +151,7 @@ class _Estimate:
     reason: str = ""  # why the filter stopped, when it did
 
 
-def _estimate(method, A, F, data: Whitened, sigma, prior, a0, settings, progress) -> _Estimate:
+def _estimate(method, A, F, data: _WhitenedData, sigma, prior, a0, settings, progress) -> _Estimate:
     """The tensions by ``method`` at noise std ``sigma`` (module docstring)."""
     r_inv = 1.0 / (sigma**2 * (1.0 + settings.process_std**2))
     passes = settings.passes or 1
