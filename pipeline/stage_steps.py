@@ -21,7 +21,7 @@ from elastomap.pipeline.progress import ProgressBar
 from elastomap.stages.fem.mesh import Mesh
 from elastomap.stages.segment import SegmentSettings, segment
 from elastomap.stages.track import TrackSettings
-from elastomap.stages.trackers import FILLING_RETRACKED, track_sequence
+from elastomap.stages.trackers import FILLING_RETRACKED, MAGNITUDE_TRACKERS, track_sequence
 from elastomap.stages.wall_mesh import MeshSettings, WallContours, contours_from_mask, element_angles, label_regions, mesh_wall
 
 NOMINAL_FILLING_WARNING = ("the study has no cavity pressure curve (meta.json pressure_kpa): the free wall is loaded by a "
@@ -312,6 +312,19 @@ def _identify_settings(ctx: RunContext) -> dict:
     return {key: ctx.settings[key] for key in IDENTIFY_KEYS}
 
 
+def _along_wall_std_ratio(ctx: RunContext, mesh) -> float:
+    """How much worse an image tracker sees the motion along the wall than across it (``identify.aperture``); 1
+    for phase-contrast velocity (its noise is isotropic) and for the phantom's true motion."""
+    tracker = _track_settings(ctx).tracker
+    if ctx.settings["truth_motion"] or tracker not in MAGNITUDE_TRACKERS:
+        return 1.0
+    from elastomap.stages.fem.active import ring_center
+    from elastomap.stages.identify.aperture import along_wall_std_ratio
+
+    return along_wall_std_ratio(ctx.sequence.magnitude[0], ctx.products["masks"][0], ring_center(mesh),
+                                ctx.sequence.spacing_mm)
+
+
 def _identify_compute(ctx: RunContext, folder: Path) -> dict:
     # scipy.linalg: only when identifying
     from elastomap.stages.identify.wall import data_warnings, identify_cycle, identify_wall
@@ -321,7 +334,8 @@ def _identify_compute(ctx: RunContext, folder: Path) -> dict:
     bar = ProgressBar(f"identify ({settings['method']})", enabled=ctx.show_progress)
     cycle = None
     if phases.has_systole:
-        cycle = identify_cycle(mesh, U, sequence.pressure_kpa, sequence.times, phases, settings, progress=bar)
+        cycle = identify_cycle(mesh, U, sequence.pressure_kpa, sequence.times, phases, settings,
+                               along_wall_std_ratio=_along_wall_std_ratio(ctx, mesh), progress=bar)
         outcome = cycle.stiffness
     elif settings["wall_load"] == "prescribed":
         outcome = identify_wall(mesh, U, None, settings, progress=bar)

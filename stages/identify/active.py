@@ -24,7 +24,9 @@ tension that fits best, C the spatial correlation of ``static.spatial_prior_prec
 * NPFSI: the same with the H-infinity gain 1 - error_weight / gamma^2 and its existence check.
 * FSDI: the equation error K U_k - dp_k R = s_k F a, Sigma_k = Sigma_{k-1} + (1 - gamma^-2) s_k^2 F^T F.
 
-The frames are first mixed so that they err independently (``temporal_noise``: an image tracker errs afresh
+An image tracker sees the motion across the wall and little of it along an untagged wall (``aperture``): the
+output-error identifiers weigh each node's along-wall component by ``along_wall_std_ratio``. Then
+the frames are mixed so that they err independently (``temporal_noise``: an image tracker errs afresh
 each frame, a velocity or sequence tracker accumulates its error along the path; read as independent, a
 random walk's frames repeat each other's error and the tensions fit it). The model stays linear: the mixed
 data are (M s)_k A a. A fit whose misfit exceeds twice the estimated noise is identified again at its misfit,
@@ -37,9 +39,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as la
 
-from elastomap.stages.fem.active import active_tension_matrix
+from elastomap.stages.fem.active import active_tension_matrix, ring_center
 from elastomap.stages.fem.assembly import ElasticModel, pressure_load
 from elastomap.stages.fem.mesh import boundary_edges, edges_within
+from elastomap.stages.identify.aperture import wall_frame_weights
 from elastomap.stages.identify.priors import error_std
 from elastomap.stages.identify.static import (
     MISFIT_LIMIT,
@@ -50,7 +53,7 @@ from elastomap.stages.identify.static import (
     measured_rows,
     spatial_prior_precision,
 )
-from elastomap.stages.identify.temporal_noise import whitened_problem
+from elastomap.stages.identify.temporal_noise import whitening_in_time
 from elastomap.stages.wall_settings import WallSettings
 
 METHODS = ("ls", "ekf", "npfsi", "fsdi")
@@ -73,7 +76,8 @@ class ContractilityResult:
 
 
 def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: np.ndarray, pressure_rise_kpa: np.ndarray,
-                           settings: WallSettings, *, progress=None) -> ContractilityResult:
+                           settings: WallSettings, *, along_wall_std_ratio: float = 1.0,
+                           progress=None) -> ContractilityResult:
     """Active tension per element from the systolic window (module docstring).
 
     Parameters
@@ -83,6 +87,9 @@ def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: n
     U : ndarray, shape (T, n_dofs), mm, relative to ED (frame 0); the last frame is ES
     pressure_rise_kpa : ndarray, shape (T,): the cavity pressure minus its value at ED
     settings : WallSettings (prior_std, prior_length, gamma, error_weight, process_std, passes, model_error)
+    along_wall_std_ratio : the along-wall displacement's error std over the across-wall one (``aperture``: 1 for
+        phase-contrast velocity; an image tracker's from the reference frame's structure tensor); the output-error
+        identifiers weigh the two components by it (FSDI's equation error is in forces: not weighed)
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -106,14 +113,21 @@ def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: n
     twitch = projection / projection[-1]
     frames = np.arange(1, len(U))
     a_bar = float(twitch[frames] @ projection[frames] / (twitch[frames] @ twitch[frames]))
+    measured = measured_rows(problem)
+    if along_wall_std_ratio != 1.0 and method != "fsdi":
+        # Each node's displacement in the wall's frame, the along-wall part scaled to the across-wall part's error.
+        weights = wall_frame_weights(mesh.nodes, ring_center(mesh), along_wall_std_ratio)
+        y, A, measured = (weights @ y.T).T, weights @ A, (weights @ measured.T).T
     # The tracking error's course in time (``temporal_noise``): the frames mixed so that they err independently.
     courses = np.column_stack([dp, twitch])[frames]
-    white_problem, M, temporal = whitened_problem(problem, courses)
-    data = _WhitenedData(M @ y[frames], M @ twitch[frames], equation_rows(white_problem, E)[frames] if method == "fsdi" else None)
-    sigma = displacement_noise_std(white_problem, settings, courses=M @ courses)
+    M, temporal = whitening_in_time(measured[frames], courses, frames)
+    data = _WhitenedData(M @ y[frames], M @ twitch[frames],
+                         M @ equation_rows(problem, E)[frames] if method == "fsdi" else None)
+    sigma = displacement_noise_std(problem, settings, courses=M @ courses, series=M @ measured[frames])
     prior = (settings.prior_std * a_bar) ** -2 * spatial_prior_precision(mesh.centroids(), settings.prior_length)
     a0 = np.full(mesh.n_elements, a_bar)
-    diagnostics = {"noise_std": sigma, "uniform_tension": a_bar, "diverged": False, "reason": "", **temporal}
+    diagnostics = {"noise_std": sigma, "uniform_tension": a_bar, "diverged": False, "reason": "", **temporal,
+                   "along_wall_std_ratio": along_wall_std_ratio if method != "fsdi" else 1.0}
     estimate = _estimate(method, A, F, data, sigma, prior, a0, settings, progress)
     misfit = float(np.sqrt(np.mean((data.y - np.outer(data.twitch, A @ estimate.tension)) ** 2)))
     if not estimate.reason and settings.measurement_std is None and misfit > MISFIT_LIMIT * sigma:

@@ -290,13 +290,15 @@ def load_course(problem: StaticProblem) -> np.ndarray:
     return np.linalg.svd(problem.loads[problem.frames], full_matrices=False)[0][:, :1]
 
 
-def displacement_noise_std(problem: StaticProblem, settings: WallSettings, courses: np.ndarray | None = None) -> float:
+def displacement_noise_std(problem: StaticProblem, settings: WallSettings, courses: np.ndarray | None = None,
+                           series: np.ndarray | None = None) -> float:
     """sigma_U: given, or the larger of the data's noise and the model error floor ``model_error`` x the
     rms measured displacement.
 
     The data's noise: with a known load, what the load's time course leaves unexplained
     (``load_shape_noise_std``; ``courses`` (T, r) over the problem's frames, default the loads' own
-    course), raised by the square root of the number of nodes whose errors move together
+    course; ``series`` (F, 2N) default the measured rows, or those rows weighed and mixed as the identifier
+    sees them), raised by the square root of the number of nodes whose errors move together
     (``correlated_count``: correlated errors are fewer measurements); without a load, the white noise
     of the 4th temporal differences. Tracked displacement is an
     integral of velocity, so its error drifts smoothly and the 4th differences see little of it; and a
@@ -305,7 +307,8 @@ def displacement_noise_std(problem: StaticProblem, settings: WallSettings, cours
     """
     if settings.measurement_std is not None:
         return float(settings.measurement_std[0])
-    series = measured_rows(problem)[problem.frames]
+    if series is None:
+        series = measured_rows(problem)[problem.frames]
     rms = float(np.sqrt(np.mean(series**2))) or 1.0
     estimate = None
     if courses is None and problem.loads is not None:

@@ -186,7 +186,7 @@ class CycleIdentification:
 
 
 def identify_cycle(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, times_s: np.ndarray, phases,
-                   settings: dict, *, progress=None) -> CycleIdentification:
+                   settings: dict, *, along_wall_std_ratio: float = 1.0, progress=None) -> CycleIdentification:
     """Passive stiffness from the filling window, then active tension from the systolic window with that
     stiffness (``identify.active``). ``settings["wall_load"]`` "prescribed" fits the filling window with its
     contours' motion imposed (relative stiffness); the tensions always come from the free body.
@@ -196,6 +196,8 @@ def identify_cycle(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, t
     U : ndarray, shape (T, 2N), mm, relative to frame 0 (the mesh's geometry)
     pressure_kpa : ndarray (T,) or None (then ``phases.nominal_pressure`` loads the free body)
     phases : ``stages.phases.CyclePhases`` with a systole
+    along_wall_std_ratio : for the tensions (``identify.active``, ``identify.aperture``): 1 for phase-contrast
+        velocity or the true motion, an image tracker's from its reference frame
     """
     from elastomap.stages.identify.active import NoContraction, identify_contractility
     from elastomap.stages.phases import nominal_pressure
@@ -231,7 +233,7 @@ def identify_cycle(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, t
     try:
         contractility = identify_contractility(settings["method"], model, E_model, U[ed:es + 1] - U[ed],
                                                pressure[ed:es + 1] - pressure[ed], identifier_settings(settings),
-                                               progress=progress)
+                                               along_wall_std_ratio=along_wall_std_ratio, progress=progress)
     except NoContraction as error:
         warnings.append(f"no contractility map: {error}")
         return CycleIdentification(stiffness, None, None, "none", None, "nominal" if nominal else "study", tuple(warnings))
