@@ -21,8 +21,8 @@ from elastomap.pipeline.config import RUN_DEFAULTS
 from elastomap.pipeline.stage_steps import IDENTIFY_KEYS, load_mesh
 from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.identify import wall
-from elastomap.stages.identify.static import pressure_problem
-from elastomap.stages.identify.temporal_noise import whitened_problem
+from elastomap.stages.identify.static import load_course, measured_rows, pressure_problem
+from elastomap.stages.identify.temporal_noise import whitening_in_time
 from elastomap.stages.report import infarct_metrics, rasterize_elements
 
 
@@ -38,8 +38,11 @@ def filling_scores(run: Path, study: Path, method: str, whiten: bool, overrides:
     settings = {key: RUN_DEFAULTS[key] for key in IDENTIFY_KEYS} | {"method": method, "ls_residual": "output"} | (overrides or {})
     if whiten:
         model = ElasticModel.build(mesh, nu=settings["poisson"], density=wall.MYOCARDIUM_DENSITY_KG_MM3)
-        problem, M, _ = whitened_problem(pressure_problem(model, U, pressure))
-        U, pressure = problem.U, np.concatenate([pressure[:1], M @ pressure[problem.frames]])
+        problem = pressure_problem(model, U, pressure)
+        frames = problem.frames
+        M, _ = whitening_in_time(measured_rows(problem)[frames], load_course(problem), frames)
+        U, pressure = U.copy(), pressure.copy()
+        U[frames], pressure[frames] = M @ U[frames], M @ pressure[frames]
     E = wall.identify_wall(mesh, U, pressure, settings).E
     mask = np.load(run / "load" / "infarct_mask.npy")
     spacing = meta["pixel_spacing_mm"]

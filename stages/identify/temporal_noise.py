@@ -19,8 +19,6 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as la
 
-from elastomap.stages.identify.static import StaticProblem, load_course, measured_rows
-
 # With fewer residual dimensions per dof than this, (w, d) are not determined (two unknowns).
 MIN_RESIDUAL_FRAMES = 2
 EXACT_FIT = 1e-9  # a residual this small relative to the data is rounding, not tracking error
@@ -94,16 +92,3 @@ def whitening_in_time(series: np.ndarray, courses: np.ndarray, steps: np.ndarray
     share = drift * np.trace(walk) / (white * T + drift * np.trace(walk))
     return M, {"temporal_error": "white + random walk", "walk_share": round(float(share), 4)}
 
-
-def whitened_problem(problem: StaticProblem, courses: np.ndarray | None = None) -> tuple[StaticProblem, np.ndarray, dict]:
-    """The free body's problem with its frames mixed by ``whitening_in_time`` (U and loads alike), M (F, F)
-    over ``problem.frames`` and its record. ``courses`` (F, r) default the loads' own course. A problem with
-    no load (the prescribed boundary) has no course to read its error against and is returned as it is."""
-    frames = problem.frames
-    if problem.loads is None:
-        return problem, np.eye(len(frames)), {"temporal_error": "white (no load course)"}
-    courses = load_course(problem) if courses is None else courses
-    M, record = whitening_in_time(measured_rows(problem)[frames], courses, frames)
-    U, loads = problem.U.copy(), problem.loads.copy()
-    U[frames], loads[frames] = M @ problem.U[frames], M @ problem.loads[frames]
-    return StaticProblem(problem.model, U, loads=loads, frames=frames), M, record
