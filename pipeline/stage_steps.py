@@ -321,7 +321,7 @@ def _along_wall_std_ratio(ctx: RunContext, mesh) -> float:
     from elastomap.stages.fem.active import ring_center
     from elastomap.stages.identify.aperture import along_wall_std_ratio
 
-    return along_wall_std_ratio(ctx.sequence.magnitude[0], ctx.products["masks"][0], ring_center(mesh),
+    return along_wall_std_ratio(ctx.sequence.magnitude, ctx.products["masks"][0], ring_center(mesh),
                                 ctx.sequence.spacing_mm)
 
 

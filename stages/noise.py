@@ -1,4 +1,4 @@
-"""Measurement noise at a given SNR (SPEC section 8).
+"""Measurement noise: added at a given SNR (SPEC section 8), and read off a sequence.
 
 SNR (dB) of a channel = 20 log10(rms(signal) / rms(noise)), rms over the whole sequence.
 """
@@ -33,3 +33,10 @@ def add_noise(signal: np.ndarray, snr_db: float, kind: str, rng: np.random.Gener
     if kind == "poisson":
         return signal + sigma * (rng.poisson(1.0, signal.shape) - 1.0)
     raise ValueError(f"noise kind must be one of {NOISE_KINDS}, got {kind!r}")
+
+
+def image_noise(magnitude: np.ndarray, away: np.ndarray) -> float:
+    """Noise std of one frame: the median absolute difference of consecutive frames over ``away``
+    (H, W) bool (pixels far from the wall, background and pool), over 0.6745 sqrt 2."""
+    diff = np.abs(np.diff(np.asarray(magnitude, np.float64), axis=0))[:, away]
+    return float(np.median(diff)) / 0.6745 / np.sqrt(2.0) if diff.size else 0.0

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from elastomap.stages.noise import image_noise
 from elastomap.stages.track import Tracking
 from elastomap.stages.track_windows import tracking_velocity
 
@@ -119,13 +120,6 @@ def measured_area_change(masks: np.ndarray) -> np.ndarray:
         ratio = ndimage.uniform_filter1d(ndimage.median_filter(ratio, size=3, mode="nearest"), 3, mode="nearest")
         ratio = ratio / ratio[0]
     return ratio
-
-
-def image_noise(magnitude: np.ndarray, away: np.ndarray) -> float:
-    """Noise std of one frame: the median absolute difference of consecutive frames over ``away``
-    (H, W) bool (pixels far from the wall, background and pool), over 0.6745 sqrt 2."""
-    diff = np.abs(np.diff(np.asarray(magnitude, np.float64), axis=0))[:, away]
-    return float(np.median(diff)) / 0.6745 / np.sqrt(2.0) if diff.size else 0.0
 
 
 def crop_box(mask: np.ndarray, margin_px: int) -> tuple[slice, slice]:

@@ -3,8 +3,8 @@ uniform wall points across it, tags fill it in along it; and the per-node weight
 import numpy as np
 import pytest
 
-from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.fem.active import circumferential_directions
+from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.identify.active import identify_contractility
 from elastomap.stages.identify.aperture import along_wall_std_ratio, wall_frame_weights
 from elastomap.stages.phantom.cycle import simulate_cycle
@@ -15,22 +15,26 @@ from elastomap.stages.wall_settings import WallSettings
 CENTER = np.array([48.0, 48.0])  # mm, 1 mm pixels
 
 
-def ring_image(tags: bool, rng) -> tuple[np.ndarray, np.ndarray]:
+def ring_image(tags: bool, rng, noise: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Two frames (2, H, W) of a still ring (the wall 20-30 mm about CENTER) with fresh noise each, and its wall."""
     rows, cols = np.mgrid[:96, :96].astype(float)
     r = np.hypot(cols - CENTER[0], rows - CENTER[1])
     wall = (r >= 20) & (r <= 30)
     image = np.where(r < 20, 1.0, np.where(wall, 0.35, 0.1))
     if tags:
         image = image * (1 - 0.7 * np.cos(np.pi * cols / 7.0) ** 8) * (1 - 0.7 * np.cos(np.pi * rows / 7.0) ** 8)
-    return image + 0.02 * rng.standard_normal(image.shape), wall
+    return image + noise * rng.standard_normal((2,) + image.shape), wall
 
 
 def test_a_uniform_wall_is_seen_across_and_a_tagged_one_along_it_too():
     rng = np.random.default_rng(0)
     plain = along_wall_std_ratio(*ring_image(False, rng), CENTER, (1.0, 1.0))
     tagged = along_wall_std_ratio(*ring_image(True, rng), CENTER, (1.0, 1.0))
-    assert plain > 5 and tagged < 2, (plain, tagged)  # measured 6.7 and 1.6
-    assert along_wall_std_ratio(np.zeros((96, 96)), ring_image(False, rng)[1], CENTER, (1.0, 1.0)) == 1.0
+    noisier = along_wall_std_ratio(*ring_image(False, rng, noise=0.06), CENTER, (1.0, 1.0))
+    assert plain > 5 and tagged < 2, (plain, tagged)  # measured 7.2 and 1.6
+    # The noise's own gradients are no along-wall structure: they are taken off (3x the noise: 6.7; 4.7 if kept).
+    assert noisier > 0.85 * plain, (noisier, plain)
+    assert along_wall_std_ratio(np.zeros((2, 96, 96)), ring_image(False, rng)[1], CENTER, (1.0, 1.0)) == 1.0
 
 
 def test_the_weights_turn_a_node_displacement_into_its_across_and_scaled_along_parts():
@@ -61,5 +65,5 @@ def test_an_along_wall_tracking_error_is_kept_out_of_the_tensions_by_the_apertur
     infarct = motion.mesh.regions == 1
     scores = [roc_auc(-identify_contractility("npfsi", model, motion.E, U, rise, WallSettings(),
                                               along_wall_std_ratio=ratio).tension, infarct) for ratio in (1.0, 10.0)]
-    # measured 0.547 unweighted, 0.729 at a ratio of 10 (the phantoms' untagged walls read 4.5-11.6)
+    # measured 0.547 unweighted, 0.729 at a ratio of 10 (the cycle phantoms' untagged walls read 6.7-24.4)
     assert scores[1] > scores[0] + 0.1, scores

@@ -20,6 +20,7 @@ import scipy.sparse as sp
 from scipy import ndimage
 
 from elastomap.stages.fem.active import circumferential_directions
+from elastomap.stages.noise import image_noise
 
 # The gradients are taken after a blur of this scale (px): the interpolation's own, as the register tracker
 # samples its images (``track_register.PRE_BLUR_PX``), so pixel noise does not pose as along-wall structure.
@@ -27,30 +28,54 @@ GRADIENT_BLUR_PX = 0.7
 # Where the structure tensor is summed: the wall and its edges' partial volume, in mm (the register tracker's
 # image term looks as far, ``track_register``).
 EDGE_MM = 1.5
+# The noise is read this far from the wall (mm): background and pool, which hold no wall motion (the register
+# tracker's image term and field stop 2 mm out, ``track_register.RegisterSettings.margin_mm``).
+NOISE_AWAY_MM = 2.0
 # An along-wall std more than this many times the across-wall one carries no information the prior lacks
 # (contractility on the cycle phantoms: the same auc at 10 and 1000, ``docs/cycle.md``).
 MAX_RATIO = 100.0
 
 
-def along_wall_std_ratio(image: np.ndarray, wall: np.ndarray, center_xy_mm, spacing_mm) -> float:
-    """sqrt(J_across / J_along) >= 1 of ``image`` (H, W) over ``wall`` (H, W) bool and its edges, the wall's
-    frame about ``center_xy_mm`` (the ring's centre, mm; across = radial). 1 where the image holds no
-    gradient at all (nothing to prefer)."""
-    image = np.asarray(image, dtype=np.float64)
+def along_wall_std_ratio(magnitude: np.ndarray, wall: np.ndarray, center_xy_mm, spacing_mm) -> float:
+    """sqrt(J_across / J_along) >= 1 of the reference frame ``magnitude[0]`` over ``wall`` (H, W) bool and its
+    edges, in the wall's frame about ``center_xy_mm`` (the ring's centre, mm; across = radial). J is the
+    noise-free image's: the bound's structure tensor is the signal's, and pixel noise adds the same gradient
+    variance in every direction (its std from consecutive frames away from the wall, ``noise.image_noise``;
+    the gradient operator's gain on white noise from its impulse response), so it is taken off both parts.
+    1 where the image holds no gradient beyond its noise (nothing to prefer).
+
+    Parameters
+    ----------
+    magnitude : ndarray, shape (T, H, W) (T >= 2 for the noise; one frame: no noise taken off)
+    """
+    magnitude = np.asarray(magnitude, dtype=np.float64)
     wall = np.asarray(wall, dtype=bool)
     row_mm, col_mm = spacing_mm
-    region = ndimage.binary_dilation(wall, iterations=max(1, int(round(EDGE_MM / min(row_mm, col_mm)))))
-    blurred = ndimage.gaussian_filter(image, GRADIENT_BLUR_PX)
-    gy, gx = np.gradient(blurred, row_mm, col_mm)
+    pixel_mm = min(row_mm, col_mm)
+    region = ndimage.binary_dilation(wall, iterations=max(1, int(round(EDGE_MM / pixel_mm))))
+    gy, gx = _gradient(magnitude[0], spacing_mm)
     rows, cols = np.nonzero(region)
     points = np.column_stack([cols * col_mm, rows * row_mm])
     along = circumferential_directions(points, center_xy_mm)
     across = np.column_stack([along[:, 1], -along[:, 0]])
     g = np.column_stack([gx[rows, cols], gy[rows, cols]])
-    j_across, j_along = float(np.mean(np.sum(g * across, 1) ** 2)), float(np.mean(np.sum(g * along, 1) ** 2))
-    if not j_across + j_along > 0:
+    noise = 0.0
+    if len(magnitude) > 1:
+        away = ~ndimage.binary_dilation(wall, iterations=max(1, int(round(NOISE_AWAY_MM / pixel_mm))))
+        impulse = np.zeros((9, 9))
+        impulse[4, 4] = 1.0
+        iy, ix = _gradient(impulse, spacing_mm)
+        noise = image_noise(magnitude, away) ** 2 * 0.5 * float(np.sum(ix**2) + np.sum(iy**2))
+    j_across = float(np.mean(np.sum(g * across, 1) ** 2)) - noise
+    j_along = float(np.mean(np.sum(g * along, 1) ** 2)) - noise
+    if not j_across > 0:
         return 1.0
     return float(np.clip(np.sqrt(j_across / max(j_along, j_across / MAX_RATIO**2)), 1.0, MAX_RATIO))
+
+
+def _gradient(image: np.ndarray, spacing_mm) -> tuple[np.ndarray, np.ndarray]:
+    """(d/dy, d/dx) per mm of ``image`` after the GRADIENT_BLUR_PX blur."""
+    return np.gradient(ndimage.gaussian_filter(image, GRADIENT_BLUR_PX), *spacing_mm)
 
 
 def wall_frame_weights(nodes_mm: np.ndarray, center_xy_mm, ratio: float) -> sp.csr_matrix:
