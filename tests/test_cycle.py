@@ -192,7 +192,18 @@ def test_the_pipeline_maps_both_stiffness_and_contractility_of_a_beat(cycle_stud
     assert report["infarct_systolic_motion"]["auc"] > 0.9  # the model-free baseline: the akinetic infarct moves less
     record = json.loads((out / "identify" / "identify.json").read_text())
     assert record["frames"]["stiffness"] == phases["filling"] and record["frames"]["contractility"] == phases["systole"]
+    assert record["contractility"]["diagnostics"]["along_wall_std_ratio"] == 1.0  # the true motion: no aperture
     assert (out / "report" / "contractility.png").stat().st_size > 10_000
+
+
+def test_magnitude_only_tensions_weigh_the_along_wall_motion_by_the_images_aperture(cycle_study, tmp_path):
+    out = tmp_path / "out"
+    assert main(["run", str(cycle_study), "--out", str(out), "--tracker", "flow"]) == 0
+    diagnostics = json.loads((out / "identify" / "identify.json").read_text())["contractility"]["diagnostics"]
+    # measured: ratio 20.1 (an untagged wall), contractility auc 0.950 (0.543 before the aperture and the whitening)
+    assert diagnostics["along_wall_std_ratio"] > 5 and 0 <= diagnostics["walk_share"] <= 1
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["infarct_contractility"]["auc"] > 0.9
 
 
 def test_bad_cycle_keys_in_meta_json_are_refused_with_the_fix(cycle_study, tmp_path, capsys):
