@@ -200,7 +200,7 @@ def test_magnitude_only_tensions_weigh_the_along_wall_motion_by_the_images_apert
     out = tmp_path / "out"
     assert main(["run", str(cycle_study), "--out", str(out), "--tracker", "flow"]) == 0
     diagnostics = json.loads((out / "identify" / "identify.json").read_text())["contractility"]["diagnostics"]
-    # measured: ratio 20.1 (an untagged wall), contractility auc 0.950 (0.543 before the aperture and the whitening)
+    # measured: ratio 20.1 (an untagged wall), contractility auc 0.950 (0.613 at 3e34731, 0.543 whitened alone)
     assert diagnostics["along_wall_std_ratio"] > 5 and 0 <= diagnostics["walk_share"] <= 1
     report = json.loads((out / "report" / "report.json").read_text())
     assert report["infarct_contractility"]["auc"] > 0.9
