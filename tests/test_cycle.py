@@ -123,6 +123,9 @@ def test_a_drifting_tracking_error_is_read_as_a_random_walk_and_its_frames_white
     assert result.diagnostics["walk_share"] > 0.95
     # measured 0.103 (0.149 with the frames read as independent, seeds 0-2: 0.104-0.107 against 0.140-0.149)
     assert _relative_rms_error(result.tension, beat) < 0.12
+    # The tensions' uncertainty holds their error: +-2 std covers 88.5 % (seeds 0-3: 87.5-89.8 %; with the frames
+    # read as independent, at 3e34731, 37-65 %).
+    assert np.mean(np.abs(result.tension - beat.tension_kpa) < 2 * result.std) > 0.8
 
 
 def test_a_fit_far_outside_its_estimated_noise_is_identified_again_at_its_misfit(coarse_beat):
