@@ -128,6 +128,20 @@ def test_a_drifting_tracking_error_is_read_as_a_random_walk_and_its_frames_white
     assert np.mean(np.abs(result.tension - beat.tension_kpa) < 2 * result.std) > 0.8
 
 
+def test_a_muscle_only_pulls_the_tensions_are_kept_contractile(coarse_beat):
+    from elastomap.stages.identify.active import _contractile_solve
+
+    # a^T I a / 2 - rhs^T a: unbounded (4/3, -5/3); with a >= 0 the second is 0 and the first rhs_1 / I_11 (KKT)
+    np.testing.assert_allclose(_contractile_solve(np.array([[2.0, 1.0], [1.0, 2.0]]), np.array([1.0, -2.0])), [0.5, 0.0],
+                               atol=1e-9)
+    beat, motion = coarse_beat, coarse_beat.motion
+    model, window, rise = _systole(beat)
+    U = motion.U[window] + np.random.default_rng(1).normal(0, 0.3, motion.U[window].shape)
+    for method in ("ls", "npfsi", "fsdi"):
+        tension = identify_contractility(method, model, motion.E, U, rise, WallSettings()).tension
+        assert tension.min() >= 0 and np.median(tension[motion.mesh.regions == 0]) > 10, method
+
+
 def test_a_fit_far_outside_its_estimated_noise_is_identified_again_at_its_misfit(coarse_beat):
     beat, motion = coarse_beat, coarse_beat.motion
     model, window, rise = _systole(beat)

@@ -30,7 +30,8 @@ the frames are mixed so that they err independently (``temporal_noise``: an imag
 each frame, a velocity or sequence tracker accumulates its error along the path; read as independent, a
 random walk's frames repeat each other's error and the tensions fit it). The model stays linear: the mixed
 data are (M s)_k A a. A fit whose misfit exceeds twice the estimated noise is identified again at its misfit,
-as the stiffness is (``static.MISFIT_LIMIT``).
+as the stiffness is (``static.MISFIT_LIMIT``). A muscle only pulls: the tensions are kept >= 0 (each filter
+update projected, LS's solve bounded), as the moduli are kept within their bounds.
 """
 from __future__ import annotations
 
@@ -176,7 +177,7 @@ def _estimate(method, A, F, data: _WhitenedData, sigma, prior, a0, settings, pro
     if method == "ls":
         information = prior + r_inv * float(twitch @ twitch) * AtA
         rhs = prior @ a0 + r_inv * A.T @ (twitch @ data.y)
-        return _Estimate(la.cho_solve(la.cho_factor(information), rhs), information)
+        return _Estimate(_contractile_solve(information, rhs), information)
     gain = 1.0 - settings.error_weight / settings.gamma**2 if method == "npfsi" else 1.0
     tension, information = a0.copy(), prior.copy()
     for p in range(passes):
@@ -187,10 +188,24 @@ def _estimate(method, A, F, data: _WhitenedData, sigma, prior, a0, settings, pro
             except la.LinAlgError:
                 return _Estimate(tension, None, f"existence condition failed at frame {k + 1} (pass {p + 1})")
             innovation = data.y[k] - twitch[k] * (A @ tension)
-            tension = tension + la.cho_solve(factor, r_inv * twitch[k] * (A.T @ innovation))
+            tension = np.maximum(tension + la.cho_solve(factor, r_inv * twitch[k] * (A.T @ innovation)), 0.0)
             if progress is not None:
                 progress(p * len(twitch) + k + 1, passes * len(twitch))
     return _Estimate(tension, information)
+
+
+def _contractile_solve(information: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """argmin a^T I a / 2 - rhs^T a over a >= 0 (I positive definite): LS's tensions, a muscle only pulling.
+    The plain solve where it is contractile already; else bounded least squares on I's Cholesky factor,
+    |L^T a - L^-1 rhs|^2 (the same criterion up to a constant)."""
+    factor = la.cho_factor(information, lower=True)
+    tension = la.cho_solve(factor, rhs)
+    if np.all(tension >= 0):
+        return tension
+    from scipy.optimize import lsq_linear
+
+    L = np.tril(factor[0])
+    return lsq_linear(L.T, la.solve_triangular(L, rhs, lower=True), bounds=(0.0, np.inf)).x
 
 
 def equation_rows(problem: StaticProblem, E: np.ndarray) -> np.ndarray:
@@ -210,7 +225,7 @@ def _fsdi(rows, F, twitch, sigma, prior, a0, settings, passes, progress):
         for k in range(len(twitch)):
             Sigma = Sigma + (1.0 - settings.gamma**-2) * twitch[k] ** 2 * FtF
             residual = twitch[k] * (F @ tension) - rows[k]
-            tension = tension - la.cho_solve(la.cho_factor(Sigma), twitch[k] * (F.T @ residual))
+            tension = np.maximum(tension - la.cho_solve(la.cho_factor(Sigma), twitch[k] * (F.T @ residual)), 0.0)
             if progress is not None:
                 progress(p * len(twitch) + k + 1, passes * len(twitch))
     return tension
