@@ -119,9 +119,10 @@ def phantom_stack(out: Path, seed: int) -> bool:
     record = json.loads((result / "aha" / "aha.json").read_text())
     print(f"\nphantom stack (seed {seed}, exit {code}): segment, truth infarct fraction, found fraction, stiffness and "
           "contractility medians")
+    missing = lambda value: float("nan") if value is None else value  # noqa: E731 (a median of 0 is a median)
     for row in record["segments"]:
-        print(f"  {row['segment']:>2} {truth[str(row['segment'])]:5.2f} {row['infarct_fraction'] or 0:5.2f} "
-              f"{row['stiffness_median'] or float('nan'):8.1f} {row['contractility_median'] or float('nan'):8.2f}")
+        print(f"  {row['segment']:>2} {truth[str(row['segment'])]:5.2f} {missing(row['infarct_fraction']):5.2f} "
+              f"{missing(row['stiffness_median']):8.1f} {missing(row['contractility_median']):8.2f}")
     scar = [r for r in record["segments"] if truth[str(r["segment"])] >= 0.5]
     remote = [r for r in record["segments"] if truth[str(r["segment"])] == 0]
     stiff = min(r["stiffness_median"] for r in scar) > max(r["stiffness_median"] for r in remote)
