@@ -50,6 +50,8 @@ TORCH_MISSING = ("the register tracker needs torch and kornia: install the [torc
 
 
 PRE_BLUR_PX = 0.7
+# The edges' partial volume (mm beyond the wall) that the image term counts: the wall's signal mixes into it.
+PARTIAL_VOLUME_MM = 1.5
 
 
 @dataclass(frozen=True)
@@ -181,7 +183,7 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
         core = ndimage.binary_erosion(wall0)
         edges = core if core.any() else wall0
     else:
-        edges = ndimage.binary_dilation(wall0, iterations=max(1, int(round(1.5 / pixel_mm))))
+        edges = ndimage.binary_dilation(wall0, iterations=max(1, int(round(PARTIAL_VOLUME_MM / pixel_mm))))
     scale = float(np.percentile(magnitude, 99.5)) or 1.0
     noise = image_noise(magnitude[:, rows, cols], ~near[rows, cols]) / scale
     noise = max(noise, 1e-3)  # a noise-free rendering: the priors still need a finite data weight

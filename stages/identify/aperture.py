@@ -21,16 +21,12 @@ from scipy import ndimage
 
 from elastomap.stages.fem.active import circumferential_directions
 from elastomap.stages.noise import image_noise
+from elastomap.stages.track_register import PARTIAL_VOLUME_MM, PRE_BLUR_PX, RegisterSettings
 
-# The gradients are taken after a blur of this scale (px): the interpolation's own, as the register tracker
-# samples its images (``track_register.PRE_BLUR_PX``), so pixel noise does not pose as along-wall structure.
-GRADIENT_BLUR_PX = 0.7
-# Where the structure tensor is summed: the wall and its edges' partial volume, in mm (the register tracker's
-# image term looks as far, ``track_register``).
-EDGE_MM = 1.5
-# The noise is read this far from the wall (mm): background and pool, which hold no wall motion (the register
-# tracker's image term and field stop 2 mm out, ``track_register.RegisterSettings.margin_mm``).
-NOISE_AWAY_MM = 2.0
+# As the register tracker sees the images: gradients after its blur (the interpolation's scale, so pixel noise does
+# not pose as along-wall structure), over the wall and the partial volume its image term counts, the noise read
+# beyond the margin where its field stops (background and pool).
+NOISE_AWAY_MM = RegisterSettings().margin_mm
 # An along-wall std more than this many times the across-wall one carries no information the prior lacks
 # (contractility on the cycle phantoms: the same auc at 10 and 1000, ``docs/cycle.md``).
 MAX_RATIO = 100.0
@@ -52,7 +48,7 @@ def along_wall_std_ratio(magnitude: np.ndarray, wall: np.ndarray, center_xy_mm, 
     wall = np.asarray(wall, dtype=bool)
     row_mm, col_mm = spacing_mm
     pixel_mm = min(row_mm, col_mm)
-    region = ndimage.binary_dilation(wall, iterations=max(1, int(round(EDGE_MM / pixel_mm))))
+    region = ndimage.binary_dilation(wall, iterations=max(1, int(round(PARTIAL_VOLUME_MM / pixel_mm))))
     gy, gx = _gradient(magnitude[0], spacing_mm)
     rows, cols = np.nonzero(region)
     points = np.column_stack([cols * col_mm, rows * row_mm])
@@ -74,8 +70,8 @@ def along_wall_std_ratio(magnitude: np.ndarray, wall: np.ndarray, center_xy_mm, 
 
 
 def _gradient(image: np.ndarray, spacing_mm) -> tuple[np.ndarray, np.ndarray]:
-    """(d/dy, d/dx) per mm of ``image`` after the GRADIENT_BLUR_PX blur."""
-    return np.gradient(ndimage.gaussian_filter(image, GRADIENT_BLUR_PX), *spacing_mm)
+    """(d/dy, d/dx) per mm of ``image`` after the register tracker's blur (``PRE_BLUR_PX``)."""
+    return np.gradient(ndimage.gaussian_filter(image, PRE_BLUR_PX), *spacing_mm)
 
 
 def wall_frame_weights(nodes_mm: np.ndarray, center_xy_mm, ratio: float) -> sp.csr_matrix:
