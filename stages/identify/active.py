@@ -105,7 +105,8 @@ def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: n
     solver = StaticModel(problem, E)
     F = active_tension_matrix(mesh)
     A = solver.solve(F.toarray())  # (n_dofs, Ne): the free body's response to each element's unit tension
-    y = measured_rows(problem) - dp[:, None] * solver.solve(unit_pressure)[None, :]  # the active part, (T, n_dofs)
+    measured = measured_rows(problem)
+    y = measured - dp[:, None] * solver.solve(unit_pressure)[None, :]  # the active part, (T, n_dofs)
     w = A.sum(axis=1)
     projection = y @ w / (w @ w)
     if not projection[-1] > 0:
@@ -114,7 +115,6 @@ def identify_contractility(method: str, model: ElasticModel, E: np.ndarray, U: n
     twitch = projection / projection[-1]
     frames = np.arange(1, len(U))
     a_bar = float(twitch[frames] @ projection[frames] / (twitch[frames] @ twitch[frames]))
-    measured = measured_rows(problem)
     if along_wall_std_ratio != 1.0 and method != "fsdi":
         # Each node's displacement in the wall's frame, the along-wall part scaled to the across-wall part's error.
         weights = wall_frame_weights(mesh.nodes, ring_center(mesh), along_wall_std_ratio)
