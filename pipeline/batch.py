@@ -318,8 +318,9 @@ def summary_line(rows: list[dict], table: Path, others: str) -> str:
 def run_tasks(tasks: list[Task], settings: dict, *, workers: int | None, scheduler: str | None, log,
               threads_per_worker: int, verbose: bool) -> list[dict]:
     """The tasks on a local Dask cluster (``workers`` processes) or an existing ``scheduler``'s workers;
-    the rows in task order, each task isolated (a lost worker fails its task only)."""
-    from distributed import Client, as_completed
+    the rows in task order, each task isolated (a lost worker fails its task only). Slices of a stack take
+    their ED and ES from the stack's volume curve (``stack_phase_settings``)."""
+    from distributed import Client
 
     cluster = None
     if scheduler is None:
@@ -330,7 +331,6 @@ def run_tasks(tasks: list[Task], settings: dict, *, workers: int | None, schedul
             client = Client(scheduler)
         except OSError as error:
             raise RuntimeError(f"cannot reach the Dask scheduler at {scheduler}: {error}") from None
-    rows: list = [None] * len(tasks)
     try:
         info = client.scheduler_info()
         log(f"{len(tasks)} task{'s' * (len(tasks) != 1)} on {len(info['workers'])} worker(s) of "
@@ -338,21 +338,94 @@ def run_tasks(tasks: list[Task], settings: dict, *, workers: int | None, schedul
             f"{describe_thread_limits(client.run(worker_thread_environment))}")
         if "dashboard" in info.get("services", {}):
             log(f"dashboard: {client.dashboard_link}")
-        futures = {client.submit(run_task, task, settings, pure=False): index for index, task in enumerate(tasks)}
-        for done, future in enumerate(as_completed(futures), start=1):
-            index = futures[future]
-            try:
-                rows[index] = future.result()
-            except Exception as error:  # a lost worker (KilledWorker) fails its task only
-                rows[index] = lost_task_row(tasks[index], settings, error)
-            log(progress_line(done, len(tasks), tasks[index], rows[index]))
-            if verbose:
-                log(f"         {rows[index]['out']}: recomputed {rows[index]['ran'] or 'nothing'}")
+        task_settings = stack_phase_settings(client, tasks, settings, log)
+        return run_on(client, tasks, task_settings, log=log, verbose=verbose)
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def run_on(client, tasks: list[Task], task_settings: list[dict], *, log, verbose: bool = False) -> list[dict]:
+    """Each task with its settings on ``client``'s workers; the rows in task order, a line logged per task."""
+    from distributed import as_completed
+
+    rows: list = [None] * len(tasks)
+    futures = {client.submit(run_task, task, own, pure=False): index
+               for index, (task, own) in enumerate(zip(tasks, task_settings))}
+    for done, future in enumerate(as_completed(futures), start=1):
+        index = futures[future]
+        try:
+            rows[index] = future.result()
+        except Exception as error:  # a lost worker (KilledWorker) fails its task only
+            rows[index] = lost_task_row(tasks[index], task_settings[index], error)
+        log(progress_line(done, len(tasks), tasks[index], rows[index]))
+        if verbose:
+            log(f"         {rows[index]['out']}: recomputed {rows[index]['ran'] or 'nothing'}")
     return rows
+
+
+def stack_phase_settings(client, tasks: list[Task], settings: dict, log) -> list[dict]:
+    """Each task's settings: a stack's slices with the ED and ES of the stack's volume curve.
+
+    ED and ES are events of the whole heart; a slice's own cavity area finds them poorly where the cavity is
+    small (apex) or the valve plane moves through it (base). So the slices of each stack (tasks with a slice
+    index) are first segmented, their cavity areas summed (``stages.phases.stack_phases``) and the ED and ES
+    that the user did not give set for every slice of it. The first pass runs with the frames of the slice's
+    last run (its ``run.toml``), so that a rerun reuses its segmentation; a fresh run segments each slice
+    twice (the frames are part of the segment stage's key). A stack with one slice, a run that stops at
+    ``load`` or a stack whose summed area shows no systole keeps each slice's own detection."""
+    task_settings = [settings] * len(tasks)
+    given = {key: settings[key] for key in ("ed_frame", "es_frame") if settings[key] is not None}
+    stacks: dict[str, list[int]] = {}
+    for index, task in enumerate(tasks):
+        if task.slice is not None:
+            stacks.setdefault(task.name, []).append(index)
+    stacks = {name: members for name, members in stacks.items() if len(members) > 1}
+    if len(given) == 2 or not stacks or settings["until"] == "load":
+        return task_settings
+    members = [index for indices in stacks.values() for index in indices]
+    log(f"segmenting the {len(members)} slices first: the stack's ED and ES from its summed cavity area")
+    first = run_on(client, [tasks[k] for k in members],
+                   [{**settings, **_last_phases(tasks[k]), **given, "until": "segment"} for k in members], log=lambda line: None)
+    ok = {index for index, row in zip(members, first) if row["status"] == "ok"}
+    for name, indices in stacks.items():
+        phases = _stack_phases([tasks[k] for k in indices if k in ok], given)
+        if phases is None:
+            log(f"{name}: no systole in the summed cavity area of its slices; each slice finds its own phases")
+            continue
+        log(f"{name}: ED {phases.ed}, ES {phases.es} from the summed cavity area of {len(ok & set(indices))} slices")
+        for k in indices:
+            task_settings[k] = {**settings, "ed_frame": phases.ed, "es_frame": phases.es}
+    return task_settings
+
+
+def _last_phases(task: Task) -> dict:
+    """The ED / ES frames that the task's last run was given (its ``run.toml``), {} when none."""
+    import tomllib
+
+    try:
+        run = tomllib.loads((Path(task.out) / "run.toml").read_text()).get("run", {})
+    except (OSError, tomllib.TOMLDecodeError):
+        return {}
+    return {key: run[key] for key in ("ed_frame", "es_frame") if isinstance(run.get(key), int)}
+
+
+def _stack_phases(tasks: list[Task], given: dict):
+    """The phases of the slices' summed cavity area (``segment/phases.json``), None without a systole."""
+    from elastomap.stages.phases import stack_phases
+
+    if not tasks:
+        return None
+    areas = [json.loads((Path(task.out) / "segment" / "phases.json").read_text())["cavity_area_mm2"] for task in tasks]
+    times = [json.loads((Path(task.out) / "load" / "study.json").read_text())["frame_times_s"] for task in tasks]
+    frames = max({len(t) for t in times}, key=[len(t) for t in times].count)  # the stack's frame count
+    times_s = np.median([t for t in times if len(t) == frames], axis=0)
+    try:
+        phases = stack_phases(areas, times_s, **given)
+    except ValueError:
+        return None
+    return phases if phases.has_systole else None
 
 
 def lost_task_row(task: Task, settings: dict, error: BaseException) -> dict:

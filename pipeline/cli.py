@@ -77,6 +77,11 @@ def add_run_settings(parser: argparse.ArgumentParser, *, with_range: bool = True
                         help="DICOM / NIfTI input: an infarct label volume (nonzero = scar) in the scanner's "
                         "coordinates, e.g. drawn on the late-gadolinium series; scores the maps and outlines the "
                         "scar's segments on the bull's-eye")
+    parser.add_argument("--ed-frame", type=int, metavar="K",
+                        help="end-diastole's frame, 0-based (default: meta.json's, else the largest cavity; a stack "
+                        "run: from the summed cavity area of its slices)")
+    parser.add_argument("--es-frame", type=int, metavar="K",
+                        help="end-systole's frame, 0-based (default: meta.json's, else the smallest cavity)")
     if with_range:
         parser.add_argument("--until", choices=STAGE_NAMES, help="stop after this stage (default report)")
         parser.add_argument("--from", dest="from_stage", choices=STAGE_NAMES,

@@ -65,6 +65,10 @@ RUN_DEFAULTS: dict = {
     "series": None,
     "frame_interval_s": None,
     "infarct_mask": None,
+    # The cardiac phases, frame indices 0-based: override meta.json's ed_frame / es_frame and the detection from the
+    # cavity area (a DICOM or NIfTI study has no meta.json; a stack's runs take them from the stack's volume curve).
+    "ed_frame": None,
+    "es_frame": None,
     # Overrides of the segmenter's settings (stages.segment.SegmentSettings), from a [segment] table.
     "segment": {},
 }
@@ -80,6 +84,8 @@ UNSET_MEANS = {
     "series": "the folder's magnitude series",
     "frame_interval_s": "read from the trigger times or the NIfTI header",
     "infarct_mask": "none (a study folder's infarct_mask.png)",
+    "ed_frame": "meta.json's, else detected (a stack: from the summed cavity area of its slices)",
+    "es_frame": "meta.json's, else detected (a stack: from the summed cavity area of its slices)",
 }
 
 # Keys whose name in a settings file differs from the settings key (``from`` is a Python keyword).
@@ -176,6 +182,14 @@ def _slice_index(key, value, source):
     return value
 
 
+def _frame_index(key, value, source):
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _type_error(key, "an integer (a frame index, 0-based)", value, source)
+    if value < 0:
+        raise ValueError(f"{key} in {source} must be a frame index >= 0, got {value!r}")
+    return value
+
+
 def _path(key, value, source):
     # Absolute where it was given: a batch worker may run in another folder.
     if not isinstance(value, str) or not value.strip():
@@ -260,6 +274,8 @@ _CHECKS = {
     "series": _optional(_series),
     "frame_interval_s": _optional(_number(lambda v: v > 0, "a positive frame interval in s")),
     "infarct_mask": _optional(_path),
+    "ed_frame": _optional(_frame_index),
+    "es_frame": _optional(_frame_index),
     "segment": _segment_overrides,
 }
 

@@ -130,7 +130,8 @@ def _segmenter(ctx: RunContext) -> SegmentSettings:
 
 
 def _segment_settings(ctx: RunContext) -> dict:
-    return {**asdict(_segmenter(ctx)), "use_mask": ctx.settings["use_mask"], "lv_center": ctx.settings["lv_center"]}
+    return {**asdict(_segmenter(ctx)), "use_mask": ctx.settings["use_mask"], "lv_center": ctx.settings["lv_center"],
+            "ed_frame": ctx.settings["ed_frame"], "es_frame": ctx.settings["es_frame"]}
 
 
 # The segment folder's layout: 2 added phases.json. A folder of an older layout has another key, so a run
@@ -140,7 +141,13 @@ SEGMENT_LAYOUT = 2
 
 def _segment_key(ctx: RunContext) -> str:
     return fingerprint("segment", ctx.keys["load"], asdict(_segmenter(ctx)), ctx.settings["use_mask"], ctx.settings["lv_center"],
-                       SEGMENT_LAYOUT)
+                       SEGMENT_LAYOUT, *_given_phases(ctx))
+
+
+def _given_phases(ctx: RunContext) -> list:
+    """The run's ED / ES settings that are given, as a key's part (none given: the key of a run before them)."""
+    given = {key: ctx.settings[key] for key in ("ed_frame", "es_frame") if ctx.settings[key] is not None}
+    return [given] if given else []
 
 
 def _segment_compute(ctx: RunContext, folder: Path) -> dict:
@@ -181,10 +188,12 @@ def _phases(ctx: RunContext, masks: np.ndarray):
     from elastomap.pipeline.sequence import StudyError
     from elastomap.stages.phases import cavity_areas, detect_phases
 
-    hints = ctx.sequence.cycle or {}
+    hints, given_by = dict(ctx.sequence.cycle or {}), "meta.json"
+    for given in _given_phases(ctx):  # the run's own frames (--ed-frame / --es-frame, a stack's volume curve) first
+        hints, given_by = {**hints, **given}, "the run's settings"
     try:
         return detect_phases(cavity_areas(masks, ctx.sequence.spacing_mm), ctx.sequence.times, phase=hints.get("phase"),
-                             ed_frame=hints.get("ed_frame"), es_frame=hints.get("es_frame"))
+                             ed_frame=hints.get("ed_frame"), es_frame=hints.get("es_frame"), given_by=given_by)
     except ValueError as error:
         raise StudyError(f"segment: {error}") from None
 

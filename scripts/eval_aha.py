@@ -2,7 +2,7 @@
 12-slice stack's time, and a phantom stack whose infarct lies in known segments.
 
     python scripts/eval_aha.py [--seeds 20 21 22 23 24 25] [--stack-seeds 30 31 32] [--no-patients]
-                               [--no-phantom-stack] [--out DIR]
+                               [--magnitude-stack-seeds 3] [--no-phantom-stack] [--out DIR]
 
 1. Phantoms: frame 0 of ``--realistic`` renders (25 dB), whose RV is drawn against the septum over 120-240
    degrees (``stages.phantom.render.surroundings``, tapering to its ends); printed: the RV arc's two ends
@@ -17,7 +17,8 @@
 4. Phantom stacks: ``elastomap phantom --stack 6 --seed S`` (base to apex, infarct at 45 +- 40 degrees; phase
    contrast DICOM) run with its ``--infarct-mask``: the segments the infarct covers for the most part
    (truth/segments.json) must have the highest stiffness medians and the lowest contractility medians of
-   all segments the infarct does not touch.
+   all segments the infarct does not touch. ``--magnitude-stack-seeds``: the same stacks' magnitude NIfTI,
+   tracked by ``flow``. Each stack's slices also print their stiffness and contractility auc.
 """
 from __future__ import annotations
 
@@ -108,17 +109,29 @@ def stack_time(name: str, out: Path) -> bool:
     return seconds <= 120
 
 
-def phantom_stack(out: Path, seed: int) -> bool:
+def phantom_stack(out: Path, seed: int, *, magnitude: bool = False) -> bool:
+    import csv
+
     from elastomap.pipeline.cli import main
 
-    study, result = out / f"phantom_stack_{seed}", out / f"phantom_stack_{seed}_result"
+    kind = "magnitude_stack" if magnitude else "phantom_stack"
+    study, result = out / f"phantom_stack_{seed}", out / f"{kind}_{seed}_result"
     assert main(["phantom", str(study), "--stack", "6", "--seed", str(seed), "--force"]) == 0
-    code = main(["run", str(study / "dicom"), "--all-slices", "--infarct-mask", str(study / "infarct_mask.nii.gz"),
+    series = study / ("cine.nii.gz" if magnitude else "dicom")
+    code = main(["run", str(series), "--all-slices", "--infarct-mask", str(study / "infarct_mask.nii.gz"),
                  "--out", str(result), "--workers", "2", "-q"])
     truth = json.loads((study / "truth" / "segments.json").read_text())["infarct_fraction"]
     record = json.loads((result / "aha" / "aha.json").read_text())
-    print(f"\nphantom stack (seed {seed}, exit {code}): segment, truth infarct fraction, found fraction, stiffness and "
-          "contractility medians")
+    with open(result / "slices.csv", newline="") as handle:
+        slices = list(csv.DictReader(handle))
+    number = lambda text: float(text) if text else float("nan")  # noqa: E731
+    print(f"\n{kind.replace('_', ' ')} (seed {seed}, {series.name}, exit {code}): per slice (base to apex) the stiffness "
+          "and contractility auc")
+    levels = {s["slice"]: s["level"] for s in record["slices"]}  # "slice-KK"
+    for row in slices:
+        level = levels.get("slice-%02d" % int(row["slice"]), row["status"])
+        print(f"  slice {row['slice']} {level:>7}: {number(row['auc']):.3f} {number(row['contractility_auc']):.3f}")
+    print("  segment, truth infarct fraction, found fraction, stiffness and contractility medians")
     missing = lambda value: float("nan") if value is None else value  # noqa: E731 (a median of 0 is a median)
     for row in record["segments"]:
         print(f"  {row['segment']:>2} {truth[str(row['segment'])]:5.2f} {missing(row['infarct_fraction']):5.2f} "
@@ -139,6 +152,8 @@ def main() -> int:
     parser.add_argument("--no-patients", action="store_true", help="skip the patients' stacks and the timing")
     parser.add_argument("--no-phantom-stack", action="store_true")
     parser.add_argument("--stack-seeds", type=int, nargs="+", default=[30, 31, 32])
+    parser.add_argument("--magnitude-stack-seeds", type=int, nargs="*", default=[],
+                        help="also run these stacks' magnitude NIfTI (the flow tracker, no velocity)")
     parser.add_argument("--out", default="/tmp/elastomap_eval_aha")
     args = parser.parse_args()
     out = Path(args.out)
@@ -150,6 +165,8 @@ def main() -> int:
     if not args.no_phantom_stack:
         for seed in args.stack_seeds:
             results[f"phantom_stack_seed_{seed}"] = phantom_stack(out, seed)
+        for seed in args.magnitude_stack_seeds:
+            results[f"magnitude_stack_seed_{seed}"] = phantom_stack(out, seed, magnitude=True)
     print(json.dumps({"targets_met": results}))
     return 0 if all(results.values()) else 1
 

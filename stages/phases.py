@@ -26,6 +26,11 @@ RELAXATION_S = 0.16
 # below a few per cent.
 MIN_AREA_CHANGE = 0.05
 PHASES = ("filling", "cycle")
+# ES is the aortic valve's closing: the end of ejection, the first frame of the smallest cavity, which
+# isovolumic relaxation then holds for 70-90 ms (2-3 frames of a 30 ms cine). During ejection the cavity
+# shrinks by 4-6 % of its end-diastolic area a frame (a third to a half of it over 8-10 frames), so a frame
+# within 1 % of the smallest area lies on that plateau, not on the ejection's slope.
+END_SYSTOLE_PLATEAU = 0.01
 END_SYSTOLE_S = 0.30  # ejection ends about 300 ms after the R wave at 70 beats per minute
 # Wiggers-like cavity pressure of a beat of CYCLE_DURATION_S (time s, pressure kPa): ED, end of isovolumic
 # contraction (the aortic diastolic pressure, 80 mmHg), peak ejection (120 mmHg), ES, end of isovolumic
@@ -98,12 +103,13 @@ def cavity_areas(myocardium: np.ndarray, spacing_mm) -> np.ndarray:
 
 
 def detect_phases(cavity_area_mm2: np.ndarray, times_s: np.ndarray, *, ed_frame: int | None = None,
-                  es_frame: int | None = None, phase: str | None = None) -> CyclePhases:
+                  es_frame: int | None = None, phase: str | None = None, given_by: str = "meta.json") -> CyclePhases:
     """ED, ES and the two windows from the cavity area (T,) mm^2 at ``times_s`` (T,) s.
 
-    ``ed_frame`` / ``es_frame`` (from meta.json) override the detection; ``phase`` "filling" declares a
-    filling-only sequence (the whole sequence, frame 0 the reference), "cycle" one that holds a systole.
-    Raises ValueError for frames out of range or a declared cycle without a systole to find.
+    ``ed_frame`` / ``es_frame`` override the detection; ``given_by`` says where they come from (meta.json, the
+    run's settings, the stack's volume curve), in the messages and as ``source`` when both are given; ``phase``
+    "filling" declares a filling-only sequence (the whole sequence, frame 0 the reference), "cycle" one that holds
+    a systole. Raises ValueError for frames out of range or a declared cycle without a systole to find.
     """
     area = np.asarray(cavity_area_mm2, dtype=np.float64)
     times = np.asarray(times_s, dtype=np.float64)
@@ -114,7 +120,7 @@ def detect_phases(cavity_area_mm2: np.ndarray, times_s: np.ndarray, *, ed_frame:
         raise ValueError(f'meta.json "phase" must be one of {", ".join(PHASES)}, got {phase!r}')
     for name, frame in (("ed_frame", ed_frame), ("es_frame", es_frame)):
         if frame is not None and not 0 <= frame < T:
-            raise ValueError(f"meta.json {name} is {frame}, outside the sequence's frames 0..{T - 1}")
+            raise ValueError(f"{given_by} {name} is {frame}, outside the sequence's frames 0..{T - 1}")
     if phase == "filling":
         return CyclePhases(area, T - 1, None, None, (0, T - 1), "meta.json")
     given = ed_frame is not None and es_frame is not None
@@ -125,6 +131,8 @@ def detect_phases(cavity_area_mm2: np.ndarray, times_s: np.ndarray, *, ed_frame:
         steady[1:-1] = np.median(np.stack([area[:-2], area[1:-1], area[2:]]), axis=0)
         steady[1:-1] = 0.25 * steady[:-2] + 0.5 * steady[1:-1] + 0.25 * steady[2:]
     es = int(es_frame) if es_frame is not None else int(np.argmin(steady))
+    if es_frame is None:  # the plateau's first frame (END_SYSTOLE_PLATEAU)
+        es = int(np.flatnonzero(steady[: es + 1] <= (1 + END_SYSTOLE_PLATEAU) * steady[es])[0])
     if ed_frame is not None:
         ed = int(ed_frame)
     else:
@@ -139,7 +147,7 @@ def detect_phases(cavity_area_mm2: np.ndarray, times_s: np.ndarray, *, ed_frame:
         if phase == "cycle" or given:
             raise ValueError(f"no systole found: the cavity area falls by {100 * max(change, 0):.1f} % from ED (frame {ed}) "
                              f"to ES (frame {es}); a contraction shrinks it by at least {100 * MIN_AREA_CHANGE:.0f} %. "
-                             "Check the segmentation (segment/segment.png) or the ed_frame / es_frame of meta.json")
+                             f"Check the segmentation (segment/segment.png) or the ed_frame / es_frame of {given_by}")
         return CyclePhases(area, int(np.argmax(area)), None, None, (0, T - 1), "filling only")
     if given and change < MIN_AREA_CHANGE:
         warnings.append(f"the cavity area changes by only {100 * change:.1f} % between the given ED and ES frames")
@@ -150,7 +158,26 @@ def detect_phases(cavity_area_mm2: np.ndarray, times_s: np.ndarray, *, ed_frame:
     else:
         warnings.append(f"fewer than 2 frames after relaxation ({1000 * RELAXATION_S:.0f} ms after ES, frame {es}): "
                         "no filling window, so no passive stiffness of its own")
-    return CyclePhases(area, ed, es, (ed, es), filling, "meta.json" if given else "cavity area", tuple(warnings))
+    return CyclePhases(area, ed, es, (ed, es), filling, given_by if given else "cavity area", tuple(warnings))
+
+
+def stack_phases(cavity_areas_mm2, times_s: np.ndarray, *, ed_frame: int | None = None,
+                 es_frame: int | None = None) -> CyclePhases:
+    """ED and ES of a short-axis stack from its volume curve: the slices' cavity areas (each (T,) mm^2) summed.
+
+    ED and ES are events of the whole ventricle (the mitral valve closes, the aortic valve closes), the same for
+    every slice of one ECG-triggered acquisition; a small apical cavity's own area curve is a few pixels' worth and
+    its slip can move its minimum by frames, while the summed area is the volume curve (over the slice spacing)
+    that the large slices dominate. Slices whose frame count differs from ``times_s``'s are left out. Returns
+    ``detect_phases`` of the sum, with the ``ed_frame`` / ``es_frame`` the user gave (``source`` "cavity area";
+    "filling only" when the stack holds no systole).
+    """
+    times = np.asarray(times_s, dtype=np.float64)
+    curves = [np.asarray(a, dtype=np.float64) for a in cavity_areas_mm2]
+    curves = [a for a in curves if a.shape == times.shape]
+    if not curves:
+        raise ValueError(f"no slice's cavity area has the stack's {len(times)} frames")
+    return detect_phases(np.sum(curves, axis=0), times, ed_frame=ed_frame, es_frame=es_frame, given_by="the run's settings")
 
 
 

@@ -238,3 +238,41 @@ def test_workers_start_with_the_allocator_settings_that_keep_numpy_temporaries_o
         environments = client.run(lambda: {name: os.environ.get(name) for name in WORKER_MALLOC})
         # Dask's own MALLOC_TRIM_THRESHOLD_=65536 would freeze glibc's mmap threshold at 128 KiB.
         assert all(env == WORKER_MALLOC for env in environments.values()), environments
+
+
+@pytest.mark.slow
+def test_a_stacks_slices_take_ed_and_es_from_the_summed_cavity_area_and_a_rerun_reuses_them(tmp_path, cluster):
+    """Three slices of one beat, in the last one frames 3-5 showing the end-systolic image (its own area curve
+    puts ES there): every slice's phases are the stack's, and a second run reuses every slice's segmentation."""
+    import nibabel as nib
+    import numpy as np
+
+    from elastomap.pipeline.batch import run_stack
+
+    make_phantom(tmp_path / "beat", size=72, spacing=1.4, cycle=True, seed=4)
+    frames = np.stack([iio.imread(f) for f in sorted((tmp_path / "beat" / "magnitude").glob("*.png"))], axis=-1)
+    truth = json.loads((tmp_path / "beat" / "truth" / "phases.json").read_text())
+    slipped = frames.copy()
+    slipped[..., 3:6] = frames[..., truth["es"], None]
+    volume = np.stack([frames, frames, slipped], axis=2).transpose(1, 0, 2, 3).astype(np.float32)
+    image = nib.Nifti1Image(volume, np.diag([1.4, 1.4, 8.0, 1.0]))
+    image.header.set_xyzt_units("mm", "sec")
+    image.header["pixdim"][4] = 0.034
+    nib.save(image, tmp_path / "stack.nii.gz")
+    out, lines = tmp_path / "out", []
+    rows = run_stack(tmp_path / "stack.nii.gz", out, scheduler=cluster.scheduler_address, settings={"until": "segment"},
+                     log=lines.append)
+    assert [row["status"] for row in rows] == ["ok"] * 3
+    found = [json.loads((out / f"slice-{k:02d}" / "segment" / "phases.json").read_text()) for k in range(3)]
+    from elastomap.stages.phases import detect_phases
+
+    times = 0.034 * np.arange(25)
+    clean = detect_phases(np.array(found[0]["cavity_area_mm2"]), times)  # what a slice of its own finds
+    assert abs(clean.es - truth["es"]) <= 1 and clean.ed == truth["ed"]
+    assert [(p["ed"], p["es"]) for p in found] == [(clean.ed, clean.es)] * 3
+    assert all(p["source"] == "the run's settings" for p in found)
+    assert any(f"ED {clean.ed}, ES {clean.es} from the summed cavity area of 3 slices" in line for line in lines)
+    assert detect_phases(np.array(found[2]["cavity_area_mm2"]), times).es == 4  # the slipped slice alone
+    again = run_stack(tmp_path / "stack.nii.gz", out, scheduler=cluster.scheduler_address, settings={"until": "segment"},
+                      log=None)
+    assert [row["ran"] for row in again] == [""] * 3

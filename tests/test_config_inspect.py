@@ -26,7 +26,7 @@ def test_every_kind_of_value_round_trips_exactly(tmp_path):
                     prior_std=1e-5, gamma=1.5, process_std=0.01, passes=3, bounds=[0.1, 1e20],
                     until="identify", from_stage="mesh", force=True, slice=3, slice_location_mm=-42.5, venc=1500.0,
                     series="1.2.840.113619.2.5", frame_interval_s=0.0375, lv_center=[128.0, 140.5],
-                    infarct_mask=str(tmp_path / "scar.nii.gz"))
+                    infarct_mask=str(tmp_path / "scar.nii.gz"), ed_frame=0, es_frame=9)
     text = dump_toml(settings)
     assert "\nfrom = \"mesh\"" in text and "[run]" in text
     assert load_config(write(tmp_path, text)) == settings

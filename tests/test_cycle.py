@@ -237,6 +237,18 @@ def test_bad_cycle_keys_in_meta_json_are_refused_with_the_fix(cycle_study, tmp_p
     assert 'phase must be "filling"' in capsys.readouterr().err
 
 
+def test_the_run_s_ed_and_es_frames_override_the_detection_and_are_checked(cycle_study, tmp_path, capsys):
+    """--ed-frame / --es-frame: a DICOM or NIfTI study has no meta.json to give them (a stack run sets them)."""
+    out = tmp_path / "given"
+    assert main(["run", str(cycle_study), "--out", str(out), "--until", "segment", "--ed-frame", "1", "--es-frame", "7", "-q"]) == 0
+    phases = json.loads((out / "segment" / "phases.json").read_text())
+    assert (phases["ed"], phases["es"], phases["systole"], phases["source"]) == (1, 7, [1, 7], "the run's settings")
+    assert "es_frame = 7" in (out / "run.toml").read_text()
+    assert main(["run", str(cycle_study), "--out", str(tmp_path / "bad"), "--until", "segment", "--es-frame", "40"]) == 2
+    assert "the run's settings es_frame is 40, outside the sequence's frames 0..24" in capsys.readouterr().err
+    assert main(["run", str(cycle_study), "--out", str(tmp_path / "bad"), "--es-frame", "-1"]) == 2
+
+
 def test_a_failed_stiffness_leaves_the_contractility_to_the_prior_modulus_and_says_so(coarse_beat, monkeypatch):
     import elastomap.stages.identify.wall as wall
     from elastomap.stages.identify.settings import IdentificationResult

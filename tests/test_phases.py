@@ -8,6 +8,7 @@ from elastomap.stages.phases import (
     cavity_areas,
     detect_phases,
     nominal_pressure,
+    stack_phases,
     wiggers_pressure,
 )
 
@@ -49,6 +50,16 @@ def test_one_frame_of_segmentation_slip_is_not_read_as_end_systole():
     assert detect_phases(area, TIMES).es == 9
 
 
+def test_end_systole_is_the_first_frame_of_the_isovolumic_plateau_not_its_noisiest_minimum():
+    """Ejection ends at frame 9 and the cavity stays put for 3 frames (isovolumic relaxation) with 0.3 % jitter:
+    the smallest area is at frame 11, the valve closed at 9."""
+    area = cine_area(es_frame=9)
+    area[10:13] = area[9] * np.array([0.998, 0.996, 0.999])
+    area[13:] = np.maximum(area[13:], area[9])
+    assert int(np.argmin(area)) == 11
+    assert detect_phases(area, TIMES).es == 9
+
+
 def test_meta_json_frames_override_the_detection_and_are_checked():
     phases = detect_phases(cine_area(), TIMES, ed_frame=0, es_frame=8)
     assert (phases.ed, phases.es, phases.source) == (0, 8, "meta.json")
@@ -72,7 +83,7 @@ def test_a_contraction_just_above_the_threshold_is_a_systole_and_below_it_is_not
 
 def test_a_late_end_systole_leaves_no_filling_window_and_says_so():
     phases = detect_phases(cine_area(es_frame=22), TIMES)
-    assert phases.es >= 21 and phases.filling is None
+    assert phases.es >= 19 and phases.filling is None  # a descent this slow is within 1 % of its end from frame 20
     assert any("no filling window" in w for w in phases.warnings)
 
 
@@ -97,3 +108,22 @@ def test_the_nominal_pressure_puts_the_wiggers_beat_on_the_detected_phases():
     assert filling[0] == pytest.approx(0.5) and filling[-1] == pytest.approx(1.3) and np.all(np.diff(filling) >= 0)
     p, dp = wiggers_pressure(np.linspace(0, 0.85, 500))
     assert p.min() >= 0.5 - 1e-9 and np.isclose(np.trapezoid(dp, np.linspace(0, 0.85, 500)), p[-1] - p[0], atol=0.05)
+
+
+def test_a_stack_takes_ed_and_es_from_its_summed_cavity_area_where_an_apical_slice_alone_misreads_them():
+    """A small apical cavity (250 mm^2, 4 mm^2 a pixel) whose area curve slips by a few pixels over two frames
+    finds its own ES at frame 4; the stack's summed area, which the large slices dominate, keeps the beat's."""
+    rng = np.random.default_rng(0)
+    apical = cine_area(es_frame=9, ed_area=250.0, es_area=190.0) + rng.normal(0.0, 2.0, 25)
+    apical[3:6] -= 80.0  # three frames' ring took in part of the wall
+    assert detect_phases(apical, TIMES).es == 4
+    slices = [cine_area(es_frame=9, ed_area=a, es_area=0.65 * a) for a in (2600.0, 2200.0, 1500.0)] + [apical]
+    phases = stack_phases(slices, TIMES)
+    assert (phases.ed, phases.es) == (0, 9) and phases.has_systole
+    np.testing.assert_allclose(phases.cavity_area_mm2, np.sum(slices, axis=0))
+    # A slice of another frame count is left out, not broadcast; the user's ES is kept.
+    assert stack_phases([*slices, np.ones(20)], TIMES).es == 9
+    given = stack_phases(slices, TIMES, es_frame=8)
+    assert (given.ed, given.es) == (0, 8)
+    with pytest.raises(ValueError, match="no slice's cavity area has the stack's 25 frames"):
+        stack_phases([np.ones(20)], TIMES)
