@@ -26,11 +26,6 @@ RELAXATION_S = 0.16
 # below a few per cent.
 MIN_AREA_CHANGE = 0.05
 PHASES = ("filling", "cycle")
-# ES is the aortic valve's closing: the end of ejection, the first frame of the smallest cavity, which
-# isovolumic relaxation then holds for 70-90 ms (2-3 frames of a 30 ms cine). During ejection the cavity
-# shrinks by 4-6 % of its end-diastolic area a frame (a third to a half of it over 8-10 frames), so a frame
-# within 1 % of the smallest area lies on that plateau, not on the ejection's slope.
-END_SYSTOLE_PLATEAU = 0.01
 END_SYSTOLE_S = 0.30  # ejection ends about 300 ms after the R wave at 70 beats per minute
 # Wiggers-like cavity pressure of a beat of CYCLE_DURATION_S (time s, pressure kPa): ED, end of isovolumic
 # contraction (the aortic diastolic pressure, 80 mmHg), peak ejection (120 mmHg), ES, end of isovolumic
@@ -131,8 +126,6 @@ def detect_phases(cavity_area_mm2: np.ndarray, times_s: np.ndarray, *, ed_frame:
         steady[1:-1] = np.median(np.stack([area[:-2], area[1:-1], area[2:]]), axis=0)
         steady[1:-1] = 0.25 * steady[:-2] + 0.5 * steady[1:-1] + 0.25 * steady[2:]
     es = int(es_frame) if es_frame is not None else int(np.argmin(steady))
-    if es_frame is None:  # the plateau's first frame (END_SYSTOLE_PLATEAU)
-        es = int(np.flatnonzero(steady[: es + 1] <= (1 + END_SYSTOLE_PLATEAU) * steady[es])[0])
     if ed_frame is not None:
         ed = int(ed_frame)
     else:

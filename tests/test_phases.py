@@ -50,16 +50,6 @@ def test_one_frame_of_segmentation_slip_is_not_read_as_end_systole():
     assert detect_phases(area, TIMES).es == 9
 
 
-def test_end_systole_is_the_first_frame_of_the_isovolumic_plateau_not_its_noisiest_minimum():
-    """Ejection ends at frame 9 and the cavity stays put for 3 frames (isovolumic relaxation) with 0.3 % jitter:
-    the smallest area is at frame 11, the valve closed at 9."""
-    area = cine_area(es_frame=9)
-    area[10:13] = area[9] * np.array([0.998, 0.996, 0.999])
-    area[13:] = np.maximum(area[13:], area[9])
-    assert int(np.argmin(area)) == 11
-    assert detect_phases(area, TIMES).es == 9
-
-
 def test_meta_json_frames_override_the_detection_and_are_checked():
     phases = detect_phases(cine_area(), TIMES, ed_frame=0, es_frame=8)
     assert (phases.ed, phases.es, phases.source) == (0, 8, "meta.json")
@@ -83,7 +73,7 @@ def test_a_contraction_just_above_the_threshold_is_a_systole_and_below_it_is_not
 
 def test_a_late_end_systole_leaves_no_filling_window_and_says_so():
     phases = detect_phases(cine_area(es_frame=22), TIMES)
-    assert phases.es >= 19 and phases.filling is None  # a descent this slow is within 1 % of its end from frame 20
+    assert phases.es >= 21 and phases.filling is None
     assert any("no filling window" in w for w in phases.warnings)
 
 
