@@ -9,10 +9,11 @@ inferolateral infarct), its reference wall meshed at each element size by the me
 the nodes (the phantom's truth with ``--motion truth``, the velocity tracker's by default). Per size: the
 elements, then per path the median wall time over ``--repeats`` runs (identification alone), the infarct's
 auc of the element moduli (by the mesh's regions: the infarct mask at the centroids), the ratio of the
-regions' medians (truth 3) and the matrix-free paths' conjugate-gradient iterations; then each path's fitted
-log-log slope of time against elements. The matrix-free paths run twice down to ``--filter-down-to``: as
+regions' medians (truth 3), the matrix-free paths' conjugate-gradient iterations, the per-element std's median,
+how many elements' errors it covers at +-2 std and (matrix-free) its own seconds, part of the path's; then each
+path's fitted log-log slope of time against elements. The matrix-free paths run twice down to ``--filter-down-to``: as
 shipped (the data-informed preconditioner once a solve is slow) and with the prior's preconditioner alone
-(``prior pc``), the reference. Dense paths: NPFSI (the pipeline's default) and the
+(``prior pc``, timed without the std), the reference. Dense paths: NPFSI (the pipeline's default) and the
 output-error LS with the dense Gaussian-kernel prior, run down to ``--dense-down-to`` mm (they grow as
 about Ne^2.6: 193 s at 1 mm for NPFSI).
 """
@@ -54,14 +55,33 @@ def scores(E: np.ndarray, infarct: np.ndarray) -> tuple[float, float]:
     return roc_auc(E, infarct), float(np.median(E[infarct]) / np.median(E[~infarct]))
 
 
+def truth_at(mesh) -> np.ndarray:
+    """The phantom's modulus (Ne,) kPa at each element's centroid (the truth map's pixel there)."""
+    truth = np.load(SAMPLE / "truth" / "youngs_modulus.npy")
+    centroids = np.rint(mesh.centroids()).astype(int)  # (x, y) mm on the 1 mm grid: (column, row)
+    return truth[centroids[:, 1], centroids[:, 0]]
+
+
+def uncertainty_note(result, truth: np.ndarray) -> str:
+    """The per-element std's median, the share of elements whose error it covers at +-2 std, and its seconds."""
+    if result.std is None:
+        return ""
+    covered = np.mean(np.abs(result.E - truth) <= 2 * result.std)
+    seconds = result.diagnostics.get("std_seconds")
+    timed = f" in {seconds:.2f} s" if seconds is not None else ""
+    return f"; std median {np.median(result.std):.1f} kPa{timed}, +-2 std covers {100 * covered:.0f} % of the errors"
+
+
 def run_path(name: str, problem, settings):
     from elastomap.stages.identify.output_error_scale import identify_static_filter_matrix_free, identify_static_output_gn
     from elastomap.stages.identify.static import identify_static
 
+    # The reference (prior pc) paths are timed without the per-element std: they stand for the solver alone.
+    shipped = PRIOR_ONLY not in name
     if name.startswith("gauss-newton-krylov"):
-        return identify_static_output_gn(problem, settings, precondition=PRIOR_ONLY not in name)
+        return identify_static_output_gn(problem, settings, precondition=shipped, uncertainty=shipped)
     if name.startswith("npfsi (matrix-free"):
-        return identify_static_filter_matrix_free("npfsi", problem, settings, precondition=PRIOR_ONLY not in name)
+        return identify_static_filter_matrix_free("npfsi", problem, settings, precondition=shipped, uncertainty=shipped)
     if name == "dense output-error LS":
         return identify_static("ls", problem, replace(settings, ls_residual="output"))
     return identify_static("npfsi", problem, settings)
@@ -104,6 +124,7 @@ def main() -> int:
                 iterations = result.diagnostics.get("cg_iterations")
                 note = (f"CG iterations {min(iterations)}-{max(iterations)}, {sum(iterations)} in all, "
                         f"{result.diagnostics.get('preconditioner_builds', 0)} data-preconditioner builds" if iterations else "")
+                note += uncertainty_note(result, truth_at(mesh))
                 print(f"{h:5g} {mesh.n_elements:8d}  {name:<36} {statistics.median(seconds):8.2f} {auc:6.3f} {ratio:6.2f}  {note}",
                       flush=True)
                 timings.setdefault(name, []).append((mesh.n_elements, statistics.median(seconds)))

@@ -133,6 +133,61 @@ def test_the_matrix_free_filter_with_a_linearisation_per_frame_is_the_dense_filt
     np.testing.assert_allclose(free.history, dense.history, rtol=1e-6)
 
 
+@pytest.mark.parametrize("method", ["npfsi", "ekf"])
+def test_the_matrix_free_filters_rms_error_is_the_dense_one_at_its_estimate(ring, method):
+    """The sampled rms error (64 draws: its own error about 9 %) against priors.error_std of the dense matrices:
+    the information Q + g r sum_k H_k^T H_k with every frame's dense tangent at the filter's estimate."""
+    import scipy.linalg as la
+
+    from elastomap.stages.identify.output_error_scale import identify_static_filter_matrix_free, sparse_prior
+    from elastomap.stages.identify.priors import error_std
+    from elastomap.stages.identify.static import displacement_noise_std
+
+    model, E, _, U = ring
+    noisy = U + 0.003 * np.random.default_rng(7).normal(size=U.shape)
+    problem = pressure_problem(model, noisy, PRESSURE)
+    settings = WallSettings(theta0=75.0, prior_length=6.0)
+    free = identify_static_filter_matrix_free(method, problem, settings)
+    Q = sparse_prior(problem, settings).toarray()
+    gain = 1.0 - settings.error_weight / settings.gamma**2 if method == "npfsi" else 1.0
+    r = 1.0 / (displacement_noise_std(problem, settings) ** 2 * (1.0 + settings.process_std**2))
+    solver = StaticModel(problem, free.E)
+    information = Q + gain * r * sum(H.T @ H for k in problem.frames for _, H in [solver.predict(k)])
+    dense = error_std(la.inv(information), Q, free.E - settings.theta0)
+    ratio = free.std / dense  # measured 5th / 50th / 95th percentile 0.90 / 1.00 / 1.12 (both filters)
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.04)
+    assert 0.8 < np.percentile(ratio, 5) and np.percentile(ratio, 95) < 1.2
+
+
+def test_the_gauss_newton_krylov_ls_reports_the_dense_output_errors_rms_error(ring, monkeypatch):
+    from elastomap.stages.identify import static
+
+    model, E, _, U = ring
+    noisy = U + 0.003 * np.random.default_rng(7).normal(size=U.shape)
+    problem = pressure_problem(model, noisy, PRESSURE)
+    settings = WallSettings(theta0=75.0, prior_length=6.0, ls_residual="output")
+    Q = matern_precision(model.mesh, 6.0, settings.prior_std * settings.theta0)
+    monkeypatch.setattr(static, "spatial_prior_precision",
+                        lambda c, length, nugget=0.05: Q.toarray() * (settings.prior_std * settings.theta0) ** 2)
+    dense, free = static.identify_static("ls", problem, settings), identify_static_output_gn(problem, settings, prior=Q)
+    assert np.abs(free.E - dense.E).max() < 1e-2  # the same MAP estimate (measured 6e-4 kPa apart)
+    ratio = free.std / dense.std  # measured 0.88 / 1.00 / 1.13
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.04)
+    assert 0.8 < np.percentile(ratio, 5) and np.percentile(ratio, 95) < 1.2
+
+
+def test_block_conjugate_gradients_solve_every_column_to_its_tolerance(ring):
+    from elastomap.stages.identify.output_error_scale import block_conjugate_gradients
+
+    Q = matern_precision(ring[0].mesh, 6.0, 37.5).tocsc()
+    rhs = np.random.default_rng(3).normal(size=(Q.shape[0], 5)) * np.array([1.0, 1e-3, 1e3, 1.0, 1.0])
+    X, iterations = block_conjugate_gradients(lambda V: Q @ V, rhs, lambda V: V / Q.diagonal()[:, None], 1e-8)
+    assert 0 < iterations < 300
+    exact = spla.spsolve(Q, rhs)
+    assert np.all(np.linalg.norm(Q @ X - rhs, axis=0) <= 1e-8 * np.linalg.norm(rhs, axis=0) * 1.0001)
+    assert np.all(np.linalg.norm(X - exact, axis=0) <= 1e-5 * np.linalg.norm(exact, axis=0))  # columns 1e-3..1e3 alike
+
+
 def test_the_blocked_matrix_free_filter_finds_the_infarct_as_the_dense_filter_does(ring):
     from elastomap.stages.identify.output_error_scale import frame_blocks, identify_static_filter_matrix_free
     from elastomap.stages.identify.static import identify_static

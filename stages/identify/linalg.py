@@ -92,5 +92,7 @@ class DataPreconditioner:
         return Y
 
     def solve(self, v: np.ndarray, c: float = 1.0) -> np.ndarray:
-        """(c Q + D)^-1 v, approximately (see the class docstring)."""
-        return (self.prior_factor.solve(v) - self.V @ (self.values / (c + self.values) * (self.V.T @ v))) / c
+        """(c Q + D)^-1 v for v (Ne,) or a block (Ne, p), approximately (see the class docstring)."""
+        weights = self.values / (c + self.values)
+        coefficients = self.V.T @ v
+        return (self.prior_factor.solve(v) - self.V @ (weights.reshape(-1, *[1] * (coefficients.ndim - 1)) * coefficients)) / c

@@ -23,6 +23,8 @@ conjugate-gradient iterations, not with Ne^2.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -96,6 +98,21 @@ class Linearisation:
         """r sum_k H_k^T H_k v: the Gauss-Newton matrix of the data term times v."""
         return self.r * self.component_adjoint(self.component_tangents(v) @ self.mixing)
 
+    def adjoint_columns(self, W: np.ndarray) -> np.ndarray:
+        """sum_j T_j^T W[:, j, :] for W (m, r, p): ``component_adjoint`` of p right-hand sides at once, (Ne, p)."""
+        m, rank, p = W.shape
+        solved = self.model.solve(W.reshape(m, rank * p)).reshape(-1, rank, p)
+        return -sum(G.T @ solved[:, j] for j, G in enumerate(self.G))
+
+    def information_samples(self, mixing: np.ndarray, rng: np.random.Generator, count: int) -> np.ndarray:
+        """``count`` draws (Ne, count) with covariance sum_ij T_i^T M_ij T_j (``normal_columns``' matrix, M the
+        components' ``mixing`` (r, r)): T^T (L (x) I) xi with M = L L^T and xi white over (measured rows,
+        components); each draw is the information a white measurement noise would carry."""
+        values, vectors = np.linalg.eigh(0.5 * (mixing + mixing.T))
+        root = vectors * np.sqrt(np.clip(values, 0.0, None))  # M = root root^T (M is C^T C: semi-definite)
+        xi = rng.standard_normal((len(self.residual), len(self.G), count))
+        return self.adjoint_columns(np.einsum("mip,ji->mjp", xi, root))
+
     def normal_columns(self, V: np.ndarray, mixing: np.ndarray | None = None) -> np.ndarray:
         """sum_ij T_i^T M_ij T_j V for the columns of V (Ne, p) at once, M the components' ``mixing`` (r, r)
         (default this linearisation's, so that r x this is ``normal`` column by column): two solves with
@@ -120,6 +137,58 @@ def conjugate_gradients(matvec, rhs: np.ndarray, preconditioner, tolerance: floa
     return solution, count[0]
 
 
+def block_conjugate_gradients(matmat, rhs: np.ndarray, preconditioner, tolerance: float) -> tuple[np.ndarray, int]:
+    """Preconditioned CG on the columns of ``rhs`` (Ne, p) at once, each its own Krylov sequence (per-column step
+    lengths), so that every product is one block product (``matmat`` (Ne, p) -> (Ne, p): solves with p
+    right-hand sides on one factor); to a relative residual ``tolerance`` per column within
+    ``CG_MAX_ITERATIONS``: (solutions (Ne, p), iterations taken)."""
+    X = np.zeros_like(rhs)
+    R = rhs.copy()
+    Z = preconditioner(R)
+    P = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    target = tolerance * np.linalg.norm(rhs, axis=0)
+    iterations = 0
+    for iterations in range(CG_MAX_ITERATIONS + 1):
+        active = np.linalg.norm(R, axis=0) > target
+        if not active.any() or iterations == CG_MAX_ITERATIONS:
+            break
+        AP = matmat(P[:, active])
+        alpha = rz[active] / np.einsum("ij,ij->j", P[:, active], AP)
+        X[:, active] += alpha * P[:, active]
+        R[:, active] -= alpha * AP
+        Z_active = preconditioner(R[:, active])
+        rz_new = np.einsum("ij,ij->j", R[:, active], Z_active)
+        P[:, active] = Z_active + (rz_new / rz[active]) * P[:, active]
+        rz[active] = rz_new
+    return X, iterations
+
+
+# Draws of the sampled rms error (``sampled_error_std``): the variance's relative error is sqrt(2 / draws), 18 %,
+# the std's half of it, as the ``rect`` benchmark's (``posterior_std.STD_SAMPLES``).
+STD_SAMPLES = 64
+# Each draw's solve to a relative residual of 1e-2, as the filter's own updates: its error is small beside the
+# draws' sampling error (about 9 % of the std).
+STD_CG_TOLERANCE = 1e-2
+
+
+def sampled_error_std(data_columns, data_samples, Q: sp.spmatrix, prior_factor, offset: np.ndarray, *,
+                      samples: int = STD_SAMPLES, seed: int = 0) -> tuple[np.ndarray, int]:
+    """``priors.error_std`` at scale: the rms error (Ne,) sqrt(diag(P F P) + b^2), P = (F + Q)^-1, b = P Q offset,
+    with no Ne x Ne matrix. ``data_columns`` applies the data's information F to a block (Ne, p);
+    ``data_samples(rng, p)`` draws p columns with covariance F (``Linearisation.information_samples``); so P s
+    has covariance P F P and diag(P F P) is the mean square of ``samples`` such solves, by block conjugate
+    gradients preconditioned with F's leading directions at this information (``DataPreconditioner``, built
+    here: one built for an earlier frame or iterate took up to 3x the iterations); b is one solve more.
+    Returns (the rms error (Ne,), the block iterations taken)."""
+    rng = np.random.default_rng(seed)
+    rhs = np.column_stack([data_samples(rng, samples), Q @ offset])
+    preconditioner = DataPreconditioner(data_columns, Q, prior_factor, PRECONDITIONER_RANK)
+    solved, iterations = block_conjugate_gradients(lambda V: data_columns(V) + Q @ V, rhs, preconditioner.solve,
+                                                   STD_CG_TOLERANCE)
+    return np.sqrt(np.mean(solved[:, :samples] ** 2, axis=1) + solved[:, samples] ** 2), iterations
+
+
 def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matrix:
     """The moduli's prior precision at scale: the Matérn one of ``settings.prior_length`` (mm) and std
     ``prior_std`` x theta0, or, for a length of 0 (the paper's independent elements), its diagonal."""
@@ -130,7 +199,7 @@ def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matri
 
 
 def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *, prior: sp.spmatrix | None = None,
-                              precondition: bool = True, progress=None) -> IdentificationResult:
+                              precondition: bool = True, uncertainty: bool = True, progress=None) -> IdentificationResult:
     """Output-error LS at scale (module docstring); ``prior`` the precision (Ne, Ne), by default the Matérn
     one of ``settings.prior_length`` and ``settings.prior_std`` x theta0.
 
@@ -140,6 +209,7 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
     of what the quadratic model predicts (mu shrinks), else mu grows and the step is solved again.
     After a solve of more than ``REBUILD_AFTER_ITERATIONS``, the data's leading directions at the next
     iterate join the preconditioner (``DataPreconditioner``; ``precondition`` False keeps the prior's alone).
+    ``uncertainty``: the per-element rms error (``sampled_error_std``; False leaves it out).
     """
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
@@ -194,9 +264,15 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
                        chi2_per_measurement=state.chi2 / (len(problem.frames) * m),
                        at_bounds=int(np.count_nonzero((theta <= lo) | (theta >= hi))))
     history = np.array(history) if history else theta[None, :]
-    # No per-element std yet: a low-rank form of priors.error_std from 60 of 192 generalised eigenpairs
-    # underestimated the dense one by up to 47 % on the test ring (the data inform many directions weakly).
-    return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict())
+    # The rms error sampled, not from a low-rank posterior: 60 of 192 generalised eigenpairs underestimated the
+    # dense one by up to 47 % on the test ring (the data inform many directions weakly).
+    std, started = None, time.perf_counter()
+    if uncertainty:
+        std, diagnostics["std_cg_iterations"] = sampled_error_std(
+            lambda V: state.r * state.normal_columns(V),
+            lambda rng, p: np.sqrt(state.r) * state.information_samples(state.mixing, rng, p), Q, prior_factor, theta - theta0)
+        diagnostics["std_seconds"] = time.perf_counter() - started
+    return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict(), std)
 
 
 def frame_blocks(count: int, growth: int = 2) -> list[range]:
@@ -211,7 +287,7 @@ def frame_blocks(count: int, growth: int = 2) -> list[range]:
 
 def identify_static_filter_matrix_free(method: str, problem: StaticProblem, settings: WallSettings, *,
                                        prior: sp.spmatrix | None = None, growth: int = 2, precondition: bool = True,
-                                       progress=None) -> IdentificationResult:
+                                       uncertainty: bool = True, progress=None) -> IdentificationResult:
     """EKF / NPFSI in information form (``static._filter``) without the dense Ne x Ne information: frame by
     frame, theta_k = theta_{k-1} + Lambda_k^-1 r H_k^T (y_k - h_k) with Lambda_k = Q + g r sum_{j<=k} H_j^T H_j
     (g = 1 - 1/gamma^2 for NPFSI's information form, 1 for the EKF), applied through the load components and
@@ -220,7 +296,8 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
     (``frame_blocks``), each re-linearised at the estimate while it fills and frozen at its last frame's, so
     that a product costs two solves per block (about log of the frames). ``precondition``: once a frame's
     solve takes more than ``REBUILD_AFTER_ITERATIONS``, the next frames' are preconditioned with the data's
-    leading directions as well (``DataPreconditioner``); False keeps the prior alone."""
+    leading directions as well (``DataPreconditioner``); False keeps the prior alone. ``uncertainty``: the
+    per-element rms error (``sampled_error_std``, every frame linearised at the estimate; False leaves it out)."""
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
     r = 1.0 / (sigma_u**2 * (1.0 + settings.process_std**2))
@@ -255,4 +332,17 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
     diagnostics = {"diverged": bool(reason), "reason": reason, "noise_std": sigma_u, "solver": "matrix-free filter",
                    "prior": "matern", "cg_iterations": cg_iterations, "preconditioner_builds": rebuilt,
                    "at_bounds": int(np.count_nonzero((theta <= lo) | (theta >= hi)))}
-    return IdentificationResult(method, theta, np.array(history), diagnostics, settings.to_dict())
+    # priors.error_std of the information Q + g r sum_k H_k^T H_k with every frame linearised at the final
+    # estimate (the Laplace approximation there), not at the blocks' kept estimates as the filter's own
+    # information is: the same calibration at an eighth of the cost at 1 mm (the sample study, 3 mm, true motion:
+    # +-2 std covered 94.3 % of the errors, 95.3 % from the blocks', 88.0 % the dense filter's; 1 mm tracked:
+    # 3.8 s against 12.1 s).
+    std, started = None, time.perf_counter()
+    if uncertainty:
+        final = Linearisation(problem, theta, y, r)
+        std, diagnostics["std_cg_iterations"] = sampled_error_std(
+            lambda V: gain * r * final.normal_columns(V),
+            lambda rng, p: np.sqrt(gain * r) * final.information_samples(final.mixing, rng, p), Q, prior_factor,
+            theta - theta0)
+        diagnostics["std_seconds"] = time.perf_counter() - started
+    return IdentificationResult(method, theta, np.array(history), diagnostics, settings.to_dict(), std)
