@@ -174,20 +174,17 @@ def _optional(check):
     return lambda key, value, source: None if value is None else check(key, value, source)
 
 
-def _slice_index(key, value, source):
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise _type_error(key, "an integer (a slice index, 0-based)", value, source)
-    if value < 0:
-        raise ValueError(f"{key} in {source} must be a slice index >= 0, got {value!r}")
-    return value
+def _index(what: str):
+    """A 0-based index setting (``what``: "slice", "frame")."""
 
+    def check(key, value, source):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _type_error(key, f"an integer (a {what} index, 0-based)", value, source)
+        if value < 0:
+            raise ValueError(f"{key} in {source} must be a {what} index >= 0, got {value!r}")
+        return value
 
-def _frame_index(key, value, source):
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise _type_error(key, "an integer (a frame index, 0-based)", value, source)
-    if value < 0:
-        raise ValueError(f"{key} in {source} must be a frame index >= 0, got {value!r}")
-    return value
+    return check
 
 
 def _path(key, value, source):
@@ -268,14 +265,14 @@ _CHECKS = {
     "until": _choice(STAGE_NAMES),
     "from_stage": _from_stage,
     "force": _flag,
-    "slice": _optional(_slice_index),
+    "slice": _optional(_index("slice")),
     "slice_location_mm": _optional(_number(lambda v: True, "a position in mm")),
     "venc": _optional(_number(lambda v: v > 0, "a positive velocity encoding in mm/s")),
     "series": _optional(_series),
     "frame_interval_s": _optional(_number(lambda v: v > 0, "a positive frame interval in s")),
     "infarct_mask": _optional(_path),
-    "ed_frame": _optional(_frame_index),
-    "es_frame": _optional(_frame_index),
+    "ed_frame": _optional(_index("frame")),
+    "es_frame": _optional(_index("frame")),
     "segment": _segment_overrides,
 }
 
