@@ -248,6 +248,7 @@ def test_a_stacks_slices_take_ed_and_es_from_the_summed_cavity_area_and_a_rerun_
     import numpy as np
 
     from elastomap.pipeline.batch import run_stack
+    from elastomap.stages.phases import detect_phases
 
     make_phantom(tmp_path / "beat", size=72, spacing=1.4, cycle=True, seed=4)
     frames = np.stack([iio.imread(f) for f in sorted((tmp_path / "beat" / "magnitude").glob("*.png"))], axis=-1)
@@ -264,8 +265,6 @@ def test_a_stacks_slices_take_ed_and_es_from_the_summed_cavity_area_and_a_rerun_
                      log=lines.append)
     assert [row["status"] for row in rows] == ["ok"] * 3
     found = [json.loads((out / f"slice-{k:02d}" / "segment" / "phases.json").read_text()) for k in range(3)]
-    from elastomap.stages.phases import detect_phases
-
     times = 0.034 * np.arange(25)
     clean = detect_phases(np.array(found[0]["cavity_area_mm2"]), times)  # what a slice of its own finds
     assert abs(clean.es - truth["es"]) <= 1 and clean.ed == truth["ed"]

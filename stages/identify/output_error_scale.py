@@ -19,7 +19,8 @@ preconditioned with Q (one sparse factorisation, the prior's own scale) and, onc
 their leading directions as well (``DataPreconditioner``), the moduli projected onto their
 bounds.
 Nothing of size Ne x Ne or dofs x Ne is formed: the cost per iteration grows with the factor's fill and the
-conjugate-gradient iterations, not with Ne^2.
+conjugate-gradient iterations, not with Ne^2. Both report the dense paths' per-element rms error
+(``priors.error_std``) from sampled solves of the posterior information (``sampled_error_std``).
 """
 from __future__ import annotations
 
