@@ -171,6 +171,10 @@ STD_SAMPLES = 64
 # Each draw's solve to a relative residual of 1e-2, as the filter's own updates: its error is small beside the
 # draws' sampling error (about 9 % of the std).
 STD_CG_TOLERANCE = 1e-2
+# The std's 65 solves share one preconditioner, built once: exact on F's 160 leading directions it takes them in
+# 6 block iterations at 1 mm and 11 at 0.5 mm, where the filter's rank 40 took 35 and 62 (the sample study: the
+# std in 0.85 s against 2.1 s at 1 mm, 10.3 s against 28.0 s at 0.5 mm; 320 no faster).
+STD_PRECONDITIONER_RANK = 160
 
 
 def sampled_error_std(data_columns, data_samples, Q: sp.spmatrix, prior_factor, offset: np.ndarray, *,
@@ -179,12 +183,12 @@ def sampled_error_std(data_columns, data_samples, Q: sp.spmatrix, prior_factor, 
     with no Ne x Ne matrix. ``data_columns`` applies the data's information F to a block (Ne, p);
     ``data_samples(rng, p)`` draws p columns with covariance F (``Linearisation.information_samples``); so P s
     has covariance P F P and diag(P F P) is the mean square of ``samples`` such solves, by block conjugate
-    gradients preconditioned with F's leading directions at this information (``DataPreconditioner``, built
-    here: one built for an earlier frame or iterate took up to 3x the iterations); b is one solve more.
+    gradients preconditioned with F's ``STD_PRECONDITIONER_RANK`` leading directions at this information
+    (``DataPreconditioner``, built here); b is one solve more.
     Returns (the rms error (Ne,), the block iterations taken)."""
     rng = np.random.default_rng(seed)
     rhs = np.column_stack([data_samples(rng, samples), Q @ offset])
-    preconditioner = DataPreconditioner(data_columns, Q, prior_factor, PRECONDITIONER_RANK)
+    preconditioner = DataPreconditioner(data_columns, Q, prior_factor, STD_PRECONDITIONER_RANK)
     solved, iterations = block_conjugate_gradients(lambda V: data_columns(V) + Q @ V, rhs, preconditioner.solve,
                                                    STD_CG_TOLERANCE)
     return np.sqrt(np.mean(solved[:, :samples] ** 2, axis=1) + solved[:, samples] ** 2), iterations
