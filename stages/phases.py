@@ -101,8 +101,8 @@ def detect_phases(cavity_area_mm2: np.ndarray, times_s: np.ndarray, *, ed_frame:
                   es_frame: int | None = None, phase: str | None = None, given_by: str = "meta.json") -> CyclePhases:
     """ED, ES and the two windows from the cavity area (T,) mm^2 at ``times_s`` (T,) s.
 
-    ``ed_frame`` / ``es_frame`` override the detection; ``given_by`` says where they come from (meta.json, the
-    run's settings, the stack's volume curve), in the messages and as ``source`` when both are given; ``phase``
+    ``ed_frame`` / ``es_frame`` override the detection; ``given_by`` says where they come from (meta.json, or the
+    run's settings: ``--ed-frame``, a stack's volume curve), in the messages and as ``source`` when both are given; ``phase``
     "filling" declares a filling-only sequence (the whole sequence, frame 0 the reference), "cycle" one that holds
     a systole. Raises ValueError for frames out of range or a declared cycle without a systole to find.
     """
