@@ -346,8 +346,11 @@ def run_tasks(tasks: list[Task], settings: dict, *, workers: int | None, schedul
             cluster.close()
 
 
-def run_on(client, tasks: list[Task], task_settings: list[dict], *, log, verbose: bool = False) -> list[dict]:
-    """Each task with its settings on ``client``'s workers; the rows in task order, a line logged per task."""
+def run_on(client, tasks: list[Task], task_settings: list[dict], *, log, verbose: bool = False,
+           line=None) -> list[dict]:
+    """Each task with its settings on ``client``'s workers; the rows in task order, a line logged per task
+    (``line(done, total, task, row)``, by default ``progress_line``)."""
+    line = line or progress_line
     from distributed import as_completed
 
     rows: list = [None] * len(tasks)
@@ -359,7 +362,7 @@ def run_on(client, tasks: list[Task], task_settings: list[dict], *, log, verbose
             rows[index] = future.result()
         except Exception as error:  # a lost worker (KilledWorker) fails its task only
             rows[index] = lost_task_row(tasks[index], task_settings[index], error)
-        log(progress_line(done, len(tasks), tasks[index], rows[index]))
+        log(line(done, len(tasks), tasks[index], rows[index]))
         if verbose:
             log(f"         {rows[index]['out']}: recomputed {rows[index]['ran'] or 'nothing'}")
     return rows
@@ -387,7 +390,8 @@ def stack_phase_settings(client, tasks: list[Task], settings: dict, log) -> list
     members = [index for indices in stacks.values() for index in indices]
     log(f"segmenting the {len(members)} slices first: the stack's ED and ES from its summed cavity area")
     first = run_on(client, [tasks[k] for k in members],
-                   [{**settings, **_last_phases(tasks[k]), **given, "until": "segment"} for k in members], log=lambda line: None)
+                   [{**settings, **_last_phases(tasks[k]), **given, "until": "segment"} for k in members], log=log,
+                   line=segmented_line)
     ok = {index for index, row in zip(members, first) if row["status"] == "ok"}
     for name, indices in stacks.items():
         phases = _stack_phases([tasks[k] for k in indices if k in ok], given)
@@ -450,6 +454,12 @@ def progress_line(done: int, total: int, task: Task, row: dict) -> str:
         detail += " (all stages reused)"
     width = len(str(total))
     return f"[{done:>{width}}/{total}] {task.label:<20} {row['status']:<6} {seconds:>8}  {detail}"
+
+
+def segmented_line(done: int, total: int, task: Task, row: dict) -> str:
+    """The stack's first pass, a line per slice segmented (``stack_phase_settings``)."""
+    detail = f"{row['seconds']:.1f} s" if row["status"] == "ok" else f"{row['status']}: {row['error']}"
+    return f"  segmented [{done:>{len(str(total))}}/{total}] {task.label} {detail}"
 
 
 def write_cohort(rows: list[dict], root: Path, name: str = "cohort") -> None:

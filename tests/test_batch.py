@@ -271,6 +271,7 @@ def test_a_stacks_slices_take_ed_and_es_from_the_summed_cavity_area_and_a_rerun_
     assert [(p["ed"], p["es"]) for p in found] == [(clean.ed, clean.es)] * 3
     assert all(p["source"] == "the run's settings" for p in found)
     assert any(f"ED {clean.ed}, ES {clean.es} from the summed cavity area of 3 slices" in line for line in lines)
+    assert sum(line.startswith("  segmented [") for line in lines) == 3  # the first pass's progress, a line a slice
     assert detect_phases(np.array(found[2]["cavity_area_mm2"]), times).es == 4  # the slipped slice alone
     again = run_stack(tmp_path / "stack.nii.gz", out, scheduler=cluster.scheduler_address, settings={"until": "segment"},
                       log=None)
