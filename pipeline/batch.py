@@ -21,6 +21,7 @@ import logging
 import math
 import os
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -406,13 +407,13 @@ def stack_phase_settings(client, tasks: list[Task], settings: dict, log) -> list
 
 def _last_phases(task: Task) -> dict:
     """The ED / ES frames that the task's last run was given (its ``run.toml``), {} when none."""
-    import tomllib
+    from elastomap.pipeline.config import load_config
 
     try:
-        run = tomllib.loads((Path(task.out) / "run.toml").read_text()).get("run", {})
-    except (OSError, tomllib.TOMLDecodeError):
+        run = load_config(Path(task.out) / "run.toml")
+    except (OSError, ValueError):
         return {}
-    return {key: run[key] for key in ("ed_frame", "es_frame") if isinstance(run.get(key), int)}
+    return {key: run[key] for key in ("ed_frame", "es_frame") if key in run}
 
 
 def _stack_phases(tasks: list[Task], given: dict):
@@ -423,7 +424,7 @@ def _stack_phases(tasks: list[Task], given: dict):
         return None
     areas = [json.loads((Path(task.out) / "segment" / "phases.json").read_text())["cavity_area_mm2"] for task in tasks]
     times = [json.loads((Path(task.out) / "load" / "study.json").read_text())["frame_times_s"] for task in tasks]
-    frames = max({len(t) for t in times}, key=[len(t) for t in times].count)  # the stack's frame count
+    frames = Counter(map(len, times)).most_common(1)[0][0]  # the stack's frame count
     times_s = np.median([t for t in times if len(t) == frames], axis=0)
     try:
         phases = stack_phases(areas, times_s, **given)

@@ -140,14 +140,14 @@ SEGMENT_LAYOUT = 2
 
 
 def _segment_key(ctx: RunContext) -> str:
+    given = _given_phases(ctx)  # in the key only when given: a run without them keeps the key of a run before them
     return fingerprint("segment", ctx.keys["load"], asdict(_segmenter(ctx)), ctx.settings["use_mask"], ctx.settings["lv_center"],
-                       SEGMENT_LAYOUT, *_given_phases(ctx))
+                       SEGMENT_LAYOUT, *([given] if given else []))
 
 
-def _given_phases(ctx: RunContext) -> list:
-    """The run's ED / ES settings that are given, as a key's part (none given: the key of a run before them)."""
-    given = {key: ctx.settings[key] for key in ("ed_frame", "es_frame") if ctx.settings[key] is not None}
-    return [given] if given else []
+def _given_phases(ctx: RunContext) -> dict:
+    """The run's ED / ES settings that are given (``--ed-frame``, ``--es-frame``, a stack's volume curve)."""
+    return {key: ctx.settings[key] for key in ("ed_frame", "es_frame") if ctx.settings[key] is not None}
 
 
 def _segment_compute(ctx: RunContext, folder: Path) -> dict:
@@ -188,8 +188,8 @@ def _phases(ctx: RunContext, masks: np.ndarray):
     from elastomap.pipeline.sequence import StudyError
     from elastomap.stages.phases import cavity_areas, detect_phases
 
-    hints, given_by = dict(ctx.sequence.cycle or {}), "meta.json"
-    for given in _given_phases(ctx):  # the run's own frames (--ed-frame / --es-frame, a stack's volume curve) first
+    hints, given_by, given = dict(ctx.sequence.cycle or {}), "meta.json", _given_phases(ctx)
+    if given:  # the run's own frames first
         hints, given_by = {**hints, **given}, "the run's settings"
     try:
         return detect_phases(cavity_areas(masks, ctx.sequence.spacing_mm), ctx.sequence.times, phase=hints.get("phase"),

@@ -28,8 +28,8 @@ from elastomap.stages.phases import cavity_areas, detect_phases, stack_phases  #
 from elastomap.stages.segment import SegmentSettings, segment, segment_stack  # noqa: E402
 
 
-def patient(folder: Path) -> list[int]:
-    """Print one patient's slices; return the errors (frames) of the slices' own ES and of the stack's."""
+def patient(folder: Path) -> None:
+    """Print one patient's slices' own ES and the stack's against the expert's."""
     slices = contoured_slices(folder, read_slices(folder / "dicom"))
     segs = segment_stack([item[2] for item in slices], SegmentSettings(), spacing_mm=slices[0][3])
     areas, own, expert = [], [], []
@@ -43,11 +43,13 @@ def patient(folder: Path) -> list[int]:
         own.append(found.es)
         expert.append(numbers.index(es))
         print(f"  {location:7.1f} mm: expert ES {expert[-1]:2d}, own ES {found.es}")
+    if not areas:
+        print(f"  {folder.name}: no slice segmented")
+        return
     stack = stack_phases(areas, times)
     errors = [abs(a - b) for a, b in zip(own, expert)]
     print(f"  {folder.name}: stack ED {stack.ed}, ES {stack.es}; slices' own ES off by {np.mean(errors):.2f} frames on "
           f"average (max {max(errors)}), the stack's by {np.mean([abs(stack.es - e) for e in expert]):.2f}")
-    return errors
 
 
 def phantoms() -> None:

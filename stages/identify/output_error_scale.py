@@ -121,9 +121,7 @@ class Linearisation:
         mixing = self.mixing if mixing is None else mixing
         rank, p = len(self.G), V.shape[1]
         tangents = -self.model.solve(np.hstack([G @ V for G in self.G])).reshape(-1, rank, p)
-        mixed = np.einsum("mip,ij->mjp", tangents, mixing).reshape(-1, rank * p)
-        solved = self.model.solve(mixed).reshape(-1, rank, p)
-        return -sum(G.T @ solved[:, j] for j, G in enumerate(self.G))
+        return self.adjoint_columns(np.einsum("mip,ij->mjp", tangents, mixing))
 
 
 def conjugate_gradients(matvec, rhs: np.ndarray, preconditioner, tolerance: float) -> tuple[np.ndarray, int]:
