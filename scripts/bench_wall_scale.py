@@ -1,8 +1,8 @@
 """The wall's identification at scale: the matrix-free NPFSI and Gauss-Newton-Krylov output error (sparse Matérn
 prior) beside today's dense paths, on the same meshes and data, in one run.
 
-    python scripts/bench_wall_scale.py [--sizes 3 1.5 1 0.5] [--dense-down-to 1.5] [--filter-down-to 1] [--repeats 3]
-                                       [--motion truth|tracked]
+    python scripts/bench_wall_scale.py [--sizes 3 1.5 1 0.5] [--dense-down-to 1.5] [--filter-down-to 0.5]
+                                       [--reference-down-to 1] [--repeats 3] [--motion truth|tracked]
 
 The data: ``sample_data/phantom_default`` (20 frames of passive filling, its cavity pressure, a 3x stiffer
 inferolateral infarct), its reference wall meshed at each element size by the mesh stage, the motion sampled at
@@ -11,9 +11,9 @@ elements, then per path the median wall time over ``--repeats`` runs (identifica
 auc of the element moduli (by the mesh's regions: the infarct mask at the centroids), the ratio of the
 regions' medians (truth 3), the matrix-free paths' conjugate-gradient iterations, the per-element std's median,
 how many elements' errors it covers at +-2 std and (matrix-free) its own seconds, part of the path's; then each
-path's fitted log-log slope of time against elements. The matrix-free paths run twice down to ``--filter-down-to``: as
-shipped (the data-informed preconditioner once a solve is slow) and with the prior's preconditioner alone
-(``prior pc``, timed without the std), the reference. Dense paths: NPFSI (the pipeline's default) and the
+path's fitted log-log slope of time against elements. The matrix-free paths run as shipped (the data-informed
+preconditioner once a solve is slow; NPFSI down to ``--filter-down-to``) and, down to ``--reference-down-to``,
+with the prior's preconditioner alone (``prior pc``, timed without the std), the reference. Dense paths: NPFSI (the pipeline's default) and the
 output-error LS with the dense Gaussian-kernel prior, run down to ``--dense-down-to`` mm (they grow as
 about Ne^2.6: 193 s at 1 mm for NPFSI).
 """
@@ -91,7 +91,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=float, nargs="+", default=[3.0, 1.5, 1.0, 0.5])
     parser.add_argument("--dense-down-to", type=float, default=1.5)
-    parser.add_argument("--filter-down-to", type=float, default=1.0, help="the matrix-free NPFSI down to this size")
+    parser.add_argument("--filter-down-to", type=float, default=0.5, help="the matrix-free NPFSI down to this size")
+    parser.add_argument("--reference-down-to", type=float, default=1.0,
+                        help="the prior-preconditioned reference paths down to this size (0.5 mm: minutes each)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--motion", choices=("truth", "tracked"), default="tracked")
     args = parser.parse_args()
@@ -111,8 +113,10 @@ def main() -> int:
             model = ElasticModel.build(mesh, nu=RUN_DEFAULTS["poisson"], density=MYOCARDIUM_DENSITY_KG_MM3)
             problem = pressure_problem(model, U, pressure)
             infarct = mesh.regions == 1
-            paths = (["npfsi (matrix-free)", f"npfsi (matrix-free, {PRIOR_ONLY})"] if h >= args.filter_down_to else []) + [
-                "gauss-newton-krylov"] + ([f"gauss-newton-krylov ({PRIOR_ONLY})"] if h >= args.filter_down_to else []) + (
+            reference = h >= args.reference_down_to
+            paths = (["npfsi (matrix-free)"] if h >= args.filter_down_to else []) + (
+                [f"npfsi (matrix-free, {PRIOR_ONLY})"] if reference else []) + ["gauss-newton-krylov"] + (
+                [f"gauss-newton-krylov ({PRIOR_ONLY})"] if reference else []) + (
                 ["npfsi (dense)", "dense output-error LS"] if h >= args.dense_down_to else [])
             for name in paths:
                 seconds, result = [], None

@@ -46,8 +46,11 @@ DAMPING_START = 1.0      # Levenberg-Marquardt damping, in units of the prior's 
 DAMPING_FLOOR = 1e-3
 DAMPING_TRIES = 12
 # The data-informed preconditioner (``linalg.DataPreconditioner``): its rank and the conjugate-gradient count
-# beyond which it is built again (the data's information has grown, or theta has moved).
-PRECONDITIONER_RANK = 40
+# beyond which it is built again (the data's information has grown, or theta has moved). The finer the mesh,
+# the more of the moduli's patterns the 20 frames inform above the prior: the sample study's NPFSI at 0.5 mm
+# took 703 CG iterations and 12 builds at rank 40, 361 and 4 at rank 80 (64 s -> 35 s; 1.5 and 1 mm a fifth
+# faster, 3 mm alike, the map the same to 1e-3 auc); rank 120 and 160 saved no more iterations than they cost.
+PRECONDITIONER_RANK = 80
 REBUILD_AFTER_ITERATIONS = 25
 
 
