@@ -246,8 +246,12 @@ def _track_compute(ctx: RunContext, folder: Path) -> dict:
     retracked = list(filling) if filling is not None and settings.tracker in FILLING_RETRACKED else None
     if retracked:
         ctx.say(f"track: the filling window (frames {retracked[0]}-{retracked[1]}) tracked again from its first frame")
+    smoothing = list(tracked.smoothing_mm) if tracked.smoothing_mm is not None else None
+    if smoothing:
+        ctx.say(f"track: velocity maps smoothed over {min(smoothing):g}-{max(smoothing):g} mm, each frame at the scale "
+                "of least estimated error (stage.json velocity_smoothing_mm)")
     return {"peak_mm": float(np.hypot(*tracked.displacement[:, :, masks[0]].transpose(1, 0, 2)).max()),
-            "filling_window_retracked": retracked}
+            "filling_window_retracked": retracked, "velocity_smoothing_mm": smoothing}
 
 
 def _track_read(ctx: RunContext) -> str:

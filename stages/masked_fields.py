@@ -37,6 +37,20 @@ def local_linear_fit(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> tu
     support : ndarray of bool, shape (H, W)
         Pixels with a fit (the mask grown by about 3 sigma).
     """
+    values, support, _ = _fit(field, mask, sigma_px, leverage=False)
+    return values, support
+
+
+def fit_with_leverage(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(``local_linear_fit``'s values (C, H, W), the leverage (H, W)): the weight of each pixel's own value in
+    its fitted value (the hat matrix's diagonal, the smoother's degrees of freedom pixel by pixel), [A^-1]_00
+    times the kernel's centre weight times the pixel's certainty; 0 off the support. What Stein's unbiased
+    risk needs (``track.smoothing_scale``)."""
+    values, _, leverage = _fit(field, mask, sigma_px, leverage=True)
+    return values, leverage
+
+
+def _fit(field: np.ndarray, mask: np.ndarray, sigma_px: float, *, leverage: bool):
     if sigma_px <= 0:
         raise ValueError(f"sigma_px must be > 0, got {sigma_px}")
     field = np.asarray(field, dtype=np.float64)
@@ -60,17 +74,25 @@ def local_linear_fit(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> tu
     A = np.stack([np.stack([s0, sr, sc], -1), np.stack([sr, srr + ridge, src], -1),
                   np.stack([sc, src, scc + ridge], -1)], -2)  # (H, W, 3, 3)
     support = s0 > MIN_SUPPORT
-    values = np.zeros(field.shape)
+    values, weights = np.zeros(field.shape), np.zeros((H, W)) if leverage else None
     if not support.any():
-        return values, support
+        return values, support, weights
     rhs = []
     for f in field:
         f0 = blur(m * f)
         rhs.append(np.stack([f0, blur(m * f * rows) - rows * f0, blur(m * f * cols) - cols * f0], -1))
-    rhs = np.stack(rhs, -1)  # (H, W, 3, C)
-    solution = np.linalg.solve(A[support], rhs[support])  # (n, 3, C)
-    values[:, support] = solution[:, 0, :].T
-    return values, support
+    rhs = np.stack(rhs, -1)[support]  # (n, 3, C)
+    if not leverage:
+        values[:, support] = np.linalg.solve(A[support], rhs)[:, 0, :].T
+        return values, support, None
+    first_row = np.linalg.inv(A[support])[:, 0, :]  # (n, 3): the plane's value is its product with the moments
+    values[:, support] = np.einsum("nk,nkc->cn", first_row, rhs)
+    impulse = np.zeros((2 * int(4 * sigma_px + 0.5) + 1,) * 2)
+    middle = impulse.shape[0] // 2
+    impulse[middle, middle] = 1.0
+    centre = float(ndimage.gaussian_filter(impulse, sigma_px, mode="constant")[middle, middle])
+    weights[support] = first_row[:, 0] * centre * m[support]
+    return values, support, weights
 
 
 def extend_beyond_mask(field: np.ndarray, mask: np.ndarray, sigma_px: float = 1.0) -> np.ndarray:

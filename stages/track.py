@@ -6,7 +6,8 @@ Heun's rule between frames (the velocity linear in time between frames). The vel
 smoothed within each frame's wall by first-order normalised convolution (a local plane fit
 over wall pixels only, so the blood pool's velocity does not leak in and the edge is not
 pulled towards the interior; it also continues the field just past the wall), then sampled
-bilinearly.
+bilinearly. The plane's scale is chosen frame by frame where the estimated error is least
+(``smoothing_scale``: Stein's unbiased risk with the phase-contrast noise read off the frame).
 
 ``flow`` tracker: image motion alone, for magnitude-only studies: OpenCV's DIS optical flow
 from the reference frame to every frame (dense inverse search, variational refinement),
@@ -32,15 +33,20 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from elastomap.stages.masked_fields import extend_beyond_mask, local_linear_fit
+from elastomap.stages.masked_fields import extend_beyond_mask, fit_with_leverage, local_linear_fit
 from elastomap.stages.names import TRACKERS
 from elastomap.stages.track_windows import tracking_velocity
+
+# The plane fit's Gaussian scales (mm) among which each velocity frame's is chosen (``smoothing_scale``). Up to
+# 4 mm, under half the wall's thickness (8-12 mm) and a tenth of the ring's circumference: beyond it a plane would
+# average over the ring's curvature and across an infarct's border, which the risk would have to catch alone.
+SMOOTHING_CANDIDATES_MM = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0)
 
 
 @dataclass(frozen=True)
 class TrackSettings:
     tracker: str = "velocity"
-    smoothing_mm: float = 1.0
+    smoothing_mm: float | None = None  # the velocity maps' plane-fit scale; None: chosen per frame
     edge_erosion_px: int = 1
 
     def __post_init__(self):
@@ -48,7 +54,7 @@ class TrackSettings:
             raise ValueError(f"tracker must be one of {TRACKERS}, got {self.tracker!r}")
         if self.edge_erosion_px < 0:
             raise ValueError(f"edge_erosion_px must be >= 0, got {self.edge_erosion_px}")
-        if self.smoothing_mm < 0:
+        if self.smoothing_mm is not None and self.smoothing_mm < 0:
             raise ValueError(f"smoothing_mm must be >= 0, got {self.smoothing_mm}")
 
 
@@ -56,6 +62,7 @@ class TrackSettings:
 class Tracking:
     displacement: np.ndarray  # (T, 2, H, W) mm
     velocity: np.ndarray  # (T, 2, H, W) mm/s
+    smoothing_mm: tuple | None = None  # the velocity tracker's plane-fit scale of each frame (T,)
 
 
 def masked_smooth(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -68,6 +75,63 @@ def masked_smooth(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> np.nd
     if sigma_px > 0:
         return local_linear_fit(field, mask, sigma_px)[0]
     return extend_beyond_mask(field, np.asarray(mask) > 0)
+
+
+def velocity_noise_scale(field: np.ndarray, certainty: np.ndarray) -> float:
+    """c (mm/s)^2 with the noise variance of pixel i c / certainty_i, for a field (2, H, W) known where
+    ``certainty`` (H, W) > 0 (a phase-contrast velocity's variance is (VENC s / pi)^2 / |M|^2: certainty |M|^2).
+
+    Read off the field itself, from pseudo-residuals (Gasser, Sroka and Jennen-Steinmetz 1986,
+    doi:10.1093/biomet/73.3.625): each pixel less the mean of its four neighbours, where all five are known,
+    cancels any linear field, and the tissue's motion is nearly linear over two pixels; its variance is
+    c (1 / w_i + sum_j 1 / (16 w_j)). The median over pixels and components of e^2 over that factor, over
+    the median of chi^2 with one degree of freedom, is robust to the few pixels where the motion bends.
+    """
+    w = np.asarray(certainty, dtype=np.float64)
+    inverse = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), 0.0)
+    known = w > 0
+    inner = known[1:-1, 1:-1] & known[:-2, 1:-1] & known[2:, 1:-1] & known[1:-1, :-2] & known[1:-1, 2:]
+    if not inner.any():
+        return 0.0
+    neighbours = inverse[:-2, 1:-1] + inverse[2:, 1:-1] + inverse[1:-1, :-2] + inverse[1:-1, 2:]
+    factor = (inverse[1:-1, 1:-1] + neighbours / 16.0)[inner]
+    squares = []
+    for f in np.asarray(field, dtype=np.float64):
+        e = f[1:-1, 1:-1] - 0.25 * (f[:-2, 1:-1] + f[2:, 1:-1] + f[1:-1, :-2] + f[1:-1, 2:])
+        squares.append(e[inner] ** 2 / factor)
+    return float(np.median(np.concatenate(squares)) / 0.454936)  # the median of chi^2_1
+
+
+def smoothing_scale(field: np.ndarray, certainty: np.ndarray, candidates_px) -> tuple[float, np.ndarray]:
+    """(sigma px, the smoothed field (2, H, W)): of ``local_linear_fit``'s scales ``candidates_px``, the one of
+    least Stein's unbiased risk (Stein 1981, doi:10.1214/aos/1176345632) of the certainty-weighted squared error
+    over the known pixels, sum_i w_i |v_i - fit_i|^2 + 2 x 2 c sum_i S_ii (two components, S_ii the pixel's own
+    weight in its fit, ``masked_fields.fit_with_leverage``; w_i var_i = c, ``velocity_noise_scale``). A small scale follows the
+    field and keeps its noise, a large one averages the noise and bends the field: the risk weighs both with
+    the frame's own noise, so a frame whose motion is a fraction of a millimetre against noisy velocity (the
+    passive filling) is smoothed more than a systolic one."""
+    w = np.asarray(certainty, dtype=np.float64)
+    rows, cols = np.nonzero(w > 0)
+    if rows.size == 0:
+        return float(candidates_px[0]), np.zeros(np.shape(field))
+    # The Gaussians are truncated at 4 sigma and see zeros beyond the frame: on the wall's bounding box grown
+    # by that much every fit is the full frame's, at a fraction of the cost.
+    margin = int(np.ceil(4 * max(candidates_px))) + 2
+    box = (slice(max(rows.min() - margin, 0), rows.max() + margin + 1),
+           slice(max(cols.min() - margin, 0), cols.max() + margin + 1))
+    v, w = np.asarray(field, dtype=np.float64)[(slice(None),) + box], w[box]
+    known = w > 0
+    c = velocity_noise_scale(v, w)
+    best = None
+    for sigma in candidates_px:
+        fitted, leverage = fit_with_leverage(v, w, sigma)
+        risk = float(np.sum(w[known] * np.sum((v[:, known] - fitted[:, known]) ** 2, axis=0)))
+        risk += 4.0 * c * float(np.sum(leverage[known]))
+        if best is None or risk < best[0]:
+            best = (risk, sigma, fitted)
+    smoothed = np.zeros(np.shape(field))
+    smoothed[(slice(None),) + box] = best[2]
+    return best[1], smoothed
 
 
 def trusted_interior(mask: np.ndarray, erosion_px: int) -> np.ndarray:
@@ -112,7 +176,7 @@ def track_velocity(
     if not masks[0].any():
         raise ValueError("the reference (frame 0) wall mask is empty: nothing to track")
     row_mm, col_mm = spacing_mm
-    sigma = settings.smoothing_mm / min(row_mm, col_mm)
+    pixel_mm = min(row_mm, col_mm)
     # Edge pixels mix the wall's phase with the blood's or the background's (partial volume):
     # drop them and let the first-order fit continue the interior's field to the edge.
     trusted = [trusted_interior(masks[t], settings.edge_erosion_px) for t in range(T)]
@@ -121,7 +185,14 @@ def track_velocity(
         if magnitude.shape != (T, H, W):
             raise ValueError(f"magnitude must have shape {(T, H, W)} to match the velocity, got {magnitude.shape}")
         trusted = [trusted[t] * magnitude[t] ** 2 for t in range(T)]
-    smoothed = [masked_smooth(velocity[t], trusted[t], sigma) for t in range(T)]
+    if settings.smoothing_mm is None:
+        # Below half a pixel the Gaussian is a point: no smoothing scale is finer than the grid.
+        candidates = sorted({max(mm / pixel_mm, 0.5) for mm in SMOOTHING_CANDIDATES_MM})
+        chosen = [smoothing_scale(velocity[t], trusted[t], candidates) for t in range(T)]
+        sigmas, smoothed = [sigma for sigma, _ in chosen], [fit for _, fit in chosen]
+    else:
+        sigmas = [settings.smoothing_mm / pixel_mm] * T
+        smoothed = [masked_smooth(velocity[t], trusted[t], sigmas[t]) for t in range(T)]
     rows0, cols0 = np.nonzero(masks[0])
     r, c = rows0.astype(np.float64), cols0.astype(np.float64)
     dt = frame_interval_s
@@ -146,7 +217,8 @@ def track_velocity(
         displacement[t, 1, rows0, cols0] = (rt - rows0) * row_mm
         out_velocity[t, 0, rows0, cols0] = vt[:, 0]
         out_velocity[t, 1, rows0, cols0] = vt[:, 1]
-    return Tracking(displacement.astype(np.float32), out_velocity.astype(np.float32))
+    return Tracking(displacement.astype(np.float32), out_velocity.astype(np.float32),
+                    tuple(float(sigma * pixel_mm) for sigma in sigmas))
 
 
 def to_uint8(frames: np.ndarray) -> np.ndarray:
