@@ -123,7 +123,10 @@ class SegmentSettings:
     bright region. Per frame: a pool under min_frame_pool_mm2 (a 7 mm disc) is none; the blood's
     level is taken from blood_inner_fraction of the pool's radius out to its edge (the centre can be
     dark with inflow voids or a papillary tip), the wall's first level over the wall_band_mm beyond
-    the edge (less than the thinnest wall), and the wall must stand above the dark floor by
+    the edge (less than the thinnest wall), or, where the samples out to trabecular_reach_mm beyond the
+    edge (a normal end-diastolic wall's thickness: a trabeculated layer and the compact wall behind it)
+    split into a brighter class nearer the blood than the darker one, the darker class's mean
+    (``compact_wall_level``); the wall must stand above the dark floor by
     min_wall_contrast of the blood's height; an epicardial exit must be found along
     min_ring_fraction of the rays, and with epicardium "threshold" a ray's exit counts when its
     thickness lies within plausible_thickness times the ring's median (normal walls vary by about a
@@ -177,6 +180,7 @@ class SegmentSettings:
     seed_reach_mm: float = 8.0
     blood_inner_fraction: float = 0.3
     wall_band_mm: float = 3.0
+    trabecular_reach_mm: float = 8.0
     min_wall_contrast: float = 0.1
     min_ring_fraction: float = 0.25
     plausible_thickness: tuple = (0.5, 1.6)
@@ -207,7 +211,8 @@ class SegmentSettings:
         if self.thickness_prior_mm < 0 or self.thickness_spread <= 0 or self.stack_offset_mm <= 0:
             raise ValueError("thickness_prior_mm must be >= 0, thickness_spread and stack_offset_mm > 0")
         positive = ("min_pool_area_mm2", "min_frame_pool_mm2", "candidate_smoothing_mm", "candidate_spacing_mm",
-                    "motion_smoothing_mm", "typical_contraction", "wall_ring_mm", "seed_reach_mm", "wall_band_mm")
+                    "motion_smoothing_mm", "typical_contraction", "wall_ring_mm", "seed_reach_mm", "wall_band_mm",
+                    "trabecular_reach_mm")
         if any(getattr(self, name) <= 0 for name in positive) or self.max_pool_area_mm2 <= self.min_pool_area_mm2:
             raise ValueError(f"{', '.join(positive)} must be > 0 and max_pool_area_mm2 > min_pool_area_mm2")
         fractions = ("candidate_brightness", "blood_inner_fraction", "min_wall_contrast", "min_ring_fraction")
@@ -264,6 +269,40 @@ def ray_level(profiles: np.ndarray, radii: np.ndarray, inner: np.ndarray, outer:
     return np.where(count > 0, level, np.nan)
 
 
+def two_class_levels(profiles: np.ndarray, radii: np.ndarray, inner: np.ndarray, outer: np.ndarray,
+                     window: int = LEVEL_WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """(darker, brighter) class means (N_ANGLES,) of the samples of ``profiles`` (N_ANGLES, R), sampled at
+    ``radii`` (R,) px, between ``inner`` and ``outer`` (N_ANGLES,) px, over the ``window`` rays about each
+    ray (around the ring): the split of the sorted samples with the largest between-class variance (Otsu's
+    criterion, N. Otsu, IEEE Trans. SMC 9:62-66, 1979, doi:10.1109/TSMC.1979.4310076, taken exactly rather
+    than on a histogram). NaN where a window holds fewer than two distinct samples."""
+    n = len(profiles)
+    between = (radii[None] >= inner[:, None]) & (radii[None] <= outer[:, None])
+    columns = np.flatnonzero(between.any(axis=0))
+    if len(columns) == 0:
+        return np.full(n, np.nan), np.full(n, np.nan)
+    span = slice(columns[0], columns[-1] + 1)
+    values = np.where(between[:, span], profiles[:, span], np.nan)
+    rows = (np.arange(n)[:, None] + np.arange(window)[None] - window // 2) % n
+    # NaN sorts last: each window's count samples come first.
+    ordered = np.sort(values[rows].reshape(n, -1), axis=1)
+    count = np.count_nonzero(np.isfinite(ordered), axis=1)
+    ordered = np.nan_to_num(ordered, nan=0.0)
+    below = np.cumsum(ordered, axis=1)[:, :-1]  # sum of the s + 1 darkest samples, s = 0 .. M - 2
+    size = np.arange(1, ordered.shape[1])[None]
+    total = below[np.arange(n), np.maximum(count - 2, 0)] + ordered[np.arange(n), np.maximum(count - 1, 0)]
+    valid = size < count[:, None]
+    mean_low = below / size
+    mean_high = (total[:, None] - below) / np.maximum(count[:, None] - size, 1)
+    # A split between equal samples is no split: the darker class ends where the next sample is brighter.
+    distinct = ordered[:, 1:] > ordered[:, :-1]
+    spread = np.where(valid & distinct, size * (count[:, None] - size) * (mean_high - mean_low) ** 2, -1.0)
+    best = np.argmax(spread, axis=1)
+    found = spread[np.arange(n), best] > 0
+    pick = lambda means: np.where(found, means[np.arange(n), best], np.nan)  # noqa: E731
+    return pick(mean_low), pick(mean_high)
+
+
 def ring_level(level: np.ndarray) -> np.ndarray:
     """Per-ray levels (N_ANGLES,) smoothed around the ring, NaN rays filled from their neighbours:
     coil shading varies slowly in angle, while a papillary muscle or a trabecula spoils a ray or two."""
@@ -272,6 +311,23 @@ def ring_level(level: np.ndarray) -> np.ndarray:
         return level
     filled = np.interp(np.arange(len(level)), known, level[known], period=len(level))
     return smooth_circular(filled, window=LEVEL_WINDOW)
+
+
+def compact_wall_level(band: np.ndarray, blood: np.ndarray, darker: np.ndarray, brighter: np.ndarray) -> np.ndarray:
+    """The wall's level (N_ANGLES,) around the ring: the ``band`` level just outside the pool (N_ANGLES,,
+    ring-smoothed), or the ``darker`` of the two classes beyond the pool's edge (``two_class_levels``,
+    N_ANGLES,) where the ``brighter`` class is a trabeculated layer rather than muscle, smoothed around
+    the ring (``ring_level``).
+
+    A trabeculated (non-compacted) layer is blood and muscle within a voxel: its level is
+    f * blood + (1 - f) * muscle for the blood's share f of the voxel. Where f > 1/2, that is where the
+    brighter class lies above half-way between the blood (``blood``, N_ANGLES,) and the darker class,
+    the layer is more blood than muscle, expert contours put it in the pool, and the wall beyond it is
+    the darker class, the compact myocardium. A band just outside the pool read on such a layer is
+    brighter than that wall, which lets both contours stop short: on a compact wall the two classes
+    are its inner blur and its body, the brighter nearer the muscle, and the band level stands."""
+    trabeculated = (brighter > 0.5 * (blood + darker)) & (darker < band)
+    return ring_level(np.where(trabeculated, darker, band))
 
 
 def run_starts(condition: np.ndarray, length: int) -> np.ndarray:
@@ -672,6 +728,7 @@ def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame
     profiles = ndimage.map_coordinates(source, [ys.ravel(), xs.ravel()], order=1, mode="nearest").reshape(xs.shape)
     blood = ring_level(ray_level(profiles, radii, settings.blood_inner_fraction * r_pool, r_pool - 1.0))
     wall = ring_level(ray_level(profiles, radii, r_pool + 1.0, r_pool + 1.0 + settings.wall_band_mm / spacing_mm))
+    darker, brighter = two_class_levels(profiles, radii, r_pool + 1.0, r_pool + settings.trabecular_reach_mm / spacing_mm)
     # The dark floor (lung, air, or a noise floor well above zero) is the image's, not a ray's.
     floor = float(np.percentile(profiles, 5))
     if not np.median(wall) < np.median(blood):
@@ -687,8 +744,10 @@ def segment_frame(image: np.ndarray, center_rc, settings: SegmentSettings, frame
         thickness, support = search(profiles, radii, r_endo, blood, wall, floor, settings, spacing_mm, frame)
         return r_endo, r_endo + thickness, support
 
-    # The wall's level just outside the pool is a first guess (trabeculae brighten it, and the
-    # contours stop short); re-measured over the wall so found, both contours are sought again.
+    # The wall's level just outside the pool (or beyond a trabeculated layer, the compact wall's) is a
+    # first guess (trabeculae brighten it, and the contours stop short); re-measured over the wall so
+    # found, both contours are sought again.
+    wall = compact_wall_level(wall, blood, darker, brighter)
     r_endo, r_epi, support = contours(wall, wall)
     for _ in range(settings.level_passes):
         inner, outer = r_endo + 1.0, np.maximum(r_epi - 1.0, r_endo + 1.0)
