@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from elastomap.stages.masked_fields import extend_beyond_mask, local_linear_fit
+from elastomap.stages.masked_fields import extend_beyond_mask, fit_with_leverage, local_linear_fit
 
 
 def ring(size=96, inner=20.0, outer=32.0):
@@ -46,3 +46,19 @@ def test_a_non_positive_scale_is_refused():
     _, _, mask = ring()
     with pytest.raises(ValueError, match="sigma_px"):
         local_linear_fit(np.zeros((1,) + mask.shape), mask, 0.0)
+
+
+def test_the_leverage_is_each_pixels_own_weight_in_its_fit():
+    # Against the fit itself: a unit change of one pixel changes its own fitted value by its leverage.
+    rows, cols, mask = ring(size=48, inner=8.0, outer=15.0)
+    rng = np.random.default_rng(1)
+    certainty = mask * rng.uniform(0.5, 2.0, mask.shape)
+    field = rng.standard_normal((1,) + mask.shape)
+    for sigma in (0.7, 2.0):
+        values, leverage = fit_with_leverage(field, certainty, sigma)
+        np.testing.assert_allclose(values, local_linear_fit(field, certainty, sigma)[0], atol=1e-12)
+        for r, c in np.argwhere(mask)[rng.choice(mask.sum(), 8, replace=False)]:
+            moved = field.copy()
+            moved[0, r, c] += 1.0
+            change = local_linear_fit(moved, certainty, sigma)[0][0, r, c] - values[0, r, c]
+            assert abs(change - leverage[r, c]) < 1e-10

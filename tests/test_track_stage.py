@@ -7,7 +7,7 @@ from skimage.draw import disk
 
 from elastomap.pipeline.load import load_study
 from elastomap.stages.segment import segment
-from elastomap.stages.track import TrackSettings, track_velocity
+from elastomap.stages.track import TrackSettings, smoothing_scale, track_velocity, velocity_noise_scale
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "phantom_default"
 
@@ -52,6 +52,44 @@ def test_dark_pixels_weigh_as_little_as_their_phase_knows():
     assert errors[1] < 0.5 * errors[0], errors  # measured 0.18 against 0.53 mm
     with pytest.raises(ValueError, match="magnitude"):
         track_velocity(v, masks, 0.05, magnitude=magnitude[:5])
+
+
+def test_the_phase_contrast_noise_is_read_off_a_moving_frame():
+    # A linear motion with noise of variance c / |M|^2 (c = 4 (mm/s)^2): the pseudo-residuals cancel the motion.
+    wall = ring(T=1)[0]
+    rows, cols = np.mgrid[:64, :64].astype(float)
+    magnitude = 0.3 + 0.7 * np.random.default_rng(2).uniform(size=(64, 64))
+    motion = np.stack([5.0 + 0.4 * rows, -3.0 + 0.2 * cols])
+    noisy = motion + 2.0 * np.random.default_rng(3).standard_normal((2, 64, 64)) / magnitude
+    c = velocity_noise_scale(noisy, wall * magnitude**2)
+    assert 3.4 < c < 4.6, c
+
+
+def test_each_frame_is_smoothed_at_the_scale_where_its_true_error_is_least():
+    # The risk against the truth: on a smooth field under heavy noise the chosen scale is the largest that
+    # helps, on a field varying over a few pixels under light noise a small one; either way the chosen
+    # scale's true error is within 15 % of the best candidate's.
+    wall = ring(T=1)[0]
+    rows, cols = np.mgrid[:64, :64].astype(float)
+    candidates = [0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0]
+    rng = np.random.default_rng(4)
+    cases = {"smooth, noisy": (np.stack([0.05 * rows, 0.03 * cols]), 3.0),
+             "fine, clean": (np.stack([np.sin(rows / 1.5), np.cos(cols / 1.5)]), 0.05)}
+    chosen = {}
+    for name, (truth, noise) in cases.items():
+        noisy = truth + noise * rng.standard_normal(truth.shape)
+        sigma, smoothed = smoothing_scale(noisy, wall.astype(float), candidates)
+        errors = {s: np.mean((smooth_at(noisy, wall, s) - truth)[:, wall] ** 2) for s in candidates}
+        assert errors[sigma] <= 1.15 * min(errors.values()), (name, sigma, errors)
+        np.testing.assert_allclose(smoothed, smooth_at(noisy, wall, sigma), atol=1e-12)
+        chosen[name] = sigma
+    assert chosen["smooth, noisy"] >= 3.0 and chosen["fine, clean"] <= 1.0, chosen
+
+
+def smooth_at(field, wall, sigma):
+    from elastomap.stages.masked_fields import local_linear_fit
+
+    return local_linear_fit(field, wall.astype(float), sigma)[0]
 
 
 def test_masks_of_the_wrong_shape_are_rejected():
