@@ -145,12 +145,58 @@ def _segment_key(ctx: RunContext) -> str:
                        SEGMENT_LAYOUT, *([given] if given else []))
 
 
+def _masks_key(ctx: RunContext) -> str:
+    """The wall masks' own fingerprint: the segment stage's without the given ED / ES, which change phases.json
+    alone (a stack's first pass segments every slice before the stack's phases are known)."""
+    return fingerprint("segment masks", ctx.keys["load"], asdict(_segmenter(ctx)), ctx.settings["use_mask"],
+                       ctx.settings["lv_center"], SEGMENT_LAYOUT)
+
+
+def _segmentation_before(ctx: RunContext) -> tuple[np.ndarray, dict] | None:
+    """(masks (T, H, W) bool, the stage summary) of the segment folder in place when its masks are the ones this
+    run would compute (same ``_masks_key``), else None."""
+    folder = ctx.store.root / "segment"
+    try:
+        summary = json.loads((folder / "stage.json").read_text())["summary"]
+        if summary.get("masks_key") != _masks_key(ctx):
+            return None
+        return np.load(folder / "myocardium.npy").astype(bool), summary
+    except (OSError, KeyError, ValueError):
+        return None
+
+
 def _given_phases(ctx: RunContext) -> dict:
     """The run's ED / ES settings that are given (``--ed-frame``, ``--es-frame``, a stack's volume curve)."""
     return {key: ctx.settings[key] for key in ("ed_frame", "es_frame") if ctx.settings[key] is not None}
 
 
 def _segment_compute(ctx: RunContext, folder: Path) -> dict:
+    sequence = ctx.sequence
+    before = _segmentation_before(ctx)
+    if before is not None:
+        masks, summary = before
+        notes = {key: summary[key] for key in ("interpolated_frames", "thick_wall_reading", "confidence")}
+        ctx.say("segment: the wall of the run before kept (only the ED / ES given changed); the phases computed anew")
+    else:
+        masks, notes = _segmented(ctx)
+    contours = contours_from_mask(masks[0], sequence.spacing_mm)
+    phases = _phases(ctx, masks)
+    (folder / "phases.json").write_text(json.dumps(phases.to_dict(), indent=2))
+    np.save(folder / "myocardium.npy", masks.astype(np.uint8))
+    px = lambda poly: (poly / np.array([sequence.spacing_mm[1], sequence.spacing_mm[0]])).tolist()  # noqa: E731
+    (folder / "contours.json").write_text(json.dumps({
+        "endo_mm": contours.endo.tolist(), "epi_mm": contours.epi.tolist(),
+        "endo_px": px(contours.endo), "epi_px": px(contours.epi)}))
+    from elastomap.pipeline.stage_figures import debug_segment  # matplotlib: only when a stage is computed
+
+    debug_segment(folder / "segment.png", sequence, masks, contours, phases)
+    return {"wall_px": int(masks[0].sum()), **notes, "ed": phases.ed, "es": phases.es, "systole": phases.systole,
+            "filling": phases.filling, "masks_key": _masks_key(ctx)}
+
+
+def _segmented(ctx: RunContext) -> tuple[np.ndarray, dict]:
+    """(masks (T, H, W) bool, the notes for the stage summary) of the segmenter on the sequence (the study's
+    own mask at frame 0 with ``--use-mask``); its warnings logged."""
     sequence = ctx.sequence
     result = segment(sequence.magnitude, _segmenter(ctx), spacing_mm=sequence.spacing_mm[1], lv_center=ctx.settings["lv_center"])
     if result.filled:
@@ -166,21 +212,9 @@ def _segment_compute(ctx: RunContext, folder: Path) -> dict:
             raise FileNotFoundError("--use-mask needs myocardium_mask.png in the study folder")
         masks = masks.copy()
         masks[0] = sequence.myocardium_mask
-    contours = contours_from_mask(masks[0], sequence.spacing_mm)
-    phases = _phases(ctx, masks)
-    (folder / "phases.json").write_text(json.dumps(phases.to_dict(), indent=2))
-    np.save(folder / "myocardium.npy", masks.astype(np.uint8))
-    px = lambda poly: (poly / np.array([sequence.spacing_mm[1], sequence.spacing_mm[0]])).tolist()  # noqa: E731
-    (folder / "contours.json").write_text(json.dumps({
-        "endo_mm": contours.endo.tolist(), "epi_mm": contours.epi.tolist(),
-        "endo_px": px(contours.endo), "epi_px": px(contours.epi)}))
-    from elastomap.pipeline.stage_figures import debug_segment  # matplotlib: only when a stage is computed
-
-    debug_segment(folder / "segment.png", sequence, masks, contours, phases)
-    return {"wall_px": int(masks[0].sum()), "interpolated_frames": list(result.filled), "thick_wall_reading": result.thick_wall,
-            "ed": phases.ed, "es": phases.es, "systole": phases.systole, "filling": phases.filling,
-            # Per frame, the fraction of rays along which the epicardium met an edge (0: frame interpolated).
-            "confidence": [round(float(c), 3) for c in result.confidence]}
+    # Per frame, the fraction of rays along which the epicardium met an edge (0: frame interpolated).
+    return masks, {"interpolated_frames": list(result.filled), "thick_wall_reading": result.thick_wall,
+                   "confidence": [round(float(c), 3) for c in result.confidence]}
 
 
 def _phases(ctx: RunContext, masks: np.ndarray):

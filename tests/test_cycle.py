@@ -249,6 +249,33 @@ def test_the_run_s_ed_and_es_frames_override_the_detection_and_are_checked(cycle
     assert main(["run", str(cycle_study), "--out", str(tmp_path / "bad"), "--es-frame", "-1"]) == 2
 
 
+def test_given_phases_over_a_segmented_folder_keep_its_wall_and_recompute_only_the_phases(cycle_study, tmp_path,
+                                                                                           monkeypatch, capsys):
+    """A stack's first pass segments every slice before the stack's ED and ES are known: giving them after
+    must not segment the slice again (the wall does not depend on them), while another segmenter setting must."""
+    from elastomap.pipeline import stage_steps
+
+    out = tmp_path / "run"
+    assert main(["run", str(cycle_study), "--out", str(out), "--until", "segment", "-q"]) == 0
+    wall = np.load(out / "segment" / "myocardium.npy")
+    detected = json.loads((out / "segment" / "phases.json").read_text())
+
+    def no_segmentation(*args, **kwargs):
+        raise AssertionError("segmented again")
+
+    monkeypatch.setattr(stage_steps, "segment", no_segmentation)
+    es = detected["es"] - 1
+    assert main(["run", str(cycle_study), "--out", str(out), "--until", "segment", "--ed-frame", "0", "--es-frame",
+                 str(es)]) == 0
+    assert "the wall of the run before kept" in capsys.readouterr().out
+    phases = json.loads((out / "segment" / "phases.json").read_text())
+    assert (phases["es"], phases["source"]) == (es, "the run's settings")
+    np.testing.assert_array_equal(np.load(out / "segment" / "myocardium.npy"), wall)
+    # A changed segmenter setting segments anew (here into the stand-in, which the CLI reports as an error).
+    assert main(["run", str(cycle_study), "--out", str(out), "--until", "segment", "--lv-center", "48,48", "-q"]) != 0
+    assert "segmented again" in capsys.readouterr().err
+
+
 def test_a_failed_stiffness_leaves_the_contractility_to_the_prior_modulus_and_says_so(coarse_beat, monkeypatch):
     import elastomap.stages.identify.wall as wall
     from elastomap.stages.identify.settings import IdentificationResult
