@@ -38,8 +38,8 @@ from elastomap.stages.names import TRACKERS
 from elastomap.stages.track_windows import tracking_velocity
 
 # The plane fit's Gaussian scales (mm) among which each velocity frame's is chosen (``smoothing_scale``). Up to
-# 4 mm, under half the wall's thickness (8-12 mm) and a tenth of the ring's circumference: beyond it a plane would
-# average over the ring's curvature and across an infarct's border, which the risk would have to catch alone.
+# 4 mm, under half the wall's thickness (8-12 mm): a wider plane would reach across the whole wall and along it
+# over the ring's curvature and an infarct's border, which the risk would have to catch alone.
 SMOOTHING_CANDIDATES_MM = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0)
 
 
@@ -106,10 +106,10 @@ def smoothing_scale(field: np.ndarray, certainty: np.ndarray, candidates_px) -> 
     """(sigma px, the smoothed field (2, H, W)): of ``local_linear_fit``'s scales ``candidates_px``, the one of
     least Stein's unbiased risk (Stein 1981, doi:10.1214/aos/1176345632) of the certainty-weighted squared error
     over the known pixels, sum_i w_i |v_i - fit_i|^2 + 2 x 2 c sum_i S_ii (two components, S_ii the pixel's own
-    weight in its fit, ``masked_fields.fit_with_leverage``; w_i var_i = c, ``velocity_noise_scale``). A small scale follows the
-    field and keeps its noise, a large one averages the noise and bends the field: the risk weighs both with
-    the frame's own noise, so a frame whose motion is a fraction of a millimetre against noisy velocity (the
-    passive filling) is smoothed more than a systolic one."""
+    weight in its fit, ``masked_fields.fit_with_leverage``; w_i var_i = c, ``velocity_noise_scale``). A small
+    scale follows the field and keeps its noise, a large one averages the noise and bends the field: the risk
+    weighs both with the frame's own noise, so a frame whose motion is a fraction of a millimetre against noisy
+    velocity (the passive filling) is smoothed more than a systolic one."""
     w = np.asarray(certainty, dtype=np.float64)
     rows, cols = np.nonzero(w > 0)
     if rows.size == 0:
