@@ -26,8 +26,9 @@ from elastomap.stages.identify.temporal_noise import whitening_in_time
 from elastomap.stages.report import infarct_metrics, rasterize_elements
 
 
-def filling_scores(run: Path, study: Path, method: str, whiten: bool, overrides: dict | None = None) -> dict:
-    """The filling window's stiffness auc / ratio of one eval_cycle run (its mesh and sampled motion)."""
+def filling_window(run: Path, study: Path, whiten: bool) -> tuple:
+    """(mesh, U (T, 2N) mm, pressure (T,) kPa, meta) of one eval_cycle run's filling window, relative to its first
+    frame, its frames whitened in time (``temporal_noise.whitening_in_time``) with ``whiten``."""
     mesh = load_mesh(run / "mesh" / "mesh.npz")
     U = np.load(run / "sample" / "kinematics.npz")["U"]
     phases = json.loads((run / "segment" / "phases.json").read_text())
@@ -35,18 +36,28 @@ def filling_scores(run: Path, study: Path, method: str, whiten: bool, overrides:
     pressure = np.asarray(meta["pressure_kpa"], dtype=np.float64)
     first, last = phases["filling"]
     U, pressure = U[first:last + 1] - U[first], pressure[first:last + 1] - pressure[first]
-    settings = {key: RUN_DEFAULTS[key] for key in IDENTIFY_KEYS} | {"method": method, "ls_residual": "output"} | (overrides or {})
     if whiten:
-        model = ElasticModel.build(mesh, nu=settings["poisson"], density=wall.MYOCARDIUM_DENSITY_KG_MM3)
+        model = ElasticModel.build(mesh, nu=RUN_DEFAULTS["poisson"], density=wall.MYOCARDIUM_DENSITY_KG_MM3)
         problem = pressure_problem(model, U, pressure)
         frames = problem.frames
         M, _ = whitening_in_time(measured_rows(problem)[frames], load_course(problem), frames)
         U, pressure = U.copy(), pressure.copy()
         U[frames], pressure[frames] = M @ U[frames], M @ pressure[frames]
-    E = wall.identify_wall(mesh, U, pressure, settings).E
+    return mesh, U, pressure, meta
+
+
+def map_scores(run: Path, mesh, E: np.ndarray, meta: dict) -> dict:
+    """``infarct_metrics`` of the element moduli E (Ne,) against the run's infarct mask."""
     mask = np.load(run / "load" / "infarct_mask.npy")
     spacing = meta["pixel_spacing_mm"]
     return infarct_metrics(rasterize_elements(mesh.nodes, mesh.elements, E, mask.shape[-2:], spacing), mask, spacing)
+
+
+def filling_scores(run: Path, study: Path, method: str, whiten: bool, overrides: dict | None = None) -> dict:
+    """The filling window's stiffness auc / ratio of one eval_cycle run (its mesh and sampled motion)."""
+    mesh, U, pressure, meta = filling_window(run, study, whiten)
+    settings = {key: RUN_DEFAULTS[key] for key in IDENTIFY_KEYS} | {"method": method, "ls_residual": "output"} | (overrides or {})
+    return map_scores(run, mesh, wall.identify_wall(mesh, U, pressure, settings).E, meta)
 
 
 def main() -> None:

@@ -15,14 +15,14 @@ auc / ratio of both and the evidence, the evidence's choice marked. The noise le
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from experiment_filling_whitening import filling_window, map_scores  # the same folder: scripts/
 
 from elastomap.pipeline.config import RUN_DEFAULTS
-from elastomap.pipeline.stage_steps import IDENTIFY_KEYS, load_mesh
+from elastomap.pipeline.stage_steps import IDENTIFY_KEYS
 from elastomap.stages.fem.assembly import ElasticModel
 from elastomap.stages.identify import wall
 from elastomap.stages.identify.priors import log_evidence
@@ -31,40 +31,22 @@ from elastomap.stages.identify.static import (
     displacement_noise_std,
     identify_static,
     identify_static_output_ls,
-    load_course,
     measured_rows,
     pressure_problem,
     spatial_prior_precision,
 )
-from elastomap.stages.identify.temporal_noise import whitening_in_time
-from elastomap.stages.report import infarct_metrics, rasterize_elements
 
 
 def filling_problem(run: Path, study: Path, whiten: bool):
     """(mesh, the StaticProblem of the run's filling window, the run settings, meta) of one eval_cycle run."""
-    mesh = load_mesh(run / "mesh" / "mesh.npz")
-    U = np.load(run / "sample" / "kinematics.npz")["U"]
-    phases = json.loads((run / "segment" / "phases.json").read_text())
-    meta = json.loads((study / "meta.json").read_text())
-    pressure = np.asarray(meta["pressure_kpa"], dtype=np.float64)
-    first, last = phases["filling"]
-    U, pressure = U[first:last + 1] - U[first], pressure[first:last + 1] - pressure[first]
+    mesh, U, pressure, meta = filling_window(run, study, whiten)
     settings = {key: RUN_DEFAULTS[key] for key in IDENTIFY_KEYS} | {"ls_residual": "output"}
     model = ElasticModel.build(mesh, nu=settings["poisson"], density=wall.MYOCARDIUM_DENSITY_KG_MM3)
-    problem = pressure_problem(model, U, pressure)
-    if whiten:
-        frames = problem.frames
-        M, _ = whitening_in_time(measured_rows(problem)[frames], load_course(problem), frames)
-        U, pressure = U.copy(), pressure.copy()
-        U[frames], pressure[frames] = M @ U[frames], M @ pressure[frames]
-        problem = pressure_problem(model, U, pressure)
-    return mesh, problem, settings, meta
+    return mesh, pressure_problem(model, U, pressure), settings, meta
 
 
 def scores(run: Path, mesh, E: np.ndarray, meta: dict) -> tuple[float, float]:
-    mask = np.load(run / "load" / "infarct_mask.npy")
-    spacing = meta["pixel_spacing_mm"]
-    metrics = infarct_metrics(rasterize_elements(mesh.nodes, mesh.elements, E, mask.shape[-2:], spacing), mask, spacing)
+    metrics = map_scores(run, mesh, E, meta)
     return metrics["auc"], metrics["ratio"]
 
 
