@@ -60,6 +60,14 @@ def filling_scores(run: Path, study: Path, method: str, whiten: bool, overrides:
     return map_scores(run, mesh, wall.identify_wall(mesh, U, pressure, settings).E, meta)
 
 
+def cycle_runs(work: Path, tracker: str) -> list:
+    """The run folders of ``tracker`` under eval_cycle.py's work folder that hold sampled motion, or exit saying so."""
+    runs = sorted(p for p in (work / "runs").glob(f"*/{tracker}") if (p / "sample" / "kinematics.npz").exists())
+    if not runs:
+        raise SystemExit(f"no {tracker} runs under {work / 'runs'}: run scripts/eval_cycle.py first")
+    return runs
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", default="/tmp/elastomap_eval_cycle", help="eval_cycle.py's work folder")
@@ -69,9 +77,7 @@ def main() -> None:
     parser.add_argument("--passes", type=int, help="the filters' passes (default the method's own)")
     args = parser.parse_args()
     work = Path(args.work)
-    runs = sorted(p for p in (work / "runs").glob(f"*/{args.tracker}") if (p / "sample" / "kinematics.npz").exists())
-    if not runs:
-        raise SystemExit(f"no {args.tracker} runs under {work / 'runs'}: run scripts/eval_cycle.py first")
+    runs = cycle_runs(work, args.tracker)
     print(f"{'study':<36} {'method':<6} {'as is: auc / ratio':>20} {'whitened: auc / ratio':>22}")
     for run in runs:
         study = work / "studies" / run.parent.name

@@ -19,7 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from experiment_filling_whitening import filling_window, map_scores  # the same folder: scripts/
+from experiment_filling_whitening import cycle_runs, filling_window, map_scores  # the same folder: scripts/
 
 from elastomap.pipeline.config import RUN_DEFAULTS
 from elastomap.pipeline.stage_steps import IDENTIFY_KEYS
@@ -68,9 +68,7 @@ def main() -> None:
     parser.add_argument("--whiten", action="store_true", help="the filling frames whitened in time first")
     args = parser.parse_args()
     work = Path(args.work)
-    runs = sorted(p for p in (work / "runs").glob(f"*/{args.tracker}") if (p / "sample" / "kinematics.npz").exists())
-    if not runs:
-        raise SystemExit(f"no {args.tracker} runs under {work / 'runs'}: run scripts/eval_cycle.py first")
+    runs = cycle_runs(work, args.tracker)
     print(f"{'study':<36} {'prior std':>9} {'log evidence':>13} {'LS auc / ratio':>16} {'NPFSI auc / ratio':>18}")
     for run in runs:
         mesh, problem, run_settings, meta = filling_problem(run, work / "studies" / run.parent.name, args.whiten)
