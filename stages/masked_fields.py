@@ -51,6 +51,7 @@ def fit_with_leverage(field: np.ndarray, mask: np.ndarray, sigma_px: float) -> t
 
 
 def _fit(field: np.ndarray, mask: np.ndarray, sigma_px: float, *, leverage: bool):
+    """(values (C, H, W), support (H, W), the leverage (H, W) or None): the plane fitted about every pixel."""
     if sigma_px <= 0:
         raise ValueError(f"sigma_px must be > 0, got {sigma_px}")
     field = np.asarray(field, dtype=np.float64)
