@@ -471,6 +471,15 @@ def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(),
         pool = grow_pool(frames[0], peak, settings, spacing_mm, refine=False, hull=False)
         if pool is None or not area_mm2[0] < pool.sum() * spacing_mm**2 < area_mm2[1]:
             continue
+        ring = ndimage.binary_dilation(pool, iterations=max(1, int(round(settings.wall_ring_mm / spacing_mm)))) & ~pool
+        window = _window(frames[0].shape, peak, max(8, int(round(settings.window_mm / spacing_mm))))
+        darker = np.mean(frames[0][ring] < threshold_otsu(frames[0][window])) if ring.any() else 0.0
+        edge = ndimage.binary_dilation(pool, iterations=2) & ~ndimage.binary_erosion(pool, iterations=2)
+        moving = motion[edge].mean() / max(motion.max(), 1e-12) if len(frames) > 1 else 1.0
+        # Roundness and the contraction's factor are at most 1: a candidate whose contrast and edge motion
+        # alone cannot beat the best so far is not grown in every frame (the same choice, a fraction of the work).
+        if darker * np.sqrt(moving) <= best_score:
+            continue
         areas, shapes = [], []
         for frame in frames:
             grown = grow_pool(frame, peak, settings, spacing_mm, refine=False, hull=False)
@@ -480,11 +489,6 @@ def locate_lv(frames: np.ndarray, settings: SegmentSettings = SegmentSettings(),
         # where nothing grew is no contraction, but counts against the candidate.
         grew = [area for area in areas if area > 0]
         contraction = (1 - min(grew) / max(grew)) * len(grew) / len(areas) if len(frames) > 1 else settings.typical_contraction
-        ring = ndimage.binary_dilation(pool, iterations=max(1, int(round(settings.wall_ring_mm / spacing_mm)))) & ~pool
-        window = _window(frames[0].shape, peak, max(8, int(round(settings.window_mm / spacing_mm))))
-        darker = np.mean(frames[0][ring] < threshold_otsu(frames[0][window])) if ring.any() else 0.0
-        edge = ndimage.binary_dilation(pool, iterations=2) & ~ndimage.binary_erosion(pool, iterations=2)
-        moving = motion[edge].mean() / max(motion.max(), 1e-12) if len(frames) > 1 else 1.0
         # The upper quartile over the cycle: the pool may leak into a bright neighbour in several
         # frames (a thin wall bridged at a coarse resolution), but it is round where it does not.
         score = np.percentile(shapes, 75) * darker * min(contraction / settings.typical_contraction, 1.0) * np.sqrt(moving)
