@@ -108,11 +108,11 @@ class Linearisation:
         solved = self.model.solve(W.reshape(m, rank * p)).reshape(-1, rank, p)
         return -sum(G.T @ solved[:, j] for j, G in enumerate(self.G))
 
-    def information_samples(self, mixing: np.ndarray, rng: np.random.Generator, count: int) -> np.ndarray:
-        """``count`` draws (Ne, count) with covariance sum_ij T_i^T M_ij T_j (``normal_columns``' matrix, M the
-        components' ``mixing`` (r, r)): T^T (L (x) I) xi with M = L L^T and xi white over (measured rows,
+    def information_samples(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        """``count`` draws (Ne, count) with covariance sum_ij T_i^T M_ij T_j (``normal_columns``' matrix, M this
+        linearisation's ``mixing`` (r, r)): T^T (L (x) I) xi with M = L L^T and xi white over (measured rows,
         components); each draw is the information a white measurement noise would carry."""
-        values, vectors = np.linalg.eigh(0.5 * (mixing + mixing.T))
+        values, vectors = np.linalg.eigh(0.5 * (self.mixing + self.mixing.T))
         root = vectors * np.sqrt(np.clip(values, 0.0, None))  # M = root root^T (M is C^T C: semi-definite)
         xi = rng.standard_normal((len(self.residual), len(self.G), count))
         return self.adjoint_columns(np.einsum("mip,ji->mjp", xi, root))
@@ -178,21 +178,26 @@ STD_CG_TOLERANCE = 1e-2
 STD_PRECONDITIONER_RANK = 160
 
 
-def sampled_error_std(data_columns, data_samples, Q: sp.spmatrix, prior_factor, offset: np.ndarray, *,
-                      samples: int = STD_SAMPLES, seed: int = 0) -> tuple[np.ndarray, int]:
+def sampled_error_std(linearisation: Linearisation, scale: float, Q: sp.spmatrix, prior_factor, offset: np.ndarray, *,
+                      samples: int = STD_SAMPLES, seed: int = 0) -> tuple[np.ndarray, dict]:
     """``priors.error_std`` at scale: the rms error (Ne,) sqrt(diag(P F P) + b^2), P = (F + Q)^-1, b = P Q offset,
-    with no Ne x Ne matrix. ``data_columns`` applies the data's information F to a block (Ne, p);
-    ``data_samples(rng, p)`` draws p columns with covariance F (``Linearisation.information_samples``); so P s
-    has covariance P F P and diag(P F P) is the mean square of ``samples`` such solves, by block conjugate
-    gradients preconditioned with F's ``STD_PRECONDITIONER_RANK`` leading directions at this information
-    (``DataPreconditioner``, built here); b is one solve more.
-    Returns (the rms error (Ne,), the block iterations taken)."""
+    with no Ne x Ne matrix, F = ``scale`` x the linearisation's ``normal_columns`` information. Draws s with
+    covariance F (``Linearisation.information_samples``) make P s of covariance P F P, so diag(P F P) is the mean
+    square of ``samples`` such solves, by block conjugate gradients preconditioned with F's
+    ``STD_PRECONDITIONER_RANK`` leading directions at this information (``DataPreconditioner``, built here);
+    b is one solve more. Returns (the rms error (Ne,), diagnostics: the block iterations and the seconds)."""
+    started = time.perf_counter()
     rng = np.random.default_rng(seed)
-    rhs = np.column_stack([data_samples(rng, samples), Q @ offset])
+
+    def data_columns(V):
+        return scale * linearisation.normal_columns(V)
+
+    rhs = np.column_stack([np.sqrt(scale) * linearisation.information_samples(rng, samples), Q @ offset])
     preconditioner = DataPreconditioner(data_columns, Q, prior_factor, STD_PRECONDITIONER_RANK)
     solved, iterations = block_conjugate_gradients(lambda V: data_columns(V) + Q @ V, rhs, preconditioner.solve,
                                                    STD_CG_TOLERANCE)
-    return np.sqrt(np.mean(solved[:, :samples] ** 2, axis=1) + solved[:, samples] ** 2), iterations
+    std = np.sqrt(np.mean(solved[:, :samples] ** 2, axis=1) + solved[:, samples] ** 2)
+    return std, {"std_cg_iterations": iterations, "std_seconds": time.perf_counter() - started}
 
 
 def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matrix:
@@ -272,12 +277,10 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
     history = np.array(history) if history else theta[None, :]
     # The rms error sampled, not from a low-rank posterior: 60 of 192 generalised eigenpairs underestimated the
     # dense one by up to 47 % on the test ring (the data inform many directions weakly).
-    std, started = None, time.perf_counter()
+    std = None
     if uncertainty:
-        std, diagnostics["std_cg_iterations"] = sampled_error_std(
-            lambda V: state.r * state.normal_columns(V),
-            lambda rng, p: np.sqrt(state.r) * state.information_samples(state.mixing, rng, p), Q, prior_factor, theta - theta0)
-        diagnostics["std_seconds"] = time.perf_counter() - started
+        std, notes = sampled_error_std(state, state.r, Q, prior_factor, theta - theta0)
+        diagnostics.update(notes)
     return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict(), std)
 
 
@@ -343,12 +346,8 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
     # information is: the same calibration at an eighth of the cost at 1 mm (the sample study, 3 mm, true motion:
     # +-2 std covered 94.3 % of the errors, 95.3 % from the blocks', 88.0 % the dense filter's; 1 mm tracked:
     # 3.8 s against 12.1 s).
-    std, started = None, time.perf_counter()
+    std = None
     if uncertainty:
-        final = Linearisation(problem, theta, y, r)
-        std, diagnostics["std_cg_iterations"] = sampled_error_std(
-            lambda V: gain * r * final.normal_columns(V),
-            lambda rng, p: np.sqrt(gain * r) * final.information_samples(final.mixing, rng, p), Q, prior_factor,
-            theta - theta0)
-        diagnostics["std_seconds"] = time.perf_counter() - started
+        std, notes = sampled_error_std(Linearisation(problem, theta, y, r), gain * r, Q, prior_factor, theta - theta0)
+        diagnostics.update(notes)
     return IdentificationResult(method, theta, np.array(history), diagnostics, settings.to_dict(), std)
