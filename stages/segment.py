@@ -290,7 +290,7 @@ def two_class_levels(profiles: np.ndarray, radii: np.ndarray, inner: np.ndarray,
     ordered = np.nan_to_num(ordered, nan=0.0)
     below = np.cumsum(ordered, axis=1)[:, :-1]  # sum of the s + 1 darkest samples, s = 0 .. M - 2
     size = np.arange(1, ordered.shape[1])[None]
-    total = below[np.arange(n), np.maximum(count - 2, 0)] + ordered[np.arange(n), np.maximum(count - 1, 0)]
+    total = ordered.sum(axis=1)  # the NaNs are zeros now
     valid = size < count[:, None]
     mean_low = below / size
     mean_high = (total[:, None] - below) / np.maximum(count[:, None] - size, 1)
