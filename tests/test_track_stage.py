@@ -6,6 +6,7 @@ import pytest
 from skimage.draw import disk
 
 from elastomap.pipeline.load import load_study
+from elastomap.stages.masked_fields import local_linear_fit
 from elastomap.stages.segment import segment
 from elastomap.stages.track import TrackSettings, smoothing_scale, track_velocity, velocity_noise_scale
 
@@ -87,8 +88,6 @@ def test_each_frame_is_smoothed_at_the_scale_where_its_true_error_is_least():
 
 
 def smooth_at(field, wall, sigma):
-    from elastomap.stages.masked_fields import local_linear_fit
-
     return local_linear_fit(field, wall.astype(float), sigma)[0]
 
 
