@@ -210,7 +210,13 @@ class StaticModel:
 
     def predict(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(h_k (m,), H_k (m, Ne) dense): the model's displacement on the rows and its tangent."""
-        u = self.displacement(k)
+        return self._with_tangent(self.displacement(k))
+
+    def load_response(self, load: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``predict`` for the free body under the nodal forces ``load`` (n_dofs,) mN, not a frame's."""
+        return self._with_tangent(self.solve(load))
+
+    def _with_tangent(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         G = self.problem.model.g_matrix(u)[self.rows]
         return u[self.rows], -self.solve(G.toarray())
 
@@ -359,10 +365,39 @@ def identify_static_ls(problem: StaticProblem, settings: WallSettings, *, progre
 OUTPUT_LS_TRIES = 12  # Levenberg-Marquardt solves per iteration before LS stops
 
 
-def _output_misfit(problem: StaticProblem, theta: np.ndarray, y: np.ndarray, r_inv: float, *, tangent: bool):
+def single_load(problem: StaticProblem) -> tuple[np.ndarray, np.ndarray] | None:
+    """(c (T,), f (n_dofs,)) with loads_k = c_k f exactly (one load shape, as a cavity pressure's), else None."""
+    if problem.loads is None:
+        return None
+    loads = problem.loads
+    f = loads[int(np.argmax(np.abs(loads).sum(axis=1)))]
+    if not np.any(f):
+        return None
+    c = loads @ f / (f @ f)
+    if np.abs(loads - np.outer(c, f)).max() > 1e-12 * np.abs(f).max():
+        return None
+    return c, f
+
+
+def output_misfit(problem: StaticProblem, theta: np.ndarray, y: np.ndarray, r_inv: float, *, tangent: bool):
     """(F, g, chi^2) of the output error at theta: F = sum r_inv H^T H, g = sum r_inv H^T (y - h);
-    without ``tangent`` only chi^2 (F and g None)."""
+    without ``tangent`` only chi^2 (F and g None).
+
+    A linear wall under one load shape f moves as its course does: h_k = c_k h_f and H_k = c_k H_f, so
+    one solve with its tangent serves every frame (a cavity pressure's 19 frames: 19 times fewer)."""
     model = StaticModel(problem, theta)
+    shape = single_load(problem)
+    if shape is not None:
+        c = shape[0][problem.frames]
+        if tangent:
+            h, H = model.load_response(shape[1])
+        else:
+            h = model.solve(shape[1])[model.rows]
+        residual = y[problem.frames] - np.outer(c, h)
+        chi2 = r_inv * float(np.sum(residual * residual))
+        if not tangent:
+            return None, None, chi2
+        return r_inv * float(c @ c) * gram(H), r_inv * (H.T @ (residual.T @ c)), chi2
     ne = problem.n_elements
     F = np.zeros((ne, ne)) if tangent else None
     g = np.zeros(ne) if tangent else None
@@ -380,30 +415,37 @@ def _output_misfit(problem: StaticProblem, theta: np.ndarray, y: np.ndarray, r_i
 
 def rms_misfit(problem: StaticProblem, theta: np.ndarray) -> float:
     """Rms difference (mm) of the measured rows and the model's displacement at theta over the problem's
-    frames (``_output_misfit``'s chi^2 at unit weight); NaN where theta is not a positive, finite field."""
+    frames (``output_misfit``'s chi^2 at unit weight); NaN where theta is not a positive, finite field."""
     if not np.all(np.isfinite(theta)) or np.any(theta <= 0):
         return float("nan")
     y = measured_rows(problem)
-    chi2 = _output_misfit(problem, theta, y, 1.0, tangent=False)[2]
+    chi2 = output_misfit(problem, theta, y, 1.0, tangent=False)[2]
     return float(np.sqrt(chi2 / (len(problem.frames) * y.shape[1])))
 
 
-def identify_static_output_ls(problem: StaticProblem, settings: WallSettings, *, progress=None) -> IdentificationResult:
-    """LS on the output error with the filters' prior (module docstring), Levenberg-Marquardt."""
+def gaussian_prior_information(problem: StaticProblem, settings: WallSettings) -> np.ndarray:
+    """The Gaussian prior's information (Ne, Ne) kPa^-2: (prior_std theta0)^-2 times the kernel's inverse."""
+    return (settings.prior_std * settings.theta0) ** -2 * spatial_prior_precision(problem.model.mesh.centroids(),
+                                                                                   settings.prior_length)
+
+
+def identify_static_output_ls(problem: StaticProblem, settings: WallSettings, *, progress=None,
+                              prior_information: np.ndarray | None = None) -> IdentificationResult:
+    """LS on the output error with the filters' prior (module docstring; ``prior_information`` (Ne, Ne) kPa^-2
+    in place of the Gaussian one when given), Levenberg-Marquardt."""
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
     r_inv = 1.0 / sigma_u**2
-    Lambda0 = (settings.prior_std * settings.theta0) ** -2 * spatial_prior_precision(problem.model.mesh.centroids(),
-                                                                                      settings.prior_length)
+    Lambda0 = gaussian_prior_information(problem, settings) if prior_information is None else prior_information
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     y = measured_rows(problem)
     theta0 = np.full(ne, float(settings.theta0))
     theta = theta0.copy()
-    F, g, chi2 = _output_misfit(problem, theta, y, r_inv, tangent=True)
+    F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
     damping = DAMPING_START
     history = []
     diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u, "ls_residual": "output"}
-    criterion = lambda c: _output_misfit(problem, c, y, r_inv, tangent=False)[2] + (c - theta0) @ Lambda0 @ (c - theta0)
+    criterion = lambda c: output_misfit(problem, c, y, r_inv, tangent=False)[2] + (c - theta0) @ Lambda0 @ (c - theta0)
     for it in range(settings.max_iterations):
         objective = chi2 + (theta - theta0) @ Lambda0 @ (theta - theta0)
         candidate, damping = damped_step(F + Lambda0, g - Lambda0 @ (theta - theta0), theta, objective, criterion,
@@ -412,7 +454,7 @@ def identify_static_output_ls(problem: StaticProblem, settings: WallSettings, *,
             break  # no descent along ever shorter steps: converged
         moved = np.linalg.norm(candidate - theta)
         theta = candidate
-        F, g, chi2 = _output_misfit(problem, theta, y, r_inv, tangent=True)
+        F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
         if record_iteration(history, diagnostics, theta, moved, it, settings.max_iterations, progress):
             break
     reason = check_estimate(theta, int(problem.frames[-1]), 0)
@@ -477,13 +519,17 @@ def gram(H: np.ndarray) -> np.ndarray:
     return out
 
 
-def _filter(method: str, problem: StaticProblem, settings: WallSettings, progress) -> IdentificationResult:
-    """EKF and NPFSI in information form (see the module docstring)."""
+def _filter(method: str, problem: StaticProblem, settings: WallSettings, progress,
+            prior_information: np.ndarray | None = None, reference: np.ndarray | None = None) -> IdentificationResult:
+    """EKF and NPFSI in information form (see the module docstring), with ``prior_information`` (Ne, Ne)
+    kPa^-2 in place of the Gaussian prior's when given, linearised about ``reference`` (Ne,) kPa when given
+    (``reference_linearisation``), else about the current estimate."""
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
     r_inv = 1.0 / (sigma_u**2 * (1.0 + settings.process_std**2))
     q0 = (settings.prior_std * settings.theta0) ** -2
-    prior_information = q0 * spatial_prior_precision(problem.model.mesh.centroids(), settings.prior_length)
+    if prior_information is None:
+        prior_information = gaussian_prior_information(problem, settings)
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     y = measured_rows(problem)
     diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u}
@@ -497,14 +543,20 @@ def _filter(method: str, problem: StaticProblem, settings: WallSettings, progres
         Lambda = prior_information.copy()
         return start.start.copy()
 
+    linearisation = None if reference is None else reference_linearisation(problem, reference)
+
     def update(k: int, theta: np.ndarray, pass_index: int) -> np.ndarray:
         nonlocal factor, Lambda
         prior = theta.copy()
         estimate = theta.copy()
         try:
-            for _ in range(settings.update_iterations):
-                h, H = StaticModel(problem, estimate).predict(k)
-                info = Lambda + gain * r_inv * gram(H)
+            for _ in range(1 if linearisation is not None else settings.update_iterations):
+                if linearisation is None:
+                    h, H = StaticModel(problem, estimate).predict(k)
+                    information = gram(H)
+                else:
+                    h, H, information = linearisation(k, estimate)
+                info = Lambda + gain * r_inv * information
                 if method == "npfsi" and settings.q_form == "fixed":
                     info[np.diag_indices(ne)] -= settings.error_weight * q0 / settings.gamma**2
                 try:
@@ -533,14 +585,46 @@ def _filter(method: str, problem: StaticProblem, settings: WallSettings, progres
     return IdentificationResult(method, theta, np.array(history), diagnostics, settings.to_dict(), std)
 
 
-def identify_static(method: str, problem: StaticProblem, settings: WallSettings, *, progress=None) -> IdentificationResult:
-    """Run one identifier (``"ls"``, ``"fsdi"``, ``"ekf"``, ``"npfsi"``) on a quasi-static problem."""
+def reference_linearisation(problem: StaticProblem, reference: np.ndarray):
+    """(k, theta) -> (h_k, H_k, H_k^T H_k) of the model linearised once about ``reference`` (Ne,) kPa.
+
+    Each frame's update linearised about a converged estimate (the TV prior's LS MAP) rather than about the
+    filter's running one: started at theta0, a stiff infarct is several times off, and one linearisation per
+    frame there lost a third of its contrast on frames whitened in time (cycle phantoms, NPFSI ratio 1.39-1.88
+    of 3 where the LS MAP held 1.73-2.87; ``bench rect``'s filters linearise about their LS estimate's motion for
+    the same reason). Under one load shape the tangent is one solve for every frame (``single_load``)."""
+    shape = single_load(problem)
+    model = StaticModel(problem, reference)
+    if shape is None:
+        tangents = {int(k): model.predict(k) for k in problem.frames}
+        grams = {k: gram(H) for k, (_, H) in tangents.items()}
+
+        def frame(k: int, theta: np.ndarray):
+            h, H = tangents[int(k)]
+            return h + H @ (theta - reference), H, grams[int(k)]
+        return frame
+    course = shape[0]
+    h_unit, H_unit = model.load_response(shape[1])
+    gram_unit = gram(H_unit)
+
+    def frame(k: int, theta: np.ndarray):
+        c = course[k]
+        return c * (h_unit + H_unit @ (theta - reference)), c * H_unit, c * c * gram_unit
+    return frame
+
+
+def identify_static(method: str, problem: StaticProblem, settings: WallSettings, *, progress=None,
+                    prior_information: np.ndarray | None = None, reference: np.ndarray | None = None) -> IdentificationResult:
+    """Run one identifier (``"ls"``, ``"fsdi"``, ``"ekf"``, ``"npfsi"``) on a quasi-static problem;
+    ``prior_information`` (Ne, Ne) kPa^-2 replaces the Gaussian prior of those that have one (the output-error
+    LS, EKF, NPFSI; the equation-error LS and FSDI are the paper's, without); the filters are linearised about
+    ``reference`` (Ne,) kPa when given."""
     if method == "ls":
         if settings.ls_residual == "output":
-            return identify_static_output_ls(problem, settings, progress=progress)
+            return identify_static_output_ls(problem, settings, progress=progress, prior_information=prior_information)
         return identify_static_ls(problem, settings, progress=progress)
     if method == "fsdi":
         return identify_static_fsdi(problem, settings, progress=progress)
     if method in ("ekf", "npfsi"):
-        return _filter(method, problem, settings, progress)
+        return _filter(method, problem, settings, progress, prior_information, reference)
     raise ValueError(f"method must be one of ls, ekf, fsdi, npfsi, got {method!r}")

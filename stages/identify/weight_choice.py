@@ -83,12 +83,12 @@ def evidence_of(F: np.ndarray, g: np.ndarray, chi2: float, offset: np.ndarray, Q
     return log_evidence(F, g, chi2, offset, Q)[0]
 
 
-def choose_weight(solve_map, n_measurements: int) -> WeightChoice:
+def choose_weight(solve_map, n_measurements: int, *, start: float = W_START) -> WeightChoice:
     """Walk the W path with ``solve_map(W, start) -> MapFit`` (start None: theta0) and pick W.
 
     ``solve_map`` must return the MAP estimate at weight W, started from ``start`` (an earlier
     ``MapFit``), with its log evidence at that estimate. ``n_measurements`` is the number of scalar
-    measurements in chi^2 (for the discrepancy bound). The chosen W is the vertex of the parabola
+    measurements in chi^2 (for the discrepancy bound); the path descends from W = ``start``. The chosen W is the vertex of the parabola
     through the log evidence at the best grid weight and its two neighbours (in log W); its fit is
     the best grid weight's, a warm start for the caller's final solve at W.
     """
@@ -124,7 +124,7 @@ def choose_weight(solve_map, n_measurements: int) -> WeightChoice:
             previous = fit
             exponent += step
 
-    top, bottom = np.log10(W_START), np.log10(W_END)
+    top, bottom = np.log10(start), np.log10(W_END)
     walk(top, -W_STEP_DECADES, bottom, None)
     for _ in range(int(round((np.log10(W_MAX) - top) / W_STEP_DECADES))):
         exponents = sorted(fits)
