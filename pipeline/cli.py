@@ -52,6 +52,9 @@ def add_run_settings(parser: argparse.ArgumentParser, *, with_range: bool = True
     parser.add_argument("--ls-residual", choices=("equation", "output"),
                         help="what LS fits: the paper's equation error (default) or the measured displacement "
                         "against the model's, with the filters' prior")
+    parser.add_argument("--wall-prior", choices=("tv", "gaussian"),
+                        help="prior between the stiffness map's elements: tv (default), edge preserving, its weight "
+                        "chosen by the evidence; gaussian, the kernel of --prior-length-mm")
     parser.add_argument("--wall-load", choices=("pressure", "prescribed"),
                         help="pressure (default): the free wall under the study's cavity pressure, or a nominal one "
                         "(relative maps); prescribed: the measured contour motion imposed, the interior fitted")

@@ -25,7 +25,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from elastomap.stages.names import METHODS, TRACKERS
-from elastomap.stages.wall_settings import WallSettings
+from elastomap.stages.wall_settings import WALL_PRIORS, WallSettings
 
 STAGE_NAMES = ("load", "segment", "track", "mesh", "sample", "identify", "report")
 # "auto": velocity when the study has phase-contrast velocity, else flow (magnitude-only input).
@@ -51,6 +51,7 @@ RUN_DEFAULTS: dict = {
     "prior_length_mm": _WALL.prior_length,
     "model_error": _WALL.model_error,
     "ls_residual": _WALL.ls_residual,
+    "wall_prior": _WALL.prior,
     # How the wall is loaded (SPEC section 11): "pressure", the free body under the study's cavity pressure or,
     # without one, a nominal waveform on the detected phases; "prescribed", the measured endo- and epicardial
     # motion imposed and only the interior's equations fitted (relative stiffness).
@@ -261,6 +262,7 @@ _CHECKS = {
     "prior_length_mm": _number(lambda v: v >= 0, ">= 0 mm (0: independent elements)"),
     "model_error": _number(lambda v: v >= 0, ">= 0 (a fraction of the rms displacement)"),
     "ls_residual": _choice(("equation", "output")),
+    "wall_prior": _choice(WALL_PRIORS),
     "wall_load": _choice(("pressure", "prescribed")),
     "until": _choice(STAGE_NAMES),
     "from_stage": _from_stage,

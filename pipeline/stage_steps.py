@@ -29,7 +29,7 @@ NOMINAL_FILLING_WARNING = ("the study has no cavity pressure curve (meta.json pr
                            "scaled to a median of {reference:g} kPa (--wall-load prescribed imposes the measured "
                            "contour motion instead)")
 IDENTIFY_KEYS = ("method", "reference_kpa", "poisson", "prior_std", "gamma", "process_std", "passes", "bounds",
-                 "prior_length_mm", "model_error", "ls_residual", "wall_load")
+                 "prior_length_mm", "model_error", "ls_residual", "wall_load", "wall_prior")
 
 
 @dataclass

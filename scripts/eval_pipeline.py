@@ -8,8 +8,9 @@ other infarct positions and widths, a mildly irregular ring, one with real-looki
 For each: all four identifiers on the tracked motion (the normal run), then NPFSI and EKF
 with the reference mask and the phantom's true motion (``--use-mask --truth-motion``), which
 separates tracking error from identification error. And NPFSI and EKF once more on the tracked
-motion without the spatial prior (``prior_length_mm`` 0: the paper's independent elements), so
-that the prior's effect on the AUC is printed beside it (issue 8). And LS on the output error
+motion with the Gaussian kernel of 6 mm in place of the TV prior (``--wall-prior gaussian``, the default
+before it) and without a prior (``prior_length_mm`` 0 too: the paper's independent elements), so that the
+prior's effect is printed beside it (issue 8). And LS on the output error
 (``--ls-residual output``, method ``ls-output`` here) on the tracked and the true motion. And NPFSI from
 the magnitude images alone, with each magnitude-only tracker (motion ``flow`` and ``register``; the
 ``register`` one needs the [torch] extra), side by side (issue 20: register >= flow on every study).
@@ -44,6 +45,10 @@ METHODS = ("npfsi", "ekf", "ls", "fsdi")
 TARGET_METHODS = ("npfsi", "ekf")
 OUTPUT_LS = "ls-output"  # LS on the output error (--ls-residual output), reported beside the paper's LS
 MAGNITUDE_ONLY = ("flow", "register")
+# Beside the default TV prior: the Gaussian kernel of 6 mm (the default before it) and none (the paper's independent
+# elements), on the tracked motion, NPFSI and EKF.
+PRIOR_SUFFIX = {"none": "_no_prior", "6 mm": "_gaussian"}
+OTHER_PRIORS = {"6 mm": {"wall_prior": "gaussian"}, "none": {"wall_prior": "gaussian", "prior_length_mm": 0.0}}
 
 
 def verdict(method: str, motion: str, infarct: dict) -> str:
@@ -59,12 +64,13 @@ def runs() -> list[tuple[str, str, str, dict]]:
     """(method label, motion, prior, run options) of every run on one study."""
     truth_motion = {"use_mask": True, "truth_motion": True}
     output_ls = {"method": "ls", "ls_residual": "output"}
-    tracked = [(m, "tracked", "6 mm", {"method": m}) for m in METHODS]
-    truth = [(m, "truth", "6 mm", {"method": m, **truth_motion}) for m in TARGET_METHODS]
-    no_prior = [(m, "tracked", "none", {"method": m, "prior_length_mm": 0.0}) for m in TARGET_METHODS]
-    output = [(OUTPUT_LS, "tracked", "6 mm", output_ls), (OUTPUT_LS, "truth", "6 mm", {**output_ls, **truth_motion})]
-    magnitude_only = [("npfsi", tracker, "6 mm", {"method": "npfsi", "tracker": tracker}) for tracker in MAGNITUDE_ONLY]
-    return tracked + truth + no_prior + output + magnitude_only
+    tracked = [(m, "tracked", "tv", {"method": m}) for m in METHODS]
+    truth = [(m, "truth", "tv", {"method": m, **truth_motion}) for m in TARGET_METHODS]
+    other_priors = [(m, "tracked", prior, {"method": m, **options}) for m in TARGET_METHODS
+                    for prior, options in OTHER_PRIORS.items()]
+    output = [(OUTPUT_LS, "tracked", "tv", output_ls), (OUTPUT_LS, "truth", "tv", {**output_ls, **truth_motion})]
+    magnitude_only = [("npfsi", tracker, "tv", {"method": "npfsi", "tracker": tracker}) for tracker in MAGNITUDE_ONLY]
+    return tracked + truth + other_priors + output + magnitude_only
 
 
 def magnitude_only_comparison(rows: list[dict]) -> list[str]:
@@ -79,24 +85,27 @@ def magnitude_only_comparison(rows: list[dict]) -> list[str]:
 
 
 def prior_effect(rows: list[dict]) -> list[str]:
-    """Per study and target method: the AUC with the spatial prior against without it."""
+    """Per study and target method: the auc / ratio without a prior, with the Gaussian one and with the TV one."""
     lines = []
     for study in dict.fromkeys(r["study"] for r in rows):
         for method in TARGET_METHODS:
-            pick = {r["prior"]: r["auc"] for r in rows if r["study"] == study and r["method"] == method and r["motion"] == "tracked"}
-            lines.append(f"{study:<48}{method:<10} auc {pick['none']:.3f} without the prior -> {pick['6 mm']:.3f} with it"
-                         + ("" if pick["6 mm"] > pick["none"] else "  (NOT raised)"))
+            pick = {r["prior"]: r for r in rows if r["study"] == study and r["method"] == method and r["motion"] == "tracked"}
+            if all(prior in pick for prior in ("none", "6 mm", "tv")):
+                lines.append(f"{study:<48}{method:<10}" + "  ".join(
+                    f"{label} {pick[prior]['auc']:.3f} / {pick[prior]['ratio']:.2f}"
+                    for prior, label in (("none", "none"), ("6 mm", "gaussian 6 mm"), ("tv", "tv"))))
     return lines
 
 
 def markdown_table(rows: list[dict]) -> str:
     """One line per study: auc / ratio (true ratio) for each method, motion and prior."""
-    columns = ([(m, "tracked", "6 mm") for m in METHODS] + [(m, "truth", "6 mm") for m in TARGET_METHODS]
-               + [(m, "tracked", "none") for m in TARGET_METHODS] + [(OUTPUT_LS, motion, "6 mm") for motion in ("tracked", "truth")]
-               + [("npfsi", tracker, "6 mm") for tracker in MAGNITUDE_ONLY])
+    columns = ([(m, "tracked", "tv") for m in METHODS] + [(m, "truth", "tv") for m in TARGET_METHODS]
+               + [(m, "tracked", prior) for m in TARGET_METHODS for prior in OTHER_PRIORS]
+               + [(OUTPUT_LS, motion, "tv") for motion in ("tracked", "truth")]
+               + [("npfsi", tracker, "tv") for tracker in MAGNITUDE_ONLY])
     present = {(r["method"], r["motion"], r["prior"]) for r in rows}
     columns = [c for c in columns if c in present]
-    head = "| study | " + " | ".join(f"{m.upper()} {motion}" + (", no prior" if prior == "none" else "")
+    head = "| study | " + " | ".join(f"{m.upper()} {motion}" + ("" if prior == "tv" else f", prior {prior}")
                                      for m, motion, prior in columns) + " |"
     lines = [head, "|---" * (len(columns) + 1) + "|"]
     for study in dict.fromkeys(r["study"] for r in rows):
@@ -127,14 +136,14 @@ def main() -> int:
         studies[f"{name} ({params['infarct_center_deg']:g} deg, {params['infarct_width_deg']:g} deg, "
                 f"seed {params['seed']})"] = path
     rows = []
-    header = f"{'study':<48}{'method':<10}{'motion':<8}{'prior':<6}{'auc':>7}{'dice':>7}{'ratio':>7}{'true':>6}{'s':>6}  verdict"
+    header = f"{'study':<48}{'method':<10}{'motion':<8}{'prior':<8}{'auc':>7}{'dice':>7}{'ratio':>7}{'true':>6}{'s':>6}  verdict"
     print(header)
     print("-" * len(header))
     for label, path in studies.items():
         for method, motion, prior, options in runs():
             if args.motion and motion not in args.motion:
                 continue
-            out = work / "runs" / path.name / (f"{method}_{motion}" + ("_no_prior" if prior == "none" else ""))
+            out = work / "runs" / path.name / (f"{method}_{motion}" + PRIOR_SUFFIX.get(prior, ""))
             start = time.perf_counter()
             run_pipeline(path, out, log=None, **options)
             seconds = time.perf_counter() - start
@@ -142,13 +151,13 @@ def main() -> int:
             infarct = report["infarct"]
             row = {"study": label, "method": method, "motion": motion, "prior": prior, "seconds": seconds, **infarct,
                    "diverged": report["diverged"],
-                   "verdict": verdict(method, motion, infarct) if prior != "none" else "reported"}
+                   "verdict": verdict(method, motion, infarct) if prior == "tv" else "reported"}
             rows.append(row)
             print(f"{label:<48}{method:<10}{motion:<8}{prior:<6}{infarct['auc']:7.3f}{infarct['dice']:7.3f}{infarct['ratio']:7.2f}"
                   f"{infarct['ratio_true']:6.2f}{seconds:6.1f}  {row['verdict']}"
                   + ("  (diverged: " + report["reason"] + ")" if report["diverged"] else ""), flush=True)
     if not args.motion or "tracked" in args.motion:
-        print("\nThe spatial prior (prior_length_mm 6) against none, NPFSI and EKF on the tracked motion:")
+        print("\nThe spatial prior, auc / ratio: none, the Gaussian kernel of 6 mm, TV (the default), on the tracked motion:")
         print("\n".join(prior_effect(rows)))
     if magnitude_only_comparison(rows):
         print("\nNPFSI from the magnitude images alone, the infarct auc per magnitude-only tracker:")

@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass
 
 from elastomap.stages.settings_checks import check_shared_settings
 
+WALL_PRIORS = ("tv", "gaussian")
+
 
 @dataclass(frozen=True)
 class WallSettings:
@@ -46,11 +48,14 @@ class WallSettings:
     update_iterations : int
         Linearisations per measurement update of the EKF and NPFSI (1: the extended filter;
         more: the iterated filter).
+    prior : {"tv", "gaussian"}
+        The prior between elements of the stiffness map (``identify.wall_prior``): ``"tv"``, edge
+        preserving, its weight chosen by the evidence; ``"gaussian"``, the kernel of ``prior_length``.
     prior_length : float
-        Correlation length of the prior on the moduli, mm: 0 keeps the paper's independent
-        elements; a few element sizes couple neighbours (``static.spatial_prior_precision``).
-        The default, 6 mm, is about the thickness of a healthy left-ventricular wall: two
-        elements that far apart share much of their stiffness.
+        Correlation length of the Gaussian prior on the moduli, mm (also the tensions' prior): 0 keeps
+        the paper's independent elements; a few element sizes couple neighbours
+        (``static.spatial_prior_precision``). The default, 6 mm, is about the thickness of a healthy
+        left-ventricular wall: two elements that far apart share much of their stiffness.
     model_error : float
         Floor of the displacement noise std, relative to the rms measured displacement (>= 0):
         the model's own error (plane strain, linear elasticity) that the data's noise
@@ -71,6 +76,7 @@ class WallSettings:
     bounds: tuple = (0.05, 20.0)
     max_iterations: int = 8
     update_iterations: int = 1
+    prior: str = "tv"
     prior_length: float = 6.0
     model_error: float = 0.03
     ls_residual: str = "equation"
@@ -84,6 +90,8 @@ class WallSettings:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value}")
+        if self.prior not in WALL_PRIORS:
+            raise ValueError(f"prior must be one of {', '.join(WALL_PRIORS)}, got {self.prior!r}")
         if self.ls_residual not in ("equation", "output"):
             raise ValueError(f"ls_residual must be 'equation' or 'output', got {self.ls_residual!r}")
 

@@ -17,11 +17,16 @@ from elastomap.stages.identify.settings import IdentificationResult
 from elastomap.stages.identify.static import (
     MISFIT_LIMIT,
     StaticModel,
+    StaticProblem,
+    displacement_noise_std,
     identify_static,
+    load_course,
     measured_rows,
     pressure_problem,
     rms_misfit,
 )
+from elastomap.stages.identify.temporal_noise import MIN_RESIDUAL_FRAMES, whitening_in_time
+from elastomap.stages.identify.wall_prior import choose_tv_prior, tv_ls_result
 from elastomap.stages.wall_settings import WallSettings
 
 MYOCARDIUM_DENSITY_KG_MM3 = 1.05e-6
@@ -61,6 +66,7 @@ def identifier_settings(settings: dict) -> WallSettings:
         prior_length=settings["prior_length_mm"],
         model_error=settings["model_error"],
         ls_residual=settings.get("ls_residual", "equation"),
+        prior=settings.get("wall_prior", "tv"),
     )
 
 
@@ -94,18 +100,88 @@ def data_warnings(U: np.ndarray, pixel_mm: float) -> list[str]:
 SCALE_ELEMENTS = 1000
 
 
+def wall_prior_kind(method: str, problem: StaticProblem, settings: WallSettings) -> str:
+    """The prior between elements that ``method`` uses on ``problem``: "none" for the paper's equation-error
+    LS and FSDI; "tv" for the others with ``settings.prior`` "tv" up to ``SCALE_ELEMENTS`` elements (the
+    matrix-free path has no TV prior yet) when the data show their own noise level (``noise_is_estimable``);
+    else "gaussian"."""
+    if not (method in ("ekf", "npfsi") or (method == "ls" and settings.ls_residual == "output")):
+        return "none"
+    tv = settings.prior == "tv" and problem.n_elements <= SCALE_ELEMENTS and noise_is_estimable(problem)
+    return "tv" if tv else "gaussian"
+
+
+def noise_is_estimable(problem: StaticProblem) -> bool:
+    """Whether the frames tell their own noise level, which the TV prior's weight is chosen against (the evidence
+    weighs the data's misfit by it). Under a load: what the load's course leaves must hold the two variances of
+    the tracking error's make-up (``temporal_noise.MIN_RESIDUAL_FRAMES``; one frame after the reference leaves
+    none, and there the evidence took the weakest weight and 12 moduli to their bounds on a real basal slice);
+    a prescribed boundary: the 4th temporal differences' ``MIN_NOISE_FRAMES``."""
+    if problem.mode == "pressure":
+        return len(problem.frames) - 1 >= MIN_RESIDUAL_FRAMES
+    return len(problem.frames) >= MIN_NOISE_FRAMES
+
+
 def identify_wall_problem(method: str, problem, settings: WallSettings, *, progress=None):
     """``static.identify_static``, matrix-free above ``SCALE_ELEMENTS`` elements (``output_error_scale``; its
     ``diagnostics["solver"]`` says so): LS on the output error, and the EKF and NPFSI in their plain form
-    (one pass, one linearisation per update, NPFSI's information form) which the matrix-free filter follows."""
+    (one pass, one linearisation per update, NPFSI's information form) which the matrix-free filter follows.
+    Where ``wall_prior_kind`` is "tv", the TV prior of ``wall_prior.choose_tv_prior`` at the noise the data
+    show; ``diagnostics["prior"]`` says which prior was used."""
+    kind = wall_prior_kind(method, problem, settings)
     if problem.n_elements > SCALE_ELEMENTS:
         if method == "ls" and settings.ls_residual == "output":
-            return identify_static_output_gn(problem, settings, progress=progress)
+            return _with_prior_note(identify_static_output_gn(problem, settings, progress=progress), kind, problem,
+                                    settings)
         plain = settings.passes in (None, 1) and settings.update_iterations == 1 and (
             method == "ekf" or settings.q_form == "information")
         if method in ("ekf", "npfsi") and plain:
-            return identify_static_filter_matrix_free(method, problem, settings, progress=progress)
-    return identify_static(method, problem, settings, progress=progress)
+            result = identify_static_filter_matrix_free(method, problem, settings, progress=progress)
+            return _with_prior_note(result, kind, problem, settings)
+    if kind != "tv":
+        return _with_prior_note(identify_static(method, problem, settings, progress=progress), kind, problem, settings)
+    sigma_u = displacement_noise_std(problem, settings)
+    prior = choose_tv_prior(problem, settings, sigma_u)
+    if method == "ls":
+        result = tv_ls_result(problem, settings, prior)
+    else:
+        result = identify_static(method, problem, replace(settings, measurement_std=(sigma_u, 1.0)), progress=progress,
+                                 prior_information=prior.information, reference=prior.theta)
+    if settings.measurement_std is None:
+        result.settings["measurement_std"] = None  # the noise was the data's estimate, not the user's
+    result.diagnostics.update(prior.diagnostics)
+    return result
+
+
+def _with_prior_note(result: IdentificationResult, prior: str, problem: StaticProblem,
+                     settings: WallSettings) -> IdentificationResult:
+    result.diagnostics["prior"] = prior
+    if settings.prior == "tv" and prior == "gaussian":
+        result.diagnostics["prior_fallback"] = (
+            f"the Gaussian prior in place of the TV one: the mesh's {problem.n_elements} elements are above the "
+            f"{SCALE_ELEMENTS} of the dense path" if problem.n_elements > SCALE_ELEMENTS else
+            f"the Gaussian prior in place of the TV one: {len(problem.frames)} frame(s) after the reference cannot "
+            "tell their own noise level, which the TV prior's weight is chosen against")
+    return result
+
+
+def whitened_in_time(problem: StaticProblem) -> tuple[StaticProblem, dict]:
+    """The loaded problem with its frames mixed so that their tracking errors are independent, and the error's
+    make-up (``temporal_noise.whitening_in_time``, as the systolic window's tensions are identified).
+
+    A tracker that integrates velocity along the path (or solves the sequence with temporal smoothness)
+    accumulates its error from the reference frame: read as independent, its frames overstate the data's
+    information by about their number, and the identifiers fit the drift with moduli. Mixing the frames by
+    the inverse Cholesky factor of the error's covariance keeps the model linear in the loads,
+    K (M U)_k = (M R)_k, so the problem stays a static one. The prescribed-boundary problem has no load
+    course to separate the error from the motion by, and is left as it is."""
+    if problem.mode != "pressure":
+        return problem, {"temporal_error": "white (no load course: the boundary is prescribed)"}
+    frames = problem.frames
+    M, temporal = whitening_in_time(measured_rows(problem)[frames], load_course(problem), frames)
+    U, loads = problem.U.copy(), problem.loads.copy()
+    U[frames], loads[frames] = M @ U[frames], M @ loads[frames]
+    return StaticProblem(problem.model, U, loads=loads, frames=frames), temporal
 
 
 def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, settings: dict, *,
@@ -129,6 +205,12 @@ def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, se
         pressure_kpa = load_scale * np.asarray(pressure_kpa, dtype=np.float64)
     problem = pressure_problem(model, U, pressure_kpa)
     wall_settings = identifier_settings(settings)
+    temporal = {}
+    if wall_prior_kind(settings["method"], problem, wall_settings) == "tv":
+        # The TV prior's weight comes from the evidence, which is only as right as the noise model: read as
+        # independent, frames that carry an accumulated tracking error took it to the weakest weight tried on every
+        # cycle phantom. The Gaussian kernel's fixed weight was set on the frames as they are (docs/cycle.md).
+        problem, temporal = whitened_in_time(problem)
     result = identify_wall_problem(settings["method"], problem, wall_settings, progress=progress)
     assumed, misfit = result.diagnostics.get("noise_std"), rms_misfit(problem, result.E)
     if assumed and np.isfinite(misfit) and misfit > MISFIT_LIMIT * assumed:
@@ -138,6 +220,7 @@ def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, se
         result = identify_wall_problem(settings["method"], problem, replace(wall_settings, measurement_std=(misfit, 1.0)),
                                        progress=progress)
         result.diagnostics.update(noise_std_assumed_first=assumed, misfit_first=misfit)
+    result.diagnostics.update(temporal)
     median = float(np.median(result.E))
     if not median > 0 and not result.diagnostics.get("diverged"):
         # No modulus field has a non-positive median: a failed estimate, reported as such, not a map.

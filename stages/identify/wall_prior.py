@@ -1,0 +1,129 @@
+"""The wall's edge-preserving prior: total variation on the element graph, its weight from the evidence.
+
+An infarct is a region of stiffer scar with a rim, not a smooth bump. The Gaussian prior of
+``static.spatial_prior_precision`` (a 6 mm kernel) smooths that rim; on filling frames whitened in
+time (``temporal_noise``: a tracker's error accumulates along the path, so the frames' honest
+information is smaller than their count says) it halved a stiff infarct's contrast on the cycle
+phantoms (ratio 1.40-1.82 of 3, docs/cycle.md), and the evidence did not ask for a weaker one
+(``scripts/experiment_wall_prior_evidence.py``). So the wall takes the ``bench rect`` benchmark's TV prior
+(``priors``): Q = q0 (I / Ne + W L_w), L_w the graph Laplacian of the elements sharing an edge with the
+IRLS weights delta / sqrt(d^2 + delta^2) of the current estimate's neighbour differences d
+(delta = ``priors.TV_DELTA`` theta0), so a jump is smoothed delta / d times less than a small variation.
+
+W comes from the data: the output-error LS (``static.identify_static_output_ls``'s criterion with this
+prior, its TV weights refreshed at every Gauss-Newton step) is solved along ``weight_choice``'s path of
+weights, each MAP warm-started from the stronger prior's, and W is where the evidence on the Gauss-Newton
+linearisation at its own MAP peaks. The filters (EKF, NPFSI) then run with that prior information (the
+converged LS estimate's TV weights, the flat start of IRLS being what they cannot redo in one pass), and
+LS returns the MAP itself. Not refitted on its partition as the rect benchmark is: on the wall the
+partition's regions (2-17 on the phantoms) gained contrast but cost ranking (infarct auc 0.934 on one
+cycle phantom; ``scripts/experiment_wall_tv.py``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as la
+
+from elastomap.stages.identify.ls_regularised import (
+    DAMPING_START,
+    PATH_ITERATIONS,
+    STEP_TOLERANCE,
+    TV_ITERATIONS,
+    damped_step,
+)
+from elastomap.stages.identify.priors import TV_DELTA, error_std, log_evidence, prior_information
+from elastomap.stages.identify.settings import IdentificationResult, check_estimate
+from elastomap.stages.identify.static import measured_rows, output_misfit
+from elastomap.stages.identify.weight_choice import MapFit, choose_weight
+
+MAP_TRIES = 8  # Levenberg-Marquardt solves per Gauss-Newton step before the MAP is taken as converged
+# The W path starts at 10^3, not at the benchmark's 10^4: W holds a neighbour difference to prior_std theta0 / sqrt(W)
+# (``priors``), 1.2 kPa at 10^3 for 37.5 kPa, so the moduli are already one level plus small variations (the path's
+# premise), and on the phantoms the wall's evidence peaks at W = 10-30, at 10^4 it is 3,000-4,000 nats below that.
+W_START = 1e3
+PATH_TOLERANCE = 1e-2  # relative step at which a MAP on the W path is taken as converged (IRLS converges linearly)
+
+
+@dataclass(frozen=True)
+class WallPrior:
+    """The TV prior chosen for one problem: its ``information`` (Ne, Ne) kPa^-2 at the LS MAP ``theta`` (Ne,)
+    kPa, the weight W, the noise std (mm) it was chosen at, and the W path's diagnostics."""
+
+    information: np.ndarray
+    theta: np.ndarray
+    weight: float
+    noise_std: float
+    diagnostics: dict
+
+
+def tv_information(problem, settings, weight: float, theta: np.ndarray) -> np.ndarray:
+    """Q (Ne, Ne) kPa^-2 of the TV prior of weight W at the estimate theta (Ne,) kPa (module docstring)."""
+    q0 = (settings.prior_std * settings.theta0) ** -2
+    return prior_information(problem.model.mesh, "tv", weight, q0, theta=theta,
+                             delta=TV_DELTA * settings.theta0).toarray()
+
+
+def tv_map(problem, settings, sigma_u: float, weight: float, start: np.ndarray, *, iterations: int,
+           tolerance: float) -> MapFit:
+    """The output-error MAP of the TV prior of weight W from ``start`` (Ne,) kPa: Levenberg-Marquardt on the
+    Gauss-Newton normal equations, the TV weights refreshed before each step, at most ``iterations`` steps,
+    converged when a step moves theta by at most ``tolerance`` of its norm. Its log evidence is taken at
+    the MAP (``priors.log_evidence``, with the prior's weights there)."""
+    y, r_inv = measured_rows(problem), 1.0 / sigma_u**2
+    theta0 = np.full(problem.n_elements, float(settings.theta0))
+    bounds = (settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0)
+    theta, damping, converged = np.asarray(start, dtype=np.float64).copy(), DAMPING_START, False
+    F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
+    for _ in range(iterations):
+        Q = tv_information(problem, settings, weight, theta)
+        prior_term = lambda c, Q=Q: (c - theta0) @ Q @ (c - theta0)
+        criterion = lambda c, prior_term=prior_term: output_misfit(problem, c, y, r_inv, tangent=False)[2] + prior_term(c)
+        candidate, damping = damped_step(F + Q, g - Q @ (theta - theta0), theta, chi2 + prior_term(theta), criterion,
+                                         damping, bounds, tries=MAP_TRIES)
+        if candidate is None:
+            converged = True  # no descent along ever shorter steps
+            break
+        moved = np.linalg.norm(candidate - theta)
+        theta = candidate
+        F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
+        if moved <= tolerance * np.linalg.norm(theta):
+            converged = True
+            break
+    evidence = log_evidence(F, g, chi2, theta - theta0, tv_information(problem, settings, weight, theta))[0]
+    return MapFit(weight, theta, chi2, evidence, converged)
+
+
+def choose_tv_prior(problem, settings, sigma_u: float) -> WallPrior:
+    """The TV prior of largest evidence for the static ``problem`` at displacement noise ``sigma_u`` (mm):
+    W along ``weight_choice.choose_weight``'s path, the chosen W's MAP solved to ``TV_ITERATIONS``."""
+    flat = np.full(problem.n_elements, float(settings.theta0))
+
+    def solve_map(weight: float, start: MapFit | None) -> MapFit:
+        return tv_map(problem, settings, sigma_u, weight, flat if start is None else start.theta,
+                      iterations=PATH_ITERATIONS, tolerance=PATH_TOLERANCE)
+
+    n_measurements = len(problem.frames) * measured_rows(problem).shape[1]
+    choice = choose_weight(solve_map, n_measurements, start=W_START)
+    fit = tv_map(problem, settings, sigma_u, choice.weight, choice.fit.theta, iterations=TV_ITERATIONS,
+                 tolerance=STEP_TOLERANCE)
+    diagnostics = choice.diagnostics() | {"prior": "tv", "prior_map_converged": fit.converged}
+    return WallPrior(tv_information(problem, settings, choice.weight, fit.theta), fit.theta, choice.weight, sigma_u,
+                     diagnostics)
+
+
+def tv_ls_result(problem, settings, prior: WallPrior) -> IdentificationResult:
+    """The output-error LS's result under the TV prior: its MAP ``prior.theta`` itself, with the rms error std of
+    the Laplace posterior there (``priors.error_std``)."""
+    theta = prior.theta
+    F, _, chi2 = output_misfit(problem, theta, measured_rows(problem), prior.noise_std**-2, tangent=True)
+    covariance = la.cho_solve(la.cho_factor(F + prior.information), np.eye(len(theta)))
+    std = error_std(covariance, prior.information, theta - settings.theta0)
+    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
+    diagnostics = {"diverged": False, "reason": check_estimate(theta, int(problem.frames[-1]), 0),
+                   "noise_std": prior.noise_std, "ls_residual": "output",
+                   "chi2_per_measurement": chi2 / (len(problem.frames) * problem.model.n_dofs),
+                   "at_bounds": int(np.count_nonzero((theta <= lo) | (theta >= hi)))}
+    diagnostics["diverged"] = bool(diagnostics["reason"])
+    return IdentificationResult("ls", theta, theta[None, :], diagnostics, settings.to_dict(), std)
