@@ -3,14 +3,15 @@
     python scripts/experiment_wall_tv.py [--work DIR] [--tracker velocity] [--weights 1 3 10 30 100 300]
                                          [--whiten]
 
-The product's wall prior is Gaussian with a 6 mm kernel (``static.spatial_prior_precision``): it smooths the
-infarct's rim, and whitened frames, whose information is honest and smaller, then lose half its contrast
-(docs/cycle.md). Here, per cycle phantom of ``scripts/eval_cycle.py`` (its runs must exist), the output-error LS
+What led to the product's TV prior (``stages/identify/wall_prior.py``). The Gaussian kernel of 6 mm
+(``static.spatial_prior_precision``, ``--wall-prior gaussian``) smooths the infarct's rim, and whitened frames,
+whose information is honest and smaller, then lose half its contrast (docs/cycle.md). Here, per cycle phantom of ``scripts/eval_cycle.py`` (its runs must exist), the output-error LS
 of the filling window with the ``bench rect`` prior of ``priors.prior_information``: q0 (I / Ne + W L_w) on the
 element graph, the TV weights refreshed at each Gauss-Newton step (IRLS), for each W on the grid, its log
 evidence on the linearisation at its MAP; at the evidence's W, the TV estimate refitted on its partition
-(``priors.partition_weights`` / ``merge_unsupported_regions``, the refit's W by the evidence again). Printed:
-auc / ratio of the product's prior (same data), of TV at each W, and of the refit.
+(``priors.partition_weights`` / ``merge_unsupported_regions``, the refit's W by the evidence again), and NPFSI on
+that partition's prior. Printed: auc / ratio of the Gaussian kernel's NPFSI (same data), of TV at each W, and of
+the refit. (The product's TV path, ``wall_prior.choose_tv_prior``, walks its own W path.)
 """
 from __future__ import annotations
 
@@ -23,10 +24,8 @@ from experiment_filling_whitening import cycle_runs, map_scores  # the same fold
 from experiment_wall_prior_evidence import filling_problem
 
 from elastomap.stages.identify import wall
-from elastomap.stages.identify.ls_regularised import damped_step
 from elastomap.stages.identify.priors import (
     TV_DELTA,
-    log_evidence,
     merge_unsupported_regions,
     neighbour_pairs,
     partition_regions,
@@ -41,30 +40,9 @@ from elastomap.stages.identify.static import (
     output_misfit,
     rms_misfit,
 )
+from elastomap.stages.identify.wall_prior import output_map, tv_map
 
-ITERATIONS = 12
-
-
-def map_fit(problem, settings, sigma_u: float, prior, theta: np.ndarray) -> tuple[np.ndarray, float]:
-    """(the output-error MAP (Ne,) under ``prior(theta) -> Q`` (IRLS: refreshed at every step), its log evidence)."""
-    y, r_inv = measured_rows(problem), 1.0 / sigma_u**2
-    theta0 = np.full(problem.n_elements, float(settings.theta0))
-    bounds = (settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0)
-    damping = 1e-3
-    for _ in range(ITERATIONS):
-        F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
-        Q = prior(theta).toarray()
-        criterion = lambda c: output_misfit(problem, c, y, r_inv, tangent=False)[2] + (c - theta0) @ Q @ (c - theta0)
-        candidate, damping = damped_step(F + Q, g - Q @ (theta - theta0), theta, chi2 + (theta - theta0) @ Q @ (theta - theta0),
-                                         criterion, damping, bounds, tries=8)
-        if candidate is None:
-            break
-        moved = np.linalg.norm(candidate - theta)
-        theta = candidate
-        if moved < 1e-4 * np.linalg.norm(theta):
-            break
-    F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
-    return theta, log_evidence(F, g, chi2, theta - theta0, prior(theta).toarray())[0]
+ITERATIONS = 12  # Gauss-Newton steps per MAP (the product's final solve: TV_ITERATIONS)
 
 
 def main() -> None:
@@ -92,8 +70,8 @@ def main() -> None:
         best = None
         theta = np.full(problem.n_elements, float(settings.theta0))
         for weight in sorted(args.weights, reverse=True):  # strong to weak, each warm-started from the last
-            theta, evidence = map_fit(problem, settings, sigma_u,
-                                      lambda t, w=weight: prior_information(mesh, "tv", w, q0, theta=t, delta=delta), theta)
+            fit = tv_map(problem, settings, sigma_u, weight, theta, iterations=ITERATIONS, tolerance=1e-4)
+            theta, evidence = fit.theta, fit.log_evidence
             line(f"TV W={weight:g}", theta, f"log evidence {evidence:.1f}")
             if best is None or evidence > best[1]:
                 best = (weight, evidence, theta.copy())
@@ -107,27 +85,16 @@ def main() -> None:
         kept = (regions[pairs[:, 0]] == regions[pairs[:, 1]]).astype(float)
         refit = None
         for w in sorted(args.weights + [1000.0, 3000.0], reverse=True):
-            fit, evidence = map_fit(problem, settings, sigma_u,
-                                    lambda t, w=w: prior_information(mesh, "smooth", w, q0, edge_weights=kept), tv_theta)
-            if refit is None or evidence > refit[1]:
-                refit = (w, evidence, fit)
+            Q = prior_information(mesh, "smooth", w, q0, edge_weights=kept).toarray()
+            fit = output_map(problem, settings, sigma_u, lambda t, Q=Q: Q, tv_theta, iterations=ITERATIONS, tolerance=1e-4)
+            if refit is None or fit.log_evidence > refit[1]:
+                refit = (w, fit.log_evidence, fit.theta)
         line(f"refit ({regions.max() + 1} regions)", refit[2], f"TV W={weight:g}, refit W={refit[0]:g}")
-        # NPFSI on the refit's graph prior, as the rect benchmark's filters run it.
+        # NPFSI on the refit's graph prior, linearised about the refit, as the product's filters run under the TV prior.
         Q = prior_information(mesh, "smooth", refit[0], q0, edge_weights=kept).toarray()
-        line("NPFSI on the partition", npfsi_with_prior(problem, replace(settings, measurement_std=(sigma_u, 1.0)), Q))
-
-
-def npfsi_with_prior(problem, settings, Q: np.ndarray) -> np.ndarray:
-    """``identify_static("npfsi")`` with its prior information replaced by Q (Ne, Ne) kPa^-2."""
-    import elastomap.stages.identify.static as static
-
-    original = static.spatial_prior_precision
-    q0 = (settings.prior_std * settings.theta0) ** -2
-    static.spatial_prior_precision = lambda centroids, length, **_: Q / q0
-    try:
-        return identify_static("npfsi", problem, settings).E
-    finally:
-        static.spatial_prior_precision = original
+        npfsi = identify_static("npfsi", problem, replace(settings, measurement_std=(sigma_u, 1.0)), prior_information=Q,
+                                reference=refit[2]).E
+        line("NPFSI on the partition", npfsi)
 
 
 if __name__ == "__main__":

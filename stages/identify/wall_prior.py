@@ -67,17 +67,26 @@ def tv_information(problem, settings, weight: float, theta: np.ndarray) -> np.nd
 
 def tv_map(problem, settings, sigma_u: float, weight: float, start: np.ndarray, *, iterations: int,
            tolerance: float) -> MapFit:
-    """The output-error MAP of the TV prior of weight W from ``start`` (Ne,) kPa: Levenberg-Marquardt on the
-    Gauss-Newton normal equations, the TV weights refreshed before each step, at most ``iterations`` steps,
-    converged when a step moves theta by at most ``tolerance`` of its norm. Its log evidence is taken at
-    the MAP (``priors.log_evidence``, with the prior's weights there)."""
+    """The output-error MAP of the TV prior of weight W from ``start`` (Ne,) kPa (``output_map``, the TV weights
+    refreshed before each step)."""
+    return output_map(problem, settings, sigma_u, lambda theta: tv_information(problem, settings, weight, theta),
+                      start, iterations=iterations, tolerance=tolerance, weight=weight)
+
+
+def output_map(problem, settings, sigma_u: float, information, start: np.ndarray, *, iterations: int,
+               tolerance: float, weight: float = float("nan")) -> MapFit:
+    """The output-error MAP under the prior information ``information(theta)`` (Ne, Ne) kPa^-2, centred on
+    theta0 and taken at the current estimate before each step (IRLS for TV), from ``start`` (Ne,) kPa:
+    Levenberg-Marquardt on the Gauss-Newton normal equations, at most ``iterations`` steps, converged when a
+    step moves theta by at most ``tolerance`` of its norm or none descends. Its log evidence is taken at the
+    MAP (``priors.log_evidence``, with the prior there); ``weight`` is the MapFit's label."""
     y, r_inv = measured_rows(problem), 1.0 / sigma_u**2
     theta0 = np.full(problem.n_elements, float(settings.theta0))
     bounds = (settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0)
     theta, damping, converged = np.asarray(start, dtype=np.float64).copy(), DAMPING_START, False
     F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
     for _ in range(iterations):
-        Q = tv_information(problem, settings, weight, theta)
+        Q = information(theta)
         prior_term = lambda c, Q=Q: (c - theta0) @ Q @ (c - theta0)
         criterion = lambda c, prior_term=prior_term: output_misfit(problem, c, y, r_inv, tangent=False)[2] + prior_term(c)
         candidate, damping = damped_step(F + Q, g - Q @ (theta - theta0), theta, chi2 + prior_term(theta), criterion,
@@ -91,7 +100,7 @@ def tv_map(problem, settings, sigma_u: float, weight: float, start: np.ndarray, 
         if moved <= tolerance * np.linalg.norm(theta):
             converged = True
             break
-    evidence = log_evidence(F, g, chi2, theta - theta0, tv_information(problem, settings, weight, theta))[0]
+    evidence = log_evidence(F, g, chi2, theta - theta0, information(theta))[0]
     return MapFit(weight, theta, chi2, evidence, converged)
 
 
