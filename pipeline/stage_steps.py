@@ -443,12 +443,24 @@ def _identify_read(ctx: RunContext) -> str:
     else:
         line = (f"{record['method']}: relative stiffness, p05 {p05 / median:.2f} and p95 {p95 / median:.2f} of the "
                 f"median (the map is scaled to a median of {median:.0f} kPa)")
+    line += prior_phrase(record["diagnostics"])
     if "contractility" in record:
         tension = np.load(ctx.store.root / "identify" / "active_tension.npy")
         unit = " kPa" if record["contractility"]["scale"] == "kPa" else " (relative)"
         line += (f"; contractility median {np.median(tension):.3g}{unit} "
                  f"(p05 {np.percentile(tension, 5):.3g}, p95 {np.percentile(tension, 95):.3g})")
     return line
+
+
+def prior_phrase(diagnostics: dict) -> str:
+    """What the identify line says of the stiffness prior (``identify.json`` diagnostics), '' when it had none."""
+    prior = diagnostics.get("prior")
+    if prior == "tv":
+        return f", TV prior (W {diagnostics['prior_weight']:.3g} by the evidence)"
+    if prior == "gaussian":
+        fallback = diagnostics.get("prior_fallback")
+        return ", Gaussian prior" + (f" in place of TV: {fallback}" if fallback else "")
+    return ""
 
 
 # ----------------------------------------------------------------------------- report

@@ -4,14 +4,15 @@
                                          [--whiten]
 
 What led to the product's TV prior (``stages/identify/wall_prior.py``). The Gaussian kernel of 6 mm
-(``static.spatial_prior_precision``, ``--wall-prior gaussian``) smooths the infarct's rim, and whitened frames,
-whose information is honest and smaller, then lose half its contrast (docs/cycle.md). Here, per cycle phantom of ``scripts/eval_cycle.py`` (its runs must exist), the output-error LS
-of the filling window with the ``bench rect`` prior of ``priors.prior_information``: q0 (I / Ne + W L_w) on the
-element graph, the TV weights refreshed at each Gauss-Newton step (IRLS), for each W on the grid, its log
-evidence on the linearisation at its MAP; at the evidence's W, the TV estimate refitted on its partition
-(``priors.partition_weights`` / ``merge_unsupported_regions``, the refit's W by the evidence again), and NPFSI on
-that partition's prior. Printed: auc / ratio of the Gaussian kernel's NPFSI (same data), of TV at each W, and of
-the refit. (The product's TV path, ``wall_prior.choose_tv_prior``, walks its own W path.)
+(``static.spatial_prior_precision``, ``--wall-prior gaussian``) smooths the infarct's rim, and whitened
+frames, whose information is honest and smaller, then lose half its contrast (docs/cycle.md). Here, per
+cycle phantom of ``scripts/eval_cycle.py`` (its runs must exist), the output-error LS of the filling window
+with the ``bench rect`` prior of ``priors.prior_information``: q0 (I / Ne + W L_w) on the element graph, the
+TV weights refreshed at each Gauss-Newton step (IRLS), for each W on the grid, with its log evidence on the
+linearisation at its MAP; at the evidence's W, the TV estimate refitted on its partition
+(``priors.partition_weights`` / ``merge_unsupported_regions``, the refit's W by the evidence again), and
+NPFSI on that partition's prior. Printed: auc / ratio of the Gaussian kernel's NPFSI (same data), of TV at
+each W, and of the refit. (The product's TV path, ``wall_prior.choose_tv_prior``, walks its own W path.)
 """
 from __future__ import annotations
 

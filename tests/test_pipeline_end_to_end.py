@@ -49,7 +49,13 @@ def test_a_run_writes_the_report_files_of_the_spec_and_finds_the_infarct(finishe
     assert np.isnan(stiffness[0, 0]) and np.isfinite(stiffness).sum() > 500
     E = np.load(finished / "identify" / "youngs_modulus.npy")
     assert np.load(finished / "identify" / "history.npy").shape[1] == len(E)
-    assert json.loads((finished / "identify" / "identify.json").read_text())["scale"] == "absolute"
+    record = json.loads((finished / "identify" / "identify.json").read_text())
+    assert record["scale"] == "absolute"
+    # The default prior, its weight from the evidence inside the path it walked, on frames whitened in time.
+    diagnostics = record["diagnostics"]
+    assert diagnostics["prior"] == "tv" and diagnostics["temporal_error"] == "white + random walk"
+    tried = [w for w, *_ in diagnostics["prior_weights_tried"]]
+    assert min(tried) < diagnostics["prior_weight"] < max(tried)
     cells = meshio.read(finished / "mesh" / "mesh.vtu").cell_data["youngs_modulus_kpa"][0]
     assert np.allclose(cells, E)
     std_map = np.load(finished / "report" / "std_map.npy")

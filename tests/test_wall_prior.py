@@ -112,3 +112,12 @@ def test_with_too_few_frames_for_their_noise_level_the_gaussian_prior_is_used_an
     assert outcome.result.diagnostics["prior"] == "gaussian"
     assert "cannot tell their own noise level" in outcome.result.diagnostics["prior_fallback"]
     assert identify_wall(model.mesh, U[:4], FILLING[:4], SETTINGS).result.diagnostics["prior"] == "tv"
+
+
+def test_the_identify_line_names_the_prior_and_why_it_fell_back():
+    from elastomap.pipeline.stage_steps import prior_phrase
+
+    assert prior_phrase({"prior": "tv", "prior_weight": 29.7}) == ", TV prior (W 29.7 by the evidence)"
+    fallback = {"prior": "gaussian", "prior_fallback": "1 frame(s) after the reference cannot tell their own noise level"}
+    assert prior_phrase(fallback) == ", Gaussian prior in place of TV: 1 frame(s) after the reference cannot tell their own noise level"
+    assert prior_phrase({"prior": "none"}) == ""

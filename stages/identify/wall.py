@@ -157,11 +157,11 @@ def _with_prior_note(result: IdentificationResult, prior: str, problem: StaticPr
                      settings: WallSettings) -> IdentificationResult:
     result.diagnostics["prior"] = prior
     if settings.prior == "tv" and prior == "gaussian":
-        result.diagnostics["prior_fallback"] = (
-            f"the Gaussian prior in place of the TV one: the mesh's {problem.n_elements} elements are above the "
-            f"{SCALE_ELEMENTS} of the dense path" if problem.n_elements > SCALE_ELEMENTS else
-            f"the Gaussian prior in place of the TV one: {len(problem.frames)} frame(s) after the reference cannot "
-            "tell their own noise level, which the TV prior's weight is chosen against")
+        result.diagnostics["prior_fallback"] = (  # why the Gaussian kernel stood in for the TV prior
+            f"the mesh's {problem.n_elements} elements are above the {SCALE_ELEMENTS} of the dense path"
+            if problem.n_elements > SCALE_ELEMENTS else
+            f"{len(problem.frames)} frame(s) after the reference cannot tell their own noise level, which the TV "
+            "prior's weight is chosen against")
     return result
 
 
