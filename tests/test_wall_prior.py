@@ -121,3 +121,15 @@ def test_the_identify_line_names_the_prior_and_why_it_fell_back():
     fallback = {"prior": "gaussian", "prior_fallback": "1 frame(s) after the reference cannot tell their own noise level"}
     assert prior_phrase(fallback) == ", Gaussian prior in place of TV: 1 frame(s) after the reference cannot tell their own noise level"
     assert prior_phrase({"prior": "none"}) == ""
+
+
+def test_with_the_contours_motion_prescribed_the_gaussian_prior_stands_in_and_says_why():
+    """No pressure: the endo- and epicardial motion imposed (6-node elements, whose interior equations outnumber the
+    moduli). Without a load course the frames cannot tell their noise, which the TV prior's weight needs."""
+    model, E, infarct, U = pressurised_ring(2)
+    U = np.outer(FILLING / PRESSURE[-1], U[-1])
+    outcome = identify_wall(model.mesh, U, None, SETTINGS)
+    diagnostics = outcome.result.diagnostics
+    assert diagnostics["prior"] == "gaussian" and "prescribed" in diagnostics["prior_fallback"]
+    assert "walk_share" not in diagnostics and outcome.scale == "relative"
+    assert outcome.E[infarct].mean() / outcome.E[~infarct].mean() == pytest.approx(3.0, rel=0.1)  # measured 2.83

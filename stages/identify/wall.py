@@ -102,24 +102,32 @@ SCALE_ELEMENTS = 1000
 
 def wall_prior_kind(method: str, problem: StaticProblem, settings: WallSettings) -> str:
     """The prior between elements that ``method`` uses on ``problem``: "none" for the paper's equation-error
-    LS and FSDI; "tv" for the others with ``settings.prior`` "tv" up to ``SCALE_ELEMENTS`` elements (the
-    matrix-free path has no TV prior yet) when the data show their own noise level (``noise_is_estimable``);
+    LS and FSDI; "tv" for the others with ``settings.prior`` "tv" unless ``tv_unavailable`` says why not;
     else "gaussian"."""
     if not (method in ("ekf", "npfsi") or (method == "ls" and settings.ls_residual == "output")):
         return "none"
-    tv = settings.prior == "tv" and problem.n_elements <= SCALE_ELEMENTS and noise_is_estimable(problem)
-    return "tv" if tv else "gaussian"
+    return "tv" if settings.prior == "tv" and tv_unavailable(problem) is None else "gaussian"
 
 
-def noise_is_estimable(problem: StaticProblem) -> bool:
-    """Whether the frames tell their own noise level, which the TV prior's weight is chosen against (the evidence
-    weighs the data's misfit by it). Under a load: what the load's course leaves must hold the two variances of
-    the tracking error's make-up (``temporal_noise.MIN_RESIDUAL_FRAMES``; one frame after the reference leaves
-    none, and there the evidence took the weakest weight and 12 moduli to their bounds on a real basal slice);
-    a prescribed boundary: the 4th temporal differences' ``MIN_NOISE_FRAMES``."""
-    if problem.mode == "pressure":
-        return len(problem.frames) - 1 >= MIN_RESIDUAL_FRAMES
-    return len(problem.frames) >= MIN_NOISE_FRAMES
+def tv_unavailable(problem: StaticProblem) -> str | None:
+    """Why the TV prior cannot be used on ``problem`` (the Gaussian kernel then stands in), or None.
+
+    Its weight is chosen by the evidence, which weighs the data's misfit by their noise level, so the frames
+    must tell it: under a load, what the load's course leaves must hold the two variances of the tracking
+    error's make-up (``temporal_noise.MIN_RESIDUAL_FRAMES``; one frame after the reference leaves none, and
+    there the evidence took the weakest weight and 12 moduli to their bounds on a real basal slice). A
+    prescribed boundary has no load course: its noise is the 4th differences' white part or the model-error
+    floor, and on a noise-free ring at that floor the evidence took the moduli to one level (ratio 1.00 of
+    3; the Gaussian kernel 2.83). And the matrix-free path above ``SCALE_ELEMENTS`` has no TV prior yet."""
+    if problem.n_elements > SCALE_ELEMENTS:
+        return f"the mesh's {problem.n_elements} elements are above the {SCALE_ELEMENTS} of the dense path"
+    if problem.mode != "pressure":
+        return ("the contours' motion is prescribed: without a load course the frames cannot tell their noise "
+                "level, which the TV prior's weight is chosen against")
+    if len(problem.frames) - 1 < MIN_RESIDUAL_FRAMES:
+        return (f"{len(problem.frames)} frame(s) after the reference cannot tell their own noise level, which the "
+                "TV prior's weight is chosen against")
+    return None
 
 
 def identify_wall_problem(method: str, problem, settings: WallSettings, *, progress=None):
@@ -157,11 +165,7 @@ def _with_prior_note(result: IdentificationResult, prior: str, problem: StaticPr
                      settings: WallSettings) -> IdentificationResult:
     result.diagnostics["prior"] = prior
     if settings.prior == "tv" and prior == "gaussian":
-        result.diagnostics["prior_fallback"] = (  # why the Gaussian kernel stood in for the TV prior
-            f"the mesh's {problem.n_elements} elements are above the {SCALE_ELEMENTS} of the dense path"
-            if problem.n_elements > SCALE_ELEMENTS else
-            f"{len(problem.frames)} frame(s) after the reference cannot tell their own noise level, which the TV "
-            "prior's weight is chosen against")
+        result.diagnostics["prior_fallback"] = tv_unavailable(problem)  # why the Gaussian kernel stood in
     return result
 
 
@@ -174,9 +178,9 @@ def whitened_in_time(problem: StaticProblem) -> tuple[StaticProblem, dict]:
     information by about their number, and the identifiers fit the drift with moduli. Mixing the frames by
     the inverse Cholesky factor of the error's covariance keeps the model linear in the loads,
     K (M U)_k = (M R)_k, so the problem stays a static one. The prescribed-boundary problem has no load
-    course to separate the error from the motion by, and is left as it is."""
+    course to separate the error from the motion by (``identify_wall`` does not call this for it)."""
     if problem.mode != "pressure":
-        return problem, {"temporal_error": "white (no load course: the boundary is prescribed)"}
+        raise ValueError("only a loaded problem's frames can be whitened in time: it needs the load's course")
     frames = problem.frames
     M, temporal = whitening_in_time(measured_rows(problem)[frames], load_course(problem), frames)
     U, loads = problem.U.copy(), problem.loads.copy()

@@ -126,13 +126,14 @@ def tv_ls_result(problem, settings, prior: WallPrior) -> IdentificationResult:
     """The output-error LS's result under the TV prior: its MAP ``prior.theta`` itself, with the rms error std of
     the Laplace posterior there (``priors.error_std``)."""
     theta = prior.theta
-    F, _, chi2 = output_misfit(problem, theta, measured_rows(problem), prior.noise_std**-2, tangent=True)
+    y = measured_rows(problem)
+    F, _, chi2 = output_misfit(problem, theta, y, prior.noise_std**-2, tangent=True)
     covariance = la.cho_solve(la.cho_factor(F + prior.information), np.eye(len(theta)))
     std = error_std(covariance, prior.information, theta - settings.theta0)
     lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     diagnostics = {"diverged": False, "reason": check_estimate(theta, int(problem.frames[-1]), 0),
                    "noise_std": prior.noise_std, "ls_residual": "output",
-                   "chi2_per_measurement": chi2 / (len(problem.frames) * problem.model.n_dofs),
+                   "chi2_per_measurement": chi2 / (len(problem.frames) * y.shape[1]),
                    "at_bounds": int(np.count_nonzero((theta <= lo) | (theta >= hi)))}
     diagnostics["diverged"] = bool(diagnostics["reason"])
     return IdentificationResult("ls", theta, theta[None, :], diagnostics, settings.to_dict(), std)
