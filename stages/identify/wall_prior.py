@@ -14,10 +14,11 @@ W comes from the data: the output-error LS (``static.identify_static_output_ls``
 prior, its TV weights refreshed at every Gauss-Newton step) is solved along ``weight_choice``'s path of
 weights, each MAP warm-started from the stronger prior's, and W is where the evidence on the Gauss-Newton
 linearisation at its own MAP peaks. The filters (EKF, NPFSI) then run with that prior information (the
-converged LS estimate's TV weights, the flat start of IRLS being what they cannot redo in one pass), and
-LS returns the MAP itself. Not refitted on its partition as the rect benchmark is: on the wall the
-partition's regions (2-17 on the phantoms) gained contrast but cost ranking (infarct auc 0.934 on one
-cycle phantom; ``scripts/experiment_wall_tv.py``).
+converged LS estimate's TV weights, the flat start of IRLS being what they cannot redo in one pass),
+linearised about that MAP (``static.reference_linearisation``), and LS returns the MAP itself. Not
+refitted on its partition as the rect benchmark is: on the wall the partition's regions (2-17 on the
+phantoms) gained contrast but cost ranking (infarct auc 0.934 on one cycle phantom;
+``scripts/experiment_wall_tv.py``).
 """
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ from elastomap.stages.identify.weight_choice import MapFit, choose_weight
 MAP_TRIES = 8  # Levenberg-Marquardt solves per Gauss-Newton step before the MAP is taken as converged
 # The W path starts at 10^3, not at the benchmark's 10^4: W holds a neighbour difference to prior_std theta0 / sqrt(W)
 # (``priors``), 1.2 kPa at 10^3 for 37.5 kPa, so the moduli are already one level plus small variations (the path's
-# premise), and on the phantoms the wall's evidence peaks at W = 10-30, at 10^4 it is 3,000-4,000 nats below that.
+# premise); on the cycle and filling phantoms the wall's evidence peaks at W = 10-30 (on the sample, 10^4 is 3,700
+# nats below its peak).
 W_START = 1e3
 PATH_TOLERANCE = 1e-2  # relative step at which a MAP on the W path is taken as converged (IRLS converges linearly)
 
