@@ -396,6 +396,8 @@ def _identify_compute(ctx: RunContext, folder: Path) -> dict:
         outcome = identify_wall(mesh, U, sequence.pressure_kpa, settings, progress=bar)
     bar.close()
     warnings = ([outcome.warning] if outcome.warning else []) + (list(cycle.warnings) if cycle else [])
+    if "fit_warning" in outcome.result.diagnostics:
+        warnings.append(outcome.result.diagnostics["fit_warning"])
     for warning in warnings:
         ctx.say(f"warning: {warning}")
     result = outcome.result

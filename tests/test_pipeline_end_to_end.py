@@ -56,6 +56,7 @@ def test_a_run_writes_the_report_files_of_the_spec_and_finds_the_infarct(finishe
     assert diagnostics["prior"] == "tv" and diagnostics["temporal_error"] == "white + random walk"
     tried = [w for w, *_ in diagnostics["prior_weights_tried"]]
     assert min(tried) < diagnostics["prior_weight"] < max(tried)
+    assert diagnostics["explained_motion"] > 0.99 and "fit_warning" not in diagnostics
     cells = meshio.read(finished / "mesh" / "mesh.vtu").cell_data["youngs_modulus_kpa"][0]
     assert np.allclose(cells, E)
     std_map = np.load(finished / "report" / "std_map.npy")

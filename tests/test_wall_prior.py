@@ -133,3 +133,13 @@ def test_with_the_contours_motion_prescribed_the_gaussian_prior_stands_in_and_sa
     assert diagnostics["prior"] == "gaussian" and "prescribed" in diagnostics["prior_fallback"]
     assert "walk_share" not in diagnostics and outcome.scale == "relative"
     assert outcome.E[infarct].mean() / outcome.E[~infarct].mean() == pytest.approx(3.0, rel=0.1)  # measured 2.83
+
+
+def test_a_fit_that_explains_little_of_the_motion_is_flagged(ring):
+    model, E, _, U = ring
+    exact = identify_wall(model.mesh, U, FILLING, SETTINGS).result.diagnostics
+    assert exact["explained_motion"] > 0.99 and "fit_warning" not in exact
+    noise = np.random.default_rng(7).normal(0.0, 2.0 * np.sqrt(np.mean(U[1:] ** 2)), U.shape)  # twice the motion
+    noise[0] = 0.0
+    noisy = identify_wall(model.mesh, U + noise, FILLING, SETTINGS).result.diagnostics
+    assert noisy["explained_motion"] < 0.5 and "explains only" in noisy["fit_warning"]

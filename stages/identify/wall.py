@@ -188,6 +188,32 @@ def whitened_in_time(problem: StaticProblem) -> tuple[StaticProblem, dict]:
     return StaticProblem(problem.model, U, loads=loads, frames=frames), temporal
 
 
+# Below this share of the motion's variance explained by the fitted wall, the misfit (tracking error, physics the
+# model lacks) carries more of the data than the fit does, and the prior shapes much of the map. Measured (one-off):
+# velocity-tracked cycle phantoms 0.46-0.94 (the 15 dB one lowest), flow-tracked 0.05-0.67, the shared real
+# patient's magnitude-only slices 0.15-0.30, the filling sample 0.999.
+MIN_EXPLAINED = 0.5
+
+
+def fit_quality(problem: StaticProblem, theta: np.ndarray) -> dict:
+    """``explained_motion``: 1 - misfit^2 / rms^2 of the measured rows over the problem's frames at the moduli
+    theta (Ne,) kPa (the frames as the identifier saw them, whitened or not), and ``fit_warning`` for the user where
+    it is below ``MIN_EXPLAINED``."""
+    misfit = rms_misfit(problem, theta)
+    rows = measured_rows(problem)[problem.frames]
+    rms = float(np.sqrt(np.mean(rows**2)))
+    if not (np.isfinite(misfit) and rms > 0):
+        return {}
+    explained = 1.0 - (misfit / rms) ** 2
+    quality = {"explained_motion": round(explained, 4)}
+    if explained < MIN_EXPLAINED:
+        quality["fit_warning"] = (
+            f"the wall model explains only {100 * max(explained, 0.0):.0f} % of the filling window's motion (misfit "
+            f"{misfit:.3g} mm against {rms:.3g} mm rms): the rest is tracking error or physics the model lacks, so "
+            "the stiffness map rests on little of the data and its prior shapes much of it")
+    return quality
+
+
 def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, settings: dict, *,
                   pressure_is_nominal: bool = False, progress=None) -> WallIdentification:
     """Young's modulus per element of the wall from nodal displacement U (T, 2N) mm.
@@ -225,6 +251,7 @@ def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, se
                                        progress=progress)
         result.diagnostics.update(noise_std_assumed_first=assumed, misfit_first=misfit)
     result.diagnostics.update(temporal)
+    result.diagnostics.update(fit_quality(problem, result.E))
     median = float(np.median(result.E))
     if not median > 0 and not result.diagnostics.get("diverged"):
         # No modulus field has a non-positive median: a failed estimate, reported as such, not a map.
