@@ -143,3 +143,17 @@ def test_a_fit_that_explains_little_of_the_motion_is_flagged(ring):
     noise[0] = 0.0
     noisy = identify_wall(model.mesh, U + noise, FILLING, SETTINGS).result.diagnostics
     assert noisy["explained_motion"] < 0.5 and "explains only" in noisy["fit_warning"]
+
+
+def test_the_weight_path_reports_its_progress_and_ends_full(ring):
+    from elastomap.stages.identify.static import displacement_noise_std
+    from elastomap.stages.identify.wall import identifier_settings
+    from elastomap.stages.identify.wall_prior import choose_tv_prior
+
+    model, _, _, U = ring
+    problem, _ = whitened_in_time(pressure_problem(model, U + random_walk(U.shape, 0.005, 5), FILLING))
+    settings = identifier_settings(SETTINGS)
+    calls = []
+    choose_tv_prior(problem, settings, displacement_noise_std(problem, settings), progress=lambda *c: calls.append(c))
+    assert calls[-1][0] == calls[-1][1] and all(done <= total for done, total in calls)
+    assert [done for done, _ in calls] == sorted(done for done, _ in calls) and len(calls) >= 3

@@ -149,7 +149,7 @@ def identify_wall_problem(method: str, problem, settings: WallSettings, *, progr
     if kind != "tv":
         return _with_prior_note(identify_static(method, problem, settings, progress=progress), kind, problem, settings)
     sigma_u = displacement_noise_std(problem, settings)
-    prior = choose_tv_prior(problem, settings, sigma_u)
+    prior = choose_tv_prior(problem, settings, sigma_u, progress=progress)
     if method == "ls":
         result = tv_ls_result(problem, settings, prior)
     else:

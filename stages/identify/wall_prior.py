@@ -37,7 +37,7 @@ from elastomap.stages.identify.ls_regularised import (
 from elastomap.stages.identify.priors import TV_DELTA, error_std, log_evidence, prior_information
 from elastomap.stages.identify.settings import IdentificationResult, check_estimate
 from elastomap.stages.identify.static import measured_rows, output_misfit
-from elastomap.stages.identify.weight_choice import MapFit, choose_weight
+from elastomap.stages.identify.weight_choice import W_END, W_STEP_DECADES, MapFit, choose_weight
 
 MAP_TRIES = 8  # Levenberg-Marquardt solves per Gauss-Newton step before the MAP is taken as converged
 # The W path starts at 10^3, not at the benchmark's 10^4: W holds a neighbour difference to prior_std theta0 / sqrt(W)
@@ -106,19 +106,29 @@ def output_map(problem, settings, sigma_u: float, information, start: np.ndarray
     return MapFit(weight, theta, chi2, evidence, converged)
 
 
-def choose_tv_prior(problem, settings, sigma_u: float) -> WallPrior:
+def choose_tv_prior(problem, settings, sigma_u: float, *, progress=None) -> WallPrior:
     """The TV prior of largest evidence for the static ``problem`` at displacement noise ``sigma_u`` (mm):
-    W along ``weight_choice.choose_weight``'s path, the chosen W's MAP solved to ``TV_ITERATIONS``."""
+    W along ``weight_choice.choose_weight``'s path, the chosen W's MAP solved to ``TV_ITERATIONS``.
+    ``progress(done, total)`` is told of each MAP solved, out of the path's longest walk and the final solve."""
     flat = np.full(problem.n_elements, float(settings.theta0))
+    total = int(round((np.log10(W_START) - np.log10(W_END)) / W_STEP_DECADES)) + 2
+    solved = 0
 
     def solve_map(weight: float, start: MapFit | None) -> MapFit:
-        return tv_map(problem, settings, sigma_u, weight, flat if start is None else start.theta,
-                      iterations=PATH_ITERATIONS, tolerance=PATH_TOLERANCE)
+        nonlocal solved
+        fit = tv_map(problem, settings, sigma_u, weight, flat if start is None else start.theta,
+                     iterations=PATH_ITERATIONS, tolerance=PATH_TOLERANCE)
+        solved += 1
+        if progress is not None:
+            progress(min(solved, total - 1), total)
+        return fit
 
     n_measurements = len(problem.frames) * measured_rows(problem).shape[1]
     choice = choose_weight(solve_map, n_measurements, start=W_START)
     fit = tv_map(problem, settings, sigma_u, choice.weight, choice.fit.theta, iterations=TV_ITERATIONS,
                  tolerance=STEP_TOLERANCE)
+    if progress is not None:
+        progress(total, total)
     diagnostics = choice.diagnostics() | {"prior": "tv", "prior_map_converged": fit.converged}
     return WallPrior(tv_information(problem, settings, choice.weight, fit.theta), fit.theta, choice.weight, sigma_u,
                      diagnostics)
