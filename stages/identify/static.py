@@ -429,36 +429,54 @@ def gaussian_prior_information(problem: StaticProblem, settings: WallSettings) -
                                                                                    settings.prior_length)
 
 
-def identify_static_output_ls(problem: StaticProblem, settings: WallSettings, *, progress=None,
-                              prior_information: np.ndarray | None = None) -> IdentificationResult:
-    """LS on the output error with the filters' prior (module docstring; ``prior_information`` (Ne, Ne) kPa^-2
-    in place of the Gaussian one when given), Levenberg-Marquardt."""
-    ne = problem.n_elements
-    sigma_u = displacement_noise_std(problem, settings)
-    r_inv = 1.0 / sigma_u**2
-    Lambda0 = gaussian_prior_information(problem, settings) if prior_information is None else prior_information
-    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
+def output_error_map(problem: StaticProblem, information, theta0: np.ndarray, start: np.ndarray, r_inv: float,
+                     bounds: tuple, *, iterations: int, tries: int, on_step):
+    """Levenberg-Marquardt on the output error's Gauss-Newton normal equations under the prior information
+    ``information(theta)`` (Ne, Ne) kPa^-2 centred on theta0 (Ne,), taken at the current estimate before each step
+    (fixed for a Gaussian prior, reweighted for TV), from ``start`` (Ne,) kPa, projected onto ``bounds`` (kPa):
+    at most ``iterations`` steps of at most ``tries`` damped solves each. ``on_step(iteration, theta, moved)``
+    books each accepted step and says whether it converged. Returns (theta, (F, g, chi2) there, converged: a step
+    converged or none descended)."""
     y = measured_rows(problem)
-    theta0 = np.full(ne, float(settings.theta0))
-    theta = theta0.copy()
+    theta = np.asarray(start, dtype=np.float64).copy()
     F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
     damping = DAMPING_START
-    history = []
-    diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u, "ls_residual": "output"}
-    criterion = lambda c: output_misfit(problem, c, y, r_inv, tangent=False)[2] + (c - theta0) @ Lambda0 @ (c - theta0)
-    for it in range(settings.max_iterations):
-        objective = chi2 + (theta - theta0) @ Lambda0 @ (theta - theta0)
-        candidate, damping = damped_step(F + Lambda0, g - Lambda0 @ (theta - theta0), theta, objective, criterion,
-                                         damping, (lo, hi), tries=OUTPUT_LS_TRIES)
+    for it in range(iterations):
+        Q = information(theta)
+        prior_term = lambda c, Q=Q: (c - theta0) @ Q @ (c - theta0)
+        criterion = lambda c, prior_term=prior_term: output_misfit(problem, c, y, r_inv, tangent=False)[2] + prior_term(c)
+        candidate, damping = damped_step(F + Q, g - Q @ (theta - theta0), theta, chi2 + prior_term(theta), criterion,
+                                         damping, bounds, tries=tries)
         if candidate is None:
-            break  # no descent along ever shorter steps: converged
+            return theta, (F, g, chi2), True  # no descent along ever shorter steps: converged
         moved = np.linalg.norm(candidate - theta)
         theta = candidate
         F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
-        if record_iteration(history, diagnostics, theta, moved, it, settings.max_iterations, progress):
-            break
+        if on_step(it, theta, moved):
+            return theta, (F, g, chi2), True
+    return theta, (F, g, chi2), False
+
+
+def identify_static_output_ls(problem: StaticProblem, settings: WallSettings, *, progress=None,
+                              prior_information: np.ndarray | None = None) -> IdentificationResult:
+    """LS on the output error with the filters' prior (module docstring; ``prior_information`` (Ne, Ne) kPa^-2
+    in place of the Gaussian one when given), Levenberg-Marquardt (``output_error_map``) from theta0."""
+    ne = problem.n_elements
+    sigma_u = displacement_noise_std(problem, settings)
+    Lambda0 = gaussian_prior_information(problem, settings) if prior_information is None else prior_information
+    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
+    theta0 = np.full(ne, float(settings.theta0))
+    history = []
+    diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u, "ls_residual": "output"}
+
+    def on_step(iteration: int, theta: np.ndarray, moved: float) -> bool:
+        return record_iteration(history, diagnostics, theta, moved, iteration, settings.max_iterations, progress)
+
+    theta, (F, _, chi2), _ = output_error_map(problem, lambda theta: Lambda0, theta0, theta0, 1.0 / sigma_u**2, (lo, hi),
+                                              iterations=settings.max_iterations, tries=OUTPUT_LS_TRIES, on_step=on_step)
     reason = check_estimate(theta, int(problem.frames[-1]), 0)
-    diagnostics.update(diverged=bool(reason), reason=reason, chi2_per_measurement=chi2 / (len(problem.frames) * len(y[0])))
+    n_rows = measured_rows(problem).shape[1]
+    diagnostics.update(diverged=bool(reason), reason=reason, chi2_per_measurement=chi2 / (len(problem.frames) * n_rows))
     std = error_std(la.cho_solve(la.cho_factor(F + Lambda0), np.eye(ne)), Lambda0, theta - theta0)
     diagnostics["at_bounds"] = int(np.count_nonzero((theta <= lo) | (theta >= hi)))
     history = np.array(history) if history else theta[None, :]

@@ -27,16 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as la
 
-from elastomap.stages.identify.ls_regularised import (
-    DAMPING_START,
-    PATH_ITERATIONS,
-    STEP_TOLERANCE,
-    TV_ITERATIONS,
-    damped_step,
-)
+from elastomap.stages.identify.ls_regularised import PATH_ITERATIONS, STEP_TOLERANCE, TV_ITERATIONS
 from elastomap.stages.identify.priors import TV_DELTA, error_std, log_evidence, prior_information
 from elastomap.stages.identify.settings import IdentificationResult, check_estimate
-from elastomap.stages.identify.static import measured_rows, output_misfit
+from elastomap.stages.identify.static import measured_rows, output_error_map, output_misfit
 from elastomap.stages.identify.weight_choice import W_END, W_STEP_DECADES, MapFit, choose_weight
 
 MAP_TRIES = 8  # Levenberg-Marquardt solves per Gauss-Newton step before the MAP is taken as converged
@@ -78,30 +72,15 @@ def tv_map(problem, settings, sigma_u: float, weight: float, start: np.ndarray, 
 def output_map(problem, settings, sigma_u: float, information, start: np.ndarray, *, iterations: int,
                tolerance: float, weight: float = float("nan")) -> MapFit:
     """The output-error MAP under the prior information ``information(theta)`` (Ne, Ne) kPa^-2, centred on
-    theta0 and taken at the current estimate before each step (IRLS for TV), from ``start`` (Ne,) kPa:
-    Levenberg-Marquardt on the Gauss-Newton normal equations, at most ``iterations`` steps, converged when a
-    step moves theta by at most ``tolerance`` of its norm or none descends. Its log evidence is taken at the
-    MAP (``priors.log_evidence``, with the prior there); ``weight`` is the MapFit's label."""
-    y, r_inv = measured_rows(problem), 1.0 / sigma_u**2
+    theta0 and taken at the current estimate before each step (IRLS for TV), from ``start`` (Ne,) kPa
+    (``static.output_error_map``): at most ``iterations`` steps, converged when a step moves theta by at most
+    ``tolerance`` of its norm or none descends. Its log evidence is taken at the MAP (``priors.log_evidence``,
+    with the prior there); ``weight`` is the MapFit's label."""
     theta0 = np.full(problem.n_elements, float(settings.theta0))
     bounds = (settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0)
-    theta, damping, converged = np.asarray(start, dtype=np.float64).copy(), DAMPING_START, False
-    F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
-    for _ in range(iterations):
-        Q = information(theta)
-        prior_term = lambda c, Q=Q: (c - theta0) @ Q @ (c - theta0)
-        criterion = lambda c, prior_term=prior_term: output_misfit(problem, c, y, r_inv, tangent=False)[2] + prior_term(c)
-        candidate, damping = damped_step(F + Q, g - Q @ (theta - theta0), theta, chi2 + prior_term(theta), criterion,
-                                         damping, bounds, tries=MAP_TRIES)
-        if candidate is None:
-            converged = True  # no descent along ever shorter steps
-            break
-        moved = np.linalg.norm(candidate - theta)
-        theta = candidate
-        F, g, chi2 = output_misfit(problem, theta, y, r_inv, tangent=True)
-        if moved <= tolerance * np.linalg.norm(theta):
-            converged = True
-            break
+    theta, (F, g, chi2), converged = output_error_map(
+        problem, information, theta0, start, 1.0 / sigma_u**2, bounds, iterations=iterations, tries=MAP_TRIES,
+        on_step=lambda iteration, theta, moved: moved <= tolerance * np.linalg.norm(theta))
     evidence = log_evidence(F, g, chi2, theta - theta0, information(theta))[0]
     return MapFit(weight, theta, chi2, evidence, converged)
 
