@@ -133,6 +133,56 @@ def debug_track(path, sequence, masks, displacement) -> None:
     _save(fig, path)
 
 
+# Panels of the per-frame picture: a beat's 25-30 frames fit one page at this count; longer
+# sequences show frames evenly spaced over them (the first, last and largest-motion frames always).
+MAX_FRAME_PANELS = 30
+FRAME_COLUMNS = 6
+
+
+def shown_frames(n_frames: int, peak: int, limit: int = MAX_FRAME_PANELS) -> list[int]:
+    """The frames of the per-frame picture: all of them up to ``limit``, else ``limit`` evenly spaced ones
+    with the first, the last and ``peak``."""
+    if n_frames <= limit:
+        return list(range(n_frames))
+    # limit - 1 distinct frames (they lie more than one apart), the peak the last panel if it is not one of them
+    return sorted(set(np.round(np.linspace(0, n_frames - 1, limit - 1)).astype(int).tolist()) | {int(peak)})
+
+
+def debug_track_frames(path, sequence, masks, displacement) -> None:
+    """Every frame's image zoomed to the wall (or ``shown_frames``'s choice), with the reference wall's edges
+    carried to it by ``displacement`` (T, 2, H, W) mm (yellow, dashed) beside that frame's own segmented edges
+    (cyan) where ``masks`` (T', H, W) holds it, titled with the rms residual of that frame warped back to the
+    reference inside the wall, as a percentage of the wall's intensity: where tracking slips, the two contours part
+    and the residual rises."""
+    wall = np.asarray(masks[0], bool)
+    T = len(displacement)
+    moved = np.hypot(displacement[:, 0], displacement[:, 1])[:, wall].mean(axis=1) if wall.any() else np.zeros(T)
+    frames = shown_frames(T, int(np.argmax(moved)))
+    columns = min(FRAME_COLUMNS, len(frames))
+    rows = -(-len(frames) // columns)
+    fig = Figure(figsize=(2.6 * columns, 2.8 * rows), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(rows, columns)).ravel()
+    scale = float(np.mean(np.abs(sequence.magnitude[0][wall]))) if wall.any() else 1.0
+    for ax, t in zip(axes, frames):
+        _image_panel(ax, sequence.magnitude[t], sequence)
+        if len(masks) > t:
+            for line in _edges_mm(np.asarray(masks[t], bool), sequence.spacing_mm):
+                ax.plot(line[:, 0], line[:, 1], color="c", lw=0.7)
+        for line in _carried_edges_mm(wall, displacement[t], sequence.spacing_mm):
+            ax.plot(line[:, 0], line[:, 1], color="y", lw=0.9, ls="--")
+        residual = _residual(sequence.magnitude, displacement[t], t, wall, sequence.spacing_mm)
+        rms = float(np.sqrt(np.mean(residual[wall] ** 2))) if wall.any() else 0.0
+        ax.set_title(f"frame {t}: residual {100 * rms / max(scale, 1e-12):.1f} %, |u| {moved[t]:.2f} mm", fontsize="small")
+        ax.set(xlabel="", ylabel="")
+        ax.tick_params(labelsize="x-small")
+        zoom_to(ax, wall, sequence.spacing_mm)
+    for ax in axes[len(frames):]:
+        ax.set_axis_off()
+    fig.suptitle("reference edges carried to each frame (yellow), the frame's segmented edges (cyan); "
+                 "residual: the frame warped back less frame 0, rms in the wall; axes in mm", fontsize="medium")
+    _save(fig, path)
+
+
 def _edges_mm(mask, spacing_mm) -> list:
     """The boundary polylines (K, 2) of ``mask`` (H, W) in mm (x, y)."""
     from skimage.measure import find_contours

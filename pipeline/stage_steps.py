@@ -274,9 +274,10 @@ def _track_compute(ctx: RunContext, folder: Path) -> dict:
     bar.close()
     np.save(folder / "displacement.npy", tracked.displacement)
     np.save(folder / "velocity.npy", tracked.velocity)
-    from elastomap.pipeline.stage_figures import debug_track  # matplotlib: only when a stage is computed
+    from elastomap.pipeline.stage_figures import debug_track, debug_track_frames  # matplotlib: only when computed
 
     debug_track(folder / "track.png", ctx.sequence, masks, tracked.displacement)
+    debug_track_frames(folder / "frames.png", ctx.sequence, masks, tracked.displacement)
     retracked = list(filling) if filling is not None and settings.tracker in FILLING_RETRACKED else None
     if retracked:
         ctx.say(f"track: the filling window (frames {retracked[0]}-{retracked[1]}) tracked again from its first frame")

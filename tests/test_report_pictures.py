@@ -306,3 +306,46 @@ def test_the_track_picture_carries_the_reference_edges_onto_the_frame_and_shows_
         assert distance < 1e-6
     shown = residual_panel.images[-1].get_array()
     assert np.nanmax(np.abs(np.asarray(shown.filled(np.nan)))) < 1e-6
+
+
+def test_the_per_frame_track_picture_carries_the_edges_onto_every_frame_and_reads_the_residual_in_its_titles(
+        tmp_path, saved):
+    """Three frames of a ring moved by (0, 0), (1, 2) and (2, 4) px, tracked right in the first two and wrong in the
+    last (left at rest): each panel's carried edges are its frame's own edges where the motion is right, and its
+    title's residual is 0 % there and not where the motion is wrong."""
+    rows, cols = np.mgrid[:SHAPE[0], :SHAPE[1]]
+    radius = np.hypot((rows - 18) * SPACING[0], (cols - 22) * SPACING[1])
+    wall = (radius > 6) & (radius < 11)
+    texture = np.random.default_rng(1).random(SHAPE)
+    reference = np.where(wall, 0.5 + 0.5 * texture, 0.1)
+    shifts = [(0, 0), (2, 1), (4, 2)]
+    magnitude = np.stack([np.roll(reference, s, axis=(0, 1)) for s in shifts]).astype(np.float32)
+    masks = np.stack([np.roll(wall, s, axis=(0, 1)) for s in shifts])
+    seq = ImageSequence(magnitude, None, SPACING, np.array([0.0, 0.04, 0.08]), None, None, None, "shifted ring")
+    displacement = np.zeros((3, 2, *SHAPE), np.float32)
+    displacement[1, 0][wall], displacement[1, 1][wall] = 1 * SPACING[1], 2 * SPACING[0]
+    stage_figures.debug_track_frames(tmp_path / "frames.png", seq, masks, displacement)
+    (fig,) = saved
+    panels = [ax for ax in image_axes(fig) if ax.images]
+    assert [ax.get_title().split(":")[0] for ax in panels] == ["frame 0", "frame 1", "frame 2"]
+    for ax, right in zip(panels, (True, True, False)):
+        own = [line.get_xydata() for line in ax.lines if line.get_color() == "c"]
+        carried = [line.get_xydata() for line in ax.lines if line.get_color() == "y"]
+        assert len(own) == len(carried) == 2
+        apart = max(min(np.abs(np.sort(line, axis=0) - np.sort(other, axis=0)).max() for other in own
+                        if len(other) == len(line)) for line in carried) if right else None
+        residual = float(ax.get_title().split("residual ")[1].split(" %")[0])
+        if right:
+            assert apart < 1e-6 and residual == 0.0
+        else:
+            assert residual > 10.0
+
+
+def test_the_per_frame_picture_shows_every_frame_of_a_beat_and_an_even_choice_with_the_peak_of_a_long_one():
+    assert stage_figures.shown_frames(25, 7) == list(range(25))
+    for peak in (57, 60):
+        chosen = stage_figures.shown_frames(200, peak)
+        assert len(chosen) <= stage_figures.MAX_FRAME_PANELS and {0, peak, 199} <= set(chosen)
+        assert chosen == sorted(set(chosen))
+        # evenly spaced over the sequence: no gap longer than the even spacing rounded up
+        assert np.diff(chosen).max() <= np.ceil(199 / (stage_figures.MAX_FRAME_PANELS - 2))
