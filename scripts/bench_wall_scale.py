@@ -3,6 +3,7 @@ prior) beside today's dense paths, on the same meshes and data, in one run.
 
     python scripts/bench_wall_scale.py [--sizes 3 1.5 1 0.5] [--dense-down-to 1.5] [--filter-down-to 0.5]
                                        [--reference-down-to 1] [--repeats 3] [--motion truth|tracked]
+    python scripts/bench_wall_scale.py --pipeline [--sizes ...] [--repeats 3] [--motion truth|tracked]
 
 The data: ``sample_data/phantom_default`` (20 frames of passive filling, its cavity pressure, a 3x stiffer
 inferolateral infarct), its reference wall meshed at each element size by the mesh stage, the motion sampled at
@@ -16,6 +17,11 @@ preconditioner once a solve is slow; NPFSI down to ``--filter-down-to``) and, do
 with the prior's preconditioner alone (``prior pc``, timed without the std), the reference. Dense paths: NPFSI (the pipeline's default) and the
 output-error LS with the dense Gaussian-kernel prior, run down to ``--dense-down-to`` mm (they grow as
 about Ne^2.6: 193 s at 1 mm for NPFSI).
+
+``--pipeline``: instead, the wall's identification as the identify stage runs it (``wall.identify_wall`` with the
+run defaults: NPFSI, the filling frames whitened in time and the TV prior with its W by the evidence, matrix-free
+above ``wall.SCALE_ELEMENTS``) beside the same with ``--wall-prior gaussian`` (the frames as they are, the
+Gaussian kernel, the sparse Matérn one at scale), each with its solver, W and the std's coverage.
 """
 from __future__ import annotations
 
@@ -87,8 +93,33 @@ def run_path(name: str, problem, settings):
     return identify_static("npfsi", problem, settings)
 
 
+def pipeline_rows(h: float, mesh, U, pressure, repeats: int, timings: dict) -> None:
+    """Print ``--pipeline``'s rows for one mesh: ``identify_wall`` with the TV and with the Gaussian prior."""
+    from elastomap.pipeline.config import RUN_DEFAULTS
+    from elastomap.stages.identify.wall import identify_wall
+
+    infarct = mesh.regions == 1
+    for prior in ("tv", "gaussian"):
+        settings = dict(RUN_DEFAULTS) | {"wall_prior": prior}
+        seconds, outcome = [], None
+        for _ in range(repeats):
+            start = time.perf_counter()
+            outcome = identify_wall(mesh, U, pressure, settings)
+            seconds.append(time.perf_counter() - start)
+        d = outcome.result.diagnostics
+        auc, ratio = scores(outcome.E, infarct)
+        name = f"identify_wall, {settings['method']}, {d.get('prior')} prior"
+        note = f"{d.get('solver', 'dense')}" + (f", W {d['prior_weight']:.3g}" if "prior_weight" in d and prior == "tv" else "")
+        note += uncertainty_note(outcome.result, truth_at(mesh))
+        print(f"{h:5g} {mesh.n_elements:8d}  {name:<36} {statistics.median(seconds):8.2f} {auc:6.3f} {ratio:6.2f}  {note}",
+              flush=True)
+        timings.setdefault(name, []).append((mesh.n_elements, statistics.median(seconds)))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pipeline", action="store_true", help="identify_wall as the identify stage runs it, TV "
+                        "beside the Gaussian prior (see the docstring)")
     parser.add_argument("--sizes", type=float, nargs="+", default=[3.0, 1.5, 1.0, 0.5])
     parser.add_argument("--dense-down-to", type=float, default=1.5)
     parser.add_argument("--filter-down-to", type=float, default=0.5, help="the matrix-free NPFSI down to this size")
@@ -110,6 +141,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as work:
         for h in args.sizes:
             mesh, U, pressure = sampled(h, args.motion, Path(work))
+            if args.pipeline:
+                pipeline_rows(h, mesh, U, pressure, args.repeats, timings)
+                continue
             model = ElasticModel.build(mesh, nu=RUN_DEFAULTS["poisson"], density=MYOCARDIUM_DENSITY_KG_MM3)
             problem = pressure_problem(model, U, pressure)
             infarct = mesh.regions == 1

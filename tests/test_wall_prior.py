@@ -157,3 +157,72 @@ def test_the_weight_path_reports_its_progress_and_ends_full(ring):
     choose_tv_prior(problem, settings, displacement_noise_std(problem, settings), progress=lambda *c: calls.append(c))
     assert calls[-1][0] == calls[-1][1] and all(done <= total for done, total in calls)
     assert [done for done, _ in calls] == sorted(done for done, _ in calls) and len(calls) >= 3
+
+
+def test_the_matrix_free_tv_map_and_its_evidence_are_the_dense_ones(ring):
+    """A second implementation: the MAP of ``output_error_scale.gauss_newton_map`` with the sparse TV information
+    refreshed at each iterate is the dense Levenberg-Marquardt's (``static.output_error_map``), and its evidence by
+    stochastic Lanczos quadrature is the exact log determinant's to within the quadrature's standard error."""
+    from elastomap.stages.identify.static import displacement_noise_std
+    from elastomap.stages.identify.wall import identifier_settings
+    from elastomap.stages.identify.wall_prior import tv_map, tv_map_matrix_free
+
+    model, E, _, U = ring
+    problem, _ = whitened_in_time(pressure_problem(model, U + random_walk(U.shape, 0.005, 5), FILLING))
+    settings = identifier_settings(SETTINGS)
+    sigma_u = displacement_noise_std(problem, settings)
+    start = np.full(len(E), settings.theta0)
+    evidence = {}
+    for weight in (10.0, 100.0):
+        dense = tv_map(problem, settings, sigma_u, weight, start, iterations=200, tolerance=1e-5)
+        free = tv_map_matrix_free(problem, settings, sigma_u, weight, start, iterations=200, tolerance=1e-5)
+        assert dense.converged and free.converged
+        np.testing.assert_allclose(free.theta, dense.theta, rtol=1e-3)  # 3e-4 and 3e-5 measured
+        assert abs(free.log_evidence - dense.log_evidence) < 3 * free.state.log_det_standard_error
+        evidence[weight] = (dense.log_evidence, free.log_evidence)
+    # The probes are the same at every W, so the evidence's course over W is closer than each value:
+    # from W = 10 to 100 the dense one falls 7.4 nats, the quadrature's 5.6.
+    fall_dense, fall_free = (evidence[10.0][i] - evidence[100.0][i] for i in (0, 1))
+    assert fall_free > 0 and abs(fall_free - fall_dense) < 0.5 * fall_dense
+
+
+@pytest.mark.parametrize("method", ["npfsi", "ekf"])
+def test_the_matrix_free_filter_linearised_about_a_reference_is_the_dense_one(ring, monkeypatch, method):
+    """A second implementation: every frame linearised once about the same moduli, on the same TV prior, the
+    matrix-free filter's estimates are the dense filter's (``static.reference_linearisation``) frame by frame."""
+    from elastomap.stages.identify.output_error_scale import identify_static_filter_matrix_free
+    from elastomap.stages.identify.static import displacement_noise_std, identify_static
+    from elastomap.stages.identify.wall import identifier_settings
+    from elastomap.stages.identify.wall_prior import tv_information
+
+    monkeypatch.setattr("elastomap.stages.identify.output_error_scale.FILTER_CG_TOLERANCE", 1e-10)
+    model, E, _, U = ring
+    problem, _ = whitened_in_time(pressure_problem(model, U + random_walk(U.shape, 0.005, 5), FILLING))
+    settings = identifier_settings(SETTINGS | {"method": method})
+    settings = settings.__class__(**{**settings.__dict__, "measurement_std": (displacement_noise_std(problem, settings), 1.0)})
+    reference = E * np.random.default_rng(3).uniform(0.8, 1.2, len(E))
+    Q = tv_information(problem, settings, 30.0, reference, sparse=True)
+    dense = identify_static(method, problem, settings, prior_information=Q.toarray(), reference=reference)
+    free = identify_static_filter_matrix_free(method, problem, settings, prior=Q, reference=reference, uncertainty=False)
+    np.testing.assert_allclose(free.history, dense.history, rtol=1e-6)
+
+
+def test_above_the_dense_size_the_tv_prior_runs_matrix_free_and_keeps_the_contrast(ring, monkeypatch):
+    """The tracked-error ring of the test above with the dense path's size limit lowered below its 192 elements:
+    the TV prior is used (no fallback), its W and map are the dense path's, and the ratio holds to 5 %."""
+    from elastomap.stages.identify import wall
+
+    model, E, infarct, U = ring
+    tracked = U + random_walk(U.shape, 0.005, 5)
+    dense = identify_wall(model.mesh, tracked, FILLING, SETTINGS)
+    monkeypatch.setattr(wall, "SCALE_ELEMENTS", 100)
+    for method, solver in (("npfsi", "matrix-free filter"), ("ls", "gauss-newton-krylov")):
+        free = identify_wall(model.mesh, tracked, FILLING, SETTINGS | {"method": method})
+        diagnostics = free.result.diagnostics
+        assert diagnostics["prior"] == "tv" and "prior_fallback" not in diagnostics and diagnostics["solver"] == solver
+        assert diagnostics["prior_weight"] == pytest.approx(dense.result.diagnostics["prior_weight"], rel=0.3)
+        ratio = free.E[infarct].mean() / free.E[~infarct].mean()
+        assert ratio == pytest.approx(3.0, rel=0.05)
+        assert free.result.std is not None and np.all(np.isfinite(free.result.std))
+    np.testing.assert_allclose(free.E, identify_wall(model.mesh, tracked, FILLING, SETTINGS | {"method": "ls"}).E,
+                               rtol=0.02)

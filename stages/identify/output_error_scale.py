@@ -25,6 +25,7 @@ conjugate-gradient iterations, not with Ne^2. Both report the dense paths' per-e
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -32,7 +33,7 @@ import scipy.sparse.linalg as spla
 
 from elastomap.stages.identify.gmrf import matern_precision
 from elastomap.stages.identify.linalg import DataPreconditioner, factor_positive_definite
-from elastomap.stages.identify.ls_regularised import record_iteration
+from elastomap.stages.identify.ls_regularised import STEP_TOLERANCE
 from elastomap.stages.identify.settings import IdentificationResult, check_estimate
 from elastomap.stages.identify.static import StaticModel, StaticProblem, displacement_noise_std, measured_rows
 from elastomap.stages.wall_settings import WallSettings
@@ -209,35 +210,39 @@ def sparse_prior(problem: StaticProblem, settings: WallSettings) -> sp.csr_matri
     return matern_precision(problem.model.mesh, settings.prior_length, std)
 
 
-def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *, prior: sp.spmatrix | None = None,
-                              precondition: bool = True, uncertainty: bool = True, progress=None) -> IdentificationResult:
-    """Output-error LS at scale (module docstring); ``prior`` the precision (Ne, Ne), by default the Matérn
-    one of ``settings.prior_length`` and ``settings.prior_std`` x theta0.
+@dataclass
+class GaussNewtonMap:
+    """What ``gauss_newton_map`` ends with: the estimate (Ne,) kPa, its linearisation, the prior information Q
+    (Ne, Ne) sparse there with its factor, whether it converged, and the iteration's record."""
 
-    Levenberg-Marquardt on the Gauss-Newton system with the damping along the prior, (F + (1 + mu) Q) step =
-    g: a large mu is a short step towards the prior's shape, and the prior-preconditioned conjugate
-    gradients stay exact for the damped part. A step is taken when the objective falls by at least a quarter
-    of what the quadratic model predicts (mu shrinks), else mu grows and the step is solved again.
-    After a solve of more than ``REBUILD_AFTER_ITERATIONS``, the data's leading directions at the next
-    iterate join the preconditioner (``DataPreconditioner``; ``precondition`` False keeps the prior's alone).
-    ``uncertainty``: the per-element rms error (``sampled_error_std``; False leaves it out).
-    """
-    ne = problem.n_elements
-    sigma_u = displacement_noise_std(problem, settings)
-    r = 1.0 / sigma_u**2
-    theta0 = np.full(ne, float(settings.theta0))
-    Q = sparse_prior(problem, settings) if prior is None else sp.csr_matrix(prior)
-    prior_factor = factor_positive_definite(Q)
-    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
-    y = measured_rows(problem)
-    theta = theta0.copy()
+    theta: np.ndarray
+    state: Linearisation
+    Q: sp.csr_matrix
+    prior_factor: object
+    converged: bool
+    history: list
+    cg_iterations: list
+    preconditioner_builds: int
+    log_det_standard_error: float = float("nan")  # of the evidence's log determinant, where one was estimated
+
+
+def gauss_newton_map(problem: StaticProblem, y: np.ndarray, r: float, information, theta0: np.ndarray,
+                     start: np.ndarray, bounds: tuple, *, max_iterations: int, tolerance: float,
+                     precondition: bool = True, progress=None) -> GaussNewtonMap:
+    """The output error's MAP, chi^2 + |theta - theta0|^2_Q, from ``start`` (Ne,) kPa by Levenberg-Marquardt
+    Gauss-Newton-Krylov (``identify_static_output_gn``), with the prior information ``information(theta)``
+    (Ne, Ne) sparse taken at each iterate (IRLS for TV; a constant for a Gaussian prior): at most
+    ``max_iterations`` steps, converged when a step moves theta by at most ``tolerance`` of its norm or none
+    descends. ``progress(done, max_iterations)`` after each step."""
+    lo, hi = bounds
+    theta = np.clip(np.asarray(start, dtype=np.float64), lo, hi)
     state = Linearisation(problem, theta, y, r)
-    objective = state.chi2 + float((theta - theta0) @ (Q @ (theta - theta0)))
-    history, cg_iterations, mu, builds = [], [], DAMPING_START, 0
-    diagnostics = {"diverged": False, "reason": "", "noise_std": sigma_u, "ls_residual": "output",
-                   "solver": "gauss-newton-krylov", "prior": "matern"}
+    Q = sp.csr_matrix(information(theta))
+    prior_factor = factor_positive_definite(Q)
+    history, cg_iterations, mu, builds, converged = [], [], DAMPING_START, 0, False
     preconditioner, slow = None, False  # the prior's alone until a solve is slow (``DataPreconditioner``)
-    for it in range(settings.max_iterations):
+    for it in range(max_iterations):
+        objective = state.chi2 + float((theta - theta0) @ (Q @ (theta - theta0)))
         rhs = state.gradient() - Q @ (theta - theta0)  # minus half the objective's gradient
         if slow and precondition:
             # Built at this iterate: the Gauss-Newton matrix moves with theta, and one of an earlier iterate
@@ -259,29 +264,73 @@ def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *,
             trial = Linearisation(problem, candidate, y, r)
             value = trial.chi2 + float((candidate - theta0) @ (Q @ (candidate - theta0)))
             if predicted > 0 and objective - value >= 0.25 * predicted:
-                accepted = (candidate, trial, value)
+                accepted = (candidate, trial)
                 mu = max(mu / 3.0, DAMPING_FLOOR) if objective - value >= 0.75 * predicted else mu
                 break
             mu *= 4.0
         if accepted is None:
-            break  # no decrease even along short, prior-shaped steps: converged
-        moved = np.linalg.norm(accepted[0] - theta)
-        theta, state, objective = accepted
-        if record_iteration(history, diagnostics, theta, moved, it, settings.max_iterations, progress):
+            converged = True  # no decrease even along short, prior-shaped steps: the criterion's floor
             break
+        moved = np.linalg.norm(accepted[0] - theta)
+        theta, state = accepted
+        history.append(theta.copy())
+        if progress is not None:
+            progress(it + 1, max_iterations)
+        refreshed = sp.csr_matrix(information(theta))
+        if refreshed is not Q and (refreshed != Q).nnz:  # TV's weights moved: the prior's factor, and a preconditioner built on it, with them
+            Q, prior_factor = refreshed, factor_positive_definite(refreshed)
+            preconditioner = None if preconditioner is None else DataPreconditioner(
+                lambda V: state.r * state.normal_columns(V), Q, prior_factor, PRECONDITIONER_RANK)
+        if moved <= tolerance * np.linalg.norm(theta):
+            converged = True
+            break
+    return GaussNewtonMap(theta, state, Q, prior_factor, converged, history, cg_iterations, builds)
+
+
+def identify_static_output_gn(problem: StaticProblem, settings: WallSettings, *, prior: sp.spmatrix | None = None,
+                              precondition: bool = True, uncertainty: bool = True, progress=None) -> IdentificationResult:
+    """Output-error LS at scale (module docstring); ``prior`` the precision (Ne, Ne), by default the Matérn
+    one of ``settings.prior_length`` and ``settings.prior_std`` x theta0.
+
+    Levenberg-Marquardt on the Gauss-Newton system with the damping along the prior, (F + (1 + mu) Q) step =
+    g: a large mu is a short step towards the prior's shape, and the prior-preconditioned conjugate
+    gradients stay exact for the damped part. A step is taken when the objective falls by at least a quarter
+    of what the quadratic model predicts (mu shrinks), else mu grows and the step is solved again.
+    After a solve of more than ``REBUILD_AFTER_ITERATIONS``, the data's leading directions at the next
+    iterate join the preconditioner (``DataPreconditioner``; ``precondition`` False keeps the prior's alone).
+    ``uncertainty``: the per-element rms error (``sampled_error_std``; False leaves it out).
+    """
+    ne = problem.n_elements
+    sigma_u = displacement_noise_std(problem, settings)
+    theta0 = np.full(ne, float(settings.theta0))
+    Q = sparse_prior(problem, settings) if prior is None else sp.csr_matrix(prior)
+    bounds = (settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0)
+    fit = gauss_newton_map(problem, measured_rows(problem), 1.0 / sigma_u**2, lambda _: Q, theta0, theta0, bounds,
+                           max_iterations=settings.max_iterations, tolerance=STEP_TOLERANCE, precondition=precondition,
+                           progress=progress)
+    diagnostics = {"ls_residual": "output", "solver": "gauss-newton-krylov", "prior": "matern"}
+    return map_result("ls", problem, settings, fit, sigma_u, 1.0, diagnostics, uncertainty=uncertainty)
+
+
+def map_result(method: str, problem: StaticProblem, settings: WallSettings, fit: GaussNewtonMap, sigma_u: float,
+               gain: float, diagnostics: dict, *, uncertainty: bool = True) -> IdentificationResult:
+    """``method``'s result at the estimate ``fit.theta``: the checks, the counts and (``uncertainty``) the
+    per-element rms error of the information Q + gain r F at it (``sampled_error_std``)."""
+    theta, state = fit.theta, fit.state
+    lo, hi = settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0
     reason = check_estimate(theta, int(problem.frames[-1]), 0)
-    m = len(state.residual)
-    diagnostics.update(diverged=bool(reason), reason=reason, cg_iterations=cg_iterations, preconditioner_builds=builds,
-                       chi2_per_measurement=state.chi2 / (len(problem.frames) * m),
-                       at_bounds=int(np.count_nonzero((theta <= lo) | (theta >= hi))))
-    history = np.array(history) if history else theta[None, :]
+    diagnostics = {"diverged": bool(reason), "reason": reason, "noise_std": sigma_u, "iterations": len(fit.history),
+                   "cg_iterations": fit.cg_iterations, "preconditioner_builds": fit.preconditioner_builds,
+                   "chi2_per_measurement": state.chi2 / (len(problem.frames) * len(state.residual)),
+                   "at_bounds": int(np.count_nonzero((theta <= lo) | (theta >= hi)))} | diagnostics
+    history = np.array(fit.history) if fit.history else theta[None, :]
     # The rms error sampled, not from a low-rank posterior: 60 of 192 generalised eigenpairs underestimated the
     # dense one by up to 47 % on the test ring (the data inform many directions weakly).
     std = None
     if uncertainty:
-        std, notes = sampled_error_std(state, state.r, Q, prior_factor, theta - theta0)
+        std, notes = sampled_error_std(state, gain * state.r, fit.Q, fit.prior_factor, theta - settings.theta0)
         diagnostics.update(notes)
-    return IdentificationResult("ls", theta, history, diagnostics, settings.to_dict(), std)
+    return IdentificationResult(method, theta, history, diagnostics, settings.to_dict(), std)
 
 
 def frame_blocks(count: int, growth: int = 2) -> list[range]:
@@ -295,8 +344,9 @@ def frame_blocks(count: int, growth: int = 2) -> list[range]:
 
 
 def identify_static_filter_matrix_free(method: str, problem: StaticProblem, settings: WallSettings, *,
-                                       prior: sp.spmatrix | None = None, growth: int = 2, precondition: bool = True,
-                                       uncertainty: bool = True, progress=None) -> IdentificationResult:
+                                       prior: sp.spmatrix | None = None, reference: np.ndarray | None = None,
+                                       growth: int = 2, precondition: bool = True, uncertainty: bool = True,
+                                       progress=None) -> IdentificationResult:
     """EKF / NPFSI in information form (``static._filter``) without the dense Ne x Ne information: frame by
     frame, theta_k = theta_{k-1} + Lambda_k^-1 r H_k^T (y_k - h_k) with Lambda_k = Q + g r sum_{j<=k} H_j^T H_j
     (g = 1 - 1/gamma^2 for NPFSI's information form, 1 for the EKF), applied through the load components and
@@ -306,7 +356,9 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
     that a product costs two solves per block (about log of the frames). ``precondition``: once a frame's
     solve takes more than ``REBUILD_AFTER_ITERATIONS``, the next frames' are preconditioned with the data's
     leading directions as well (``DataPreconditioner``); False keeps the prior alone. ``uncertainty``: the
-    per-element rms error (``sampled_error_std``, every frame linearised at the estimate; False leaves it out)."""
+    per-element rms error (``sampled_error_std``, every frame linearised at the estimate; False leaves it out).
+    ``reference`` (Ne,) kPa: every frame linearised once about it instead (``static.reference_linearisation``, as
+    the dense filter runs with the TV prior: about its LS MAP), one factorisation for the whole run."""
     ne = problem.n_elements
     sigma_u = displacement_noise_std(problem, settings)
     r = 1.0 / (sigma_u**2 * (1.0 + settings.process_std**2))
@@ -318,12 +370,19 @@ def identify_static_filter_matrix_free(method: str, problem: StaticProblem, sett
     y = measured_rows(problem)
     theta, history, cg_iterations, frozen = theta0.copy(), [], [], []
     preconditioner, rebuilt = prior_factor.solve, 0
+    fixed = None if reference is None else Linearisation(problem, np.asarray(reference, np.float64), y, r)
     for block in frame_blocks(len(problem.frames), growth):
         for i in block:
-            state = Linearisation(problem, theta, y, r)
-            seen = state.C[block.start: i + 1]
-            kept = frozen + [(state, seen.T @ seen)]
-            rhs = r * state.component_adjoint(state.residual[:, i:i + 1] * state.C[i][None, :])
+            if fixed is None:
+                state = Linearisation(problem, theta, y, r)
+                seen = state.C[block.start: i + 1]
+                kept = frozen + [(state, seen.T @ seen)]
+                residual = state.residual[:, i]
+            else:  # h_i(theta) = h_i(reference) + H_i (theta - reference), every H_i at the reference
+                state, seen = fixed, fixed.C[: i + 1]
+                kept = [(state, seen.T @ seen)]
+                residual = state.residual[:, i] - state.tangent(theta - reference)[:, i]
+            rhs = r * state.component_adjoint(residual[:, None] * state.C[i][None, :])
             step, iterations = conjugate_gradients(lambda v, kept=kept: Q @ v + gain * r * sum(
                 lin.component_adjoint(lin.component_tangents(v) @ mixing) for lin, mixing in kept), rhs,
                 preconditioner, FILTER_CG_TOLERANCE)

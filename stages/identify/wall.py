@@ -118,9 +118,7 @@ def tv_unavailable(problem: StaticProblem) -> str | None:
     there the evidence took the weakest weight and 12 moduli to their bounds on a real basal slice). A
     prescribed boundary has no load course: its noise is the 4th differences' white part or the model-error
     floor, and on a noise-free ring at that floor the evidence took the moduli to one level (ratio 1.00 of
-    3; the Gaussian kernel 2.83). And the matrix-free path above ``SCALE_ELEMENTS`` has no TV prior yet."""
-    if problem.n_elements > SCALE_ELEMENTS:
-        return f"the mesh's {problem.n_elements} elements are above the {SCALE_ELEMENTS} of the dense path"
+    3; the Gaussian kernel 2.83)."""
     if problem.mode != "pressure":
         return ("the contours' motion is prescribed: without a load course the frames cannot tell their noise "
                 "level, which the TV prior's weight is chosen against")
@@ -135,30 +133,35 @@ def identify_wall_problem(method: str, problem, settings: WallSettings, *, progr
     ``diagnostics["solver"]`` says so): LS on the output error, and the EKF and NPFSI in their plain form
     (one pass, one linearisation per update, NPFSI's information form) which the matrix-free filter follows.
     Where ``wall_prior_kind`` is "tv", the TV prior of ``wall_prior.choose_tv_prior`` at the noise the data
-    show; ``diagnostics["prior"]`` says which prior was used."""
+    show (matrix-free above the size too); ``diagnostics["prior"]`` says which prior was used."""
     kind = wall_prior_kind(method, problem, settings)
-    if problem.n_elements > SCALE_ELEMENTS:
-        if method == "ls" and settings.ls_residual == "output":
-            return _with_prior_note(identify_static_output_gn(problem, settings, progress=progress), kind, problem,
-                                    settings)
-        plain = settings.passes in (None, 1) and settings.update_iterations == 1 and (
-            method == "ekf" or settings.q_form == "information")
-        if method in ("ekf", "npfsi") and plain:
-            result = identify_static_filter_matrix_free(method, problem, settings, progress=progress)
-            return _with_prior_note(result, kind, problem, settings)
+    at_scale = problem.n_elements > SCALE_ELEMENTS
+    plain = settings.passes in (None, 1) and settings.update_iterations == 1 and (
+        method == "ekf" or settings.q_form == "information")
     if kind != "tv":
-        return _with_prior_note(identify_static(method, problem, settings, progress=progress), kind, problem, settings)
+        if at_scale and method == "ls" and settings.ls_residual == "output":
+            result = identify_static_output_gn(problem, settings, progress=progress)
+        elif at_scale and method in ("ekf", "npfsi") and plain:
+            result = identify_static_filter_matrix_free(method, problem, settings, progress=progress)
+        else:
+            result = identify_static(method, problem, settings, progress=progress)
+        return _with_prior_note(result, kind, problem, settings)
     sigma_u = displacement_noise_std(problem, settings)
-    prior = choose_tv_prior(problem, settings, sigma_u, progress=progress)
+    prior = choose_tv_prior(problem, settings, sigma_u, matrix_free=at_scale, progress=progress)
+    measured = replace(settings, measurement_std=(sigma_u, 1.0))
     if method == "ls":
         result = tv_ls_result(problem, settings, prior)
+    elif at_scale and plain:
+        result = identify_static_filter_matrix_free(method, problem, measured, prior=prior.information,
+                                                    reference=prior.theta, progress=progress)
     else:
-        result = identify_static(method, problem, replace(settings, measurement_std=(sigma_u, 1.0)), progress=progress,
-                                 prior_information=prior.information, reference=prior.theta)
+        information = prior.information.toarray() if at_scale else prior.information
+        result = identify_static(method, problem, measured, progress=progress, prior_information=information,
+                                 reference=prior.theta)
     if settings.measurement_std is None:
         result.settings["measurement_std"] = None  # the noise was the data's estimate, not the user's
     result.diagnostics.update(prior.diagnostics)
-    return result
+    return _with_prior_note(result, kind, problem, settings)
 
 
 def _with_prior_note(result: IdentificationResult, prior: str, problem: StaticProblem,

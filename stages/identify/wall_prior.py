@@ -19,6 +19,11 @@ linearised about that MAP (``static.reference_linearisation``), and LS returns t
 refitted on its partition as the rect benchmark is: on the wall the partition's regions (2-17 on the
 phantoms) gained contrast but cost ranking (infarct auc 0.934 on one cycle phantom;
 ``scripts/experiment_wall_tv.py``).
+
+Above ``wall.SCALE_ELEMENTS`` the same choice runs matrix-free (``choose_tv_prior(..., matrix_free=True)``): each
+MAP by ``output_error_scale.gauss_newton_map`` with the sparse TV information refreshed at every iterate, its
+evidence with log det(F + Q) - log det Q by stochastic Lanczos quadrature (``log_determinant``) on the exact
+Gauss-Newton products, and nothing of size Ne x Ne.
 """
 from __future__ import annotations
 
@@ -26,8 +31,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as la
+import scipy.sparse as sp
 
+from elastomap.stages.identify.log_determinant import log_det_ratio
 from elastomap.stages.identify.ls_regularised import PATH_ITERATIONS, STEP_TOLERANCE, TV_ITERATIONS
+from elastomap.stages.identify.output_error_scale import gauss_newton_map, map_result
 from elastomap.stages.identify.priors import TV_DELTA, error_std, log_evidence, prior_information
 from elastomap.stages.identify.settings import IdentificationResult, check_estimate
 from elastomap.stages.identify.static import measured_rows, output_error_map, output_misfit
@@ -45,20 +53,39 @@ PATH_TOLERANCE = 1e-2  # relative step at which a MAP on the W path is taken as 
 @dataclass(frozen=True)
 class WallPrior:
     """The TV prior chosen for one problem: its ``information`` (Ne, Ne) kPa^-2 at the LS MAP ``theta`` (Ne,)
-    kPa, the weight W, the noise std (mm) it was chosen at, and the W path's diagnostics."""
+    kPa (dense, or sparse where chosen matrix-free), the weight W, the noise std (mm) it was chosen at, the W
+    path's diagnostics, and the matrix-free MAP's ``output_error_scale.GaussNewtonMap`` (None when dense)."""
 
-    information: np.ndarray
+    information: np.ndarray | sp.csr_matrix
     theta: np.ndarray
     weight: float
     noise_std: float
     diagnostics: dict
+    gauss_newton: object = None
 
 
-def tv_information(problem, settings, weight: float, theta: np.ndarray) -> np.ndarray:
-    """Q (Ne, Ne) kPa^-2 of the TV prior of weight W at the estimate theta (Ne,) kPa (module docstring)."""
+def tv_information(problem, settings, weight: float, theta: np.ndarray, *, sparse: bool = False):
+    """Q (Ne, Ne) kPa^-2 of the TV prior of weight W at the estimate theta (Ne,) kPa (module docstring), dense
+    or ``sparse`` (csr)."""
     q0 = (settings.prior_std * settings.theta0) ** -2
-    return prior_information(problem.model.mesh, "tv", weight, q0, theta=theta,
-                             delta=TV_DELTA * settings.theta0).toarray()
+    Q = prior_information(problem.model.mesh, "tv", weight, q0, theta=theta, delta=TV_DELTA * settings.theta0)
+    return Q.tocsr() if sparse else Q.toarray()
+
+
+def tv_map_matrix_free(problem, settings, sigma_u: float, weight: float, start: np.ndarray, *, iterations: int,
+                       tolerance: float) -> MapFit:
+    """``tv_map`` without a dense matrix (module docstring); the ``MapFit``'s ``state`` is the
+    ``output_error_scale.GaussNewtonMap``."""
+    theta0 = np.full(problem.n_elements, float(settings.theta0))
+    bounds = (settings.bounds[0] * settings.theta0, settings.bounds[1] * settings.theta0)
+    fit = gauss_newton_map(problem, measured_rows(problem), sigma_u**-2,
+                           lambda theta: tv_information(problem, settings, weight, theta, sparse=True), theta0, start,
+                           bounds, max_iterations=iterations, tolerance=tolerance)
+    state, offset = fit.state, fit.theta - theta0
+    log_det, fit.log_det_standard_error = log_det_ratio(lambda V: state.r * state.normal_columns(V), fit.Q,
+                                                        fit.prior_factor)
+    evidence = -0.5 * (state.chi2 + float(offset @ (fit.Q @ offset))) - 0.5 * log_det
+    return MapFit(weight, fit.theta, state.chi2, evidence, fit.converged, fit)
 
 
 def tv_map(problem, settings, sigma_u: float, weight: float, start: np.ndarray, *, iterations: int,
@@ -85,18 +112,20 @@ def output_map(problem, settings, sigma_u: float, information, start: np.ndarray
     return MapFit(weight, theta, chi2, evidence, converged)
 
 
-def choose_tv_prior(problem, settings, sigma_u: float, *, progress=None) -> WallPrior:
+def choose_tv_prior(problem, settings, sigma_u: float, *, matrix_free: bool = False, progress=None) -> WallPrior:
     """The TV prior of largest evidence for the static ``problem`` at displacement noise ``sigma_u`` (mm):
-    W along ``weight_choice.choose_weight``'s path, the chosen W's MAP solved to ``TV_ITERATIONS``.
+    W along ``weight_choice.choose_weight``'s path, the chosen W's MAP solved to ``TV_ITERATIONS``;
+    ``matrix_free``: each MAP and its evidence without a dense matrix (``tv_map_matrix_free``).
     ``progress(done, total)`` is told of each MAP solved, out of the path's longest walk and the final solve."""
+    tv_solve = tv_map_matrix_free if matrix_free else tv_map
     flat = np.full(problem.n_elements, float(settings.theta0))
     total = int(round((np.log10(W_START) - np.log10(W_END)) / W_STEP_DECADES)) + 2
     solved = 0
 
     def solve_map(weight: float, start: MapFit | None) -> MapFit:
         nonlocal solved
-        fit = tv_map(problem, settings, sigma_u, weight, flat if start is None else start.theta,
-                     iterations=PATH_ITERATIONS, tolerance=PATH_TOLERANCE)
+        fit = tv_solve(problem, settings, sigma_u, weight, flat if start is None else start.theta,
+                       iterations=PATH_ITERATIONS, tolerance=PATH_TOLERANCE)
         solved += 1
         if progress is not None:
             progress(min(solved, total - 1), total)
@@ -104,18 +133,21 @@ def choose_tv_prior(problem, settings, sigma_u: float, *, progress=None) -> Wall
 
     n_measurements = len(problem.frames) * measured_rows(problem).shape[1]
     choice = choose_weight(solve_map, n_measurements, start=W_START)
-    fit = tv_map(problem, settings, sigma_u, choice.weight, choice.fit.theta, iterations=TV_ITERATIONS,
-                 tolerance=STEP_TOLERANCE)
+    fit = tv_solve(problem, settings, sigma_u, choice.weight, choice.fit.theta, iterations=TV_ITERATIONS,
+                   tolerance=STEP_TOLERANCE)
     if progress is not None:
         progress(total, total)
     diagnostics = choice.diagnostics() | {"prior": "tv", "prior_map_converged": fit.converged}
-    return WallPrior(tv_information(problem, settings, choice.weight, fit.theta), fit.theta, choice.weight, sigma_u,
-                     diagnostics)
+    information = tv_information(problem, settings, choice.weight, fit.theta, sparse=matrix_free)
+    return WallPrior(information, fit.theta, choice.weight, sigma_u, diagnostics, fit.state if matrix_free else None)
 
 
 def tv_ls_result(problem, settings, prior: WallPrior) -> IdentificationResult:
     """The output-error LS's result under the TV prior: its MAP ``prior.theta`` itself, with the rms error std of
-    the Laplace posterior there (``priors.error_std``)."""
+    the Laplace posterior there (``priors.error_std``; sampled where the prior was chosen matrix-free)."""
+    if prior.gauss_newton is not None:
+        return map_result("ls", problem, settings, prior.gauss_newton, prior.noise_std, 1.0,
+                          {"ls_residual": "output", "solver": "gauss-newton-krylov"})
     theta = prior.theta
     y = measured_rows(problem)
     F, _, chi2 = output_misfit(problem, theta, y, prior.noise_std**-2, tangent=True)
