@@ -1,6 +1,8 @@
 """The wall's TV prior (``stages.identify.wall_prior``), its filling frames whitened in time, and the shortcuts they
 rest on (one solve for every frame of one load shape; the filters linearised about the LS MAP), on the pressurised
 ring of ``test_identify_static`` (an independent static solve with a statically determinate support)."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -199,7 +201,7 @@ def test_the_matrix_free_filter_linearised_about_a_reference_is_the_dense_one(ri
     model, E, _, U = ring
     problem, _ = whitened_in_time(pressure_problem(model, U + random_walk(U.shape, 0.005, 5), FILLING))
     settings = identifier_settings(SETTINGS | {"method": method})
-    settings = settings.__class__(**{**settings.__dict__, "measurement_std": (displacement_noise_std(problem, settings), 1.0)})
+    settings = replace(settings, measurement_std=(displacement_noise_std(problem, settings), 1.0))
     reference = E * np.random.default_rng(3).uniform(0.8, 1.2, len(E))
     Q = tv_information(problem, settings, 30.0, reference, sparse=True)
     dense = identify_static(method, problem, settings, prior_information=Q.toarray(), reference=reference)
