@@ -108,7 +108,7 @@ def debug_track(path, sequence, masks, displacement) -> None:
     residual there, that frame sampled at the carried points less the reference frame, inside the wall."""
     fig, axes = _figure(3, 6.0)
     wall = np.asarray(masks[0], bool)
-    moved = np.hypot(displacement[:, 0], displacement[:, 1])[:, wall].mean(axis=1) if wall.any() else np.zeros(len(displacement))
+    moved = _motion_per_frame(displacement, wall)
     # The frame of largest motion: a beat's last frame is back at end-diastole, a filling's its largest anyway.
     peak = int(np.argmax(moved))
     _image_panel(axes[0], sequence.magnitude[0], sequence)
@@ -122,7 +122,7 @@ def debug_track(path, sequence, masks, displacement) -> None:
         axes[1].plot(line[:, 0], line[:, 1], color="y", lw=1.2, ls="--")
     axes[1].set_title(f"frame {peak}: reference edges carried (yellow), its segmented edges (cyan)", fontsize="medium")
     residual = _residual(sequence.magnitude, displacement[peak], peak, wall, sequence.spacing_mm)
-    scale = float(np.mean(np.abs(sequence.magnitude[0][wall]))) if wall.any() else 1.0
+    scale = _wall_intensity(sequence, wall)
     art = _image_panel(axes[2], np.where(wall, np.abs(residual), np.nan), sequence, cmap="magma")
     fig.colorbar(art, ax=axes[2], shrink=0.8, label="|residual| (image units)")
     rms = float(np.sqrt(np.nanmean(residual[wall] ** 2))) if wall.any() else 0.0
@@ -155,14 +155,13 @@ def debug_track_frames(path, sequence, masks, displacement) -> None:
     reference inside the wall, as a percentage of the wall's intensity: where tracking slips, the two contours part
     and the residual rises."""
     wall = np.asarray(masks[0], bool)
-    T = len(displacement)
-    moved = np.hypot(displacement[:, 0], displacement[:, 1])[:, wall].mean(axis=1) if wall.any() else np.zeros(T)
-    frames = shown_frames(T, int(np.argmax(moved)))
+    moved = _motion_per_frame(displacement, wall)
+    frames = shown_frames(len(displacement), int(np.argmax(moved)))
     columns = min(FRAME_COLUMNS, len(frames))
     rows = -(-len(frames) // columns)
     fig = Figure(figsize=(2.6 * columns, 2.8 * rows), layout="constrained")
     axes = np.atleast_1d(fig.subplots(rows, columns)).ravel()
-    scale = float(np.mean(np.abs(sequence.magnitude[0][wall]))) if wall.any() else 1.0
+    scale = _wall_intensity(sequence, wall)
     for ax, t in zip(axes, frames):
         _image_panel(ax, sequence.magnitude[t], sequence)
         if len(masks) > t:
@@ -181,6 +180,18 @@ def debug_track_frames(path, sequence, masks, displacement) -> None:
     fig.suptitle("reference edges carried to each frame (yellow), the frame's segmented edges (cyan); "
                  "residual: the frame warped back less frame 0, rms in the wall; axes in mm", fontsize="medium")
     _save(fig, path)
+
+
+def _motion_per_frame(displacement, wall) -> np.ndarray:
+    """(T,) mm: the mean |displacement| (T, 2, H, W) over the reference ``wall`` (zeros without one)."""
+    if not wall.any():
+        return np.zeros(len(displacement))
+    return np.hypot(displacement[:, 0], displacement[:, 1])[:, wall].mean(axis=1)
+
+
+def _wall_intensity(sequence, wall) -> float:
+    """The reference frame's mean |magnitude| in ``wall``, the residuals' scale (1 without a wall)."""
+    return float(np.mean(np.abs(sequence.magnitude[0][wall]))) if wall.any() else 1.0
 
 
 def _edges_mm(mask, spacing_mm) -> list:

@@ -153,7 +153,7 @@ def main() -> int:
                    "diverged": report["diverged"],
                    "verdict": verdict(method, motion, infarct) if prior == "tv" else "reported"}
             rows.append(row)
-            print(f"{label:<48}{method:<10}{motion:<8}{prior:<6}{infarct['auc']:7.3f}{infarct['dice']:7.3f}{infarct['ratio']:7.2f}"
+            print(f"{label:<48}{method:<10}{motion:<8}{prior:<8}{infarct['auc']:7.3f}{infarct['dice']:7.3f}{infarct['ratio']:7.2f}"
                   f"{infarct['ratio_true']:6.2f}{seconds:6.1f}  {row['verdict']}"
                   + ("  (diverged: " + report["reason"] + ")" if report["diverged"] else ""), flush=True)
     if not args.motion or "tracked" in args.motion:

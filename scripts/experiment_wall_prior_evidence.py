@@ -28,12 +28,12 @@ from elastomap.stages.identify import wall
 from elastomap.stages.identify.priors import log_evidence
 from elastomap.stages.identify.static import (
     displacement_noise_std,
+    gaussian_prior_information,
     identify_static,
     identify_static_output_ls,
     measured_rows,
     output_misfit,
     pressure_problem,
-    spatial_prior_precision,
 )
 
 
@@ -55,8 +55,7 @@ def evidence_at(problem, settings) -> tuple[np.ndarray, float]:
     result = identify_static_output_ls(problem, settings)
     sigma_u = displacement_noise_std(problem, settings)
     F, g, chi2 = output_misfit(problem, result.E, measured_rows(problem), 1.0 / sigma_u**2, tangent=True)
-    Q = (settings.prior_std * settings.theta0) ** -2 * spatial_prior_precision(problem.model.mesh.centroids(),
-                                                                               settings.prior_length)
+    Q = gaussian_prior_information(problem, settings)
     return result.E, log_evidence(F, g, chi2, result.E - settings.theta0, Q)[0]
 
 

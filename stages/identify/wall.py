@@ -136,12 +136,12 @@ def identify_wall_problem(method: str, problem, settings: WallSettings, *, progr
     show (matrix-free above the size too); ``diagnostics["prior"]`` says which prior was used."""
     kind = wall_prior_kind(method, problem, settings)
     at_scale = problem.n_elements > SCALE_ELEMENTS
-    plain = settings.passes in (None, 1) and settings.update_iterations == 1 and (
-        method == "ekf" or settings.q_form == "information")
+    filter_at_scale = at_scale and method in ("ekf", "npfsi") and settings.passes in (None, 1) and (
+        settings.update_iterations == 1 and (method == "ekf" or settings.q_form == "information"))
     if kind != "tv":
         if at_scale and method == "ls" and settings.ls_residual == "output":
             result = identify_static_output_gn(problem, settings, progress=progress)
-        elif at_scale and method in ("ekf", "npfsi") and plain:
+        elif filter_at_scale:
             result = identify_static_filter_matrix_free(method, problem, settings, progress=progress)
         else:
             result = identify_static(method, problem, settings, progress=progress)
@@ -151,7 +151,7 @@ def identify_wall_problem(method: str, problem, settings: WallSettings, *, progr
     measured = replace(settings, measurement_std=(sigma_u, 1.0))
     if method == "ls":
         result = tv_ls_result(problem, settings, prior)
-    elif at_scale and plain:
+    elif filter_at_scale:
         result = identify_static_filter_matrix_free(method, problem, measured, prior=prior.information,
                                                     reference=prior.theta, progress=progress)
     else:
@@ -198,11 +198,10 @@ def whitened_in_time(problem: StaticProblem) -> tuple[StaticProblem, dict]:
 MIN_EXPLAINED = 0.5
 
 
-def fit_quality(problem: StaticProblem, theta: np.ndarray) -> dict:
-    """``explained_motion``: 1 - misfit^2 / rms^2 of the measured rows over the problem's frames at the moduli
-    theta (Ne,) kPa (the frames as the identifier saw them, whitened or not), and ``fit_warning`` for the user where
-    it is below ``MIN_EXPLAINED``."""
-    misfit = rms_misfit(problem, theta)
+def fit_quality(problem: StaticProblem, misfit: float) -> dict:
+    """``explained_motion``: 1 - misfit^2 / rms^2 of the measured rows over the problem's frames, ``misfit`` (mm)
+    the model's rms misfit at the estimate (``rms_misfit``; the frames as the identifier saw them, whitened or not),
+    and ``fit_warning`` for the user where it is below ``MIN_EXPLAINED``."""
     rows = measured_rows(problem)[problem.frames]
     rms = float(np.sqrt(np.mean(rows**2)))
     if not (np.isfinite(misfit) and rms > 0):
@@ -253,8 +252,9 @@ def identify_wall(mesh: Mesh, U: np.ndarray, pressure_kpa: np.ndarray | None, se
         result = identify_wall_problem(settings["method"], problem, replace(wall_settings, measurement_std=(misfit, 1.0)),
                                        progress=progress)
         result.diagnostics.update(noise_std_assumed_first=assumed, misfit_first=misfit)
+        misfit = rms_misfit(problem, result.E)
     result.diagnostics.update(temporal)
-    result.diagnostics.update(fit_quality(problem, result.E))
+    result.diagnostics.update(fit_quality(problem, misfit))
     median = float(np.median(result.E))
     if not median > 0 and not result.diagnostics.get("diverged"):
         # No modulus field has a non-positive median: a failed estimate, reported as such, not a map.
