@@ -23,17 +23,14 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
+from eval_cycle import PHANTOMS  # the same folder: scripts/
 from scipy import ndimage
 
 from elastomap.pipeline.phantom import make_phantom
 from elastomap.pipeline.run import run_pipeline
-
-sys.path.insert(0, str(Path(__file__).parent))
-from eval_cycle import PHANTOMS  # noqa: E402  (the same folder: scripts/)
 
 ERROR_SCALE_MM = 4.0  # the velocity tracker's plane-fit scale on the cycle phantoms' filling frames (track/stage.json)
 

@@ -277,7 +277,7 @@ def gauss_newton_map(problem: StaticProblem, y: np.ndarray, r: float, informatio
         if progress is not None:
             progress(it + 1, max_iterations)
         refreshed = sp.csr_matrix(information(theta))
-        if refreshed is not Q and (refreshed != Q).nnz:
+        if (refreshed != Q).nnz:
             # TV's weights moved: the prior's factor with them. A data preconditioner built on the former Q is kept
             # (still a symmetric positive-definite one, and the weights move little from one iterate to the next)
             # until a solve is slow again: rebuilt at every iterate it took 43 % of the sample's TV run at 1 mm.

@@ -138,7 +138,8 @@ def choose_tv_prior(problem, settings, sigma_u: float, *, matrix_free: bool = Fa
     if progress is not None:
         progress(total, total)
     diagnostics = choice.diagnostics() | {"prior": "tv", "prior_map_converged": fit.converged}
-    information = tv_information(problem, settings, choice.weight, fit.theta, sparse=matrix_free)
+    # The matrix-free MAP ends with the TV information at its estimate already built.
+    information = fit.state.Q if matrix_free else tv_information(problem, settings, choice.weight, fit.theta)
     return WallPrior(information, fit.theta, choice.weight, sigma_u, diagnostics, fit.state if matrix_free else None)
 
 
