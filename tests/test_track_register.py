@@ -76,6 +76,7 @@ def test_the_contour_term_alone_moves_a_ring_to_a_displaced_ring():
         np.testing.assert_allclose(mean, s * shift, atol=0.15)  # measured within 0.03 px
 
 
+
 def tag_grid(xx, yy, period=6.0, fwhm=2.0):
     """A SPAMM grid at points (x, y) px: 1 on a line, ~0 between (the two families' union)."""
     lines = [np.exp(-4 * np.log(2) * ((c - period * np.round(c / period)) / fwhm) ** 2) for c in (xx, yy)]
@@ -111,7 +112,6 @@ def test_fading_tags_are_tracked_by_the_wall_s_own_tags_not_the_pool_s():
     error = np.hypot(*(out.displacement - np.stack(fields)).transpose(1, 0, 2, 3))[:, core]
     assert error.mean() < 0.075, error.mean()  # measured 0.051 px of 0.38 (the window over the crop: 0.107)
     assert error[-1].mean() < 0.15, error[-1].mean()  # measured 0.086 px of 0.75 (the window over the crop: 0.273)
-
 
 @pytest.mark.skipif(not SAMPLE.exists(), reason="sample_data/phantom_default is not in this checkout")
 def test_registration_beats_optical_flow_on_the_untagged_filling_phantom():
