@@ -32,10 +32,8 @@ trabeculae in the pool, bright fat, coil shading), not only for phantoms:
    then re-measured over the wall so found (trabeculae brighten the first guess, which lets the
    contours stop short), and both contours sought again. Both radii are smoothed around the ring
    (circular median, then a truncated Fourier series). Dark lines thinner than a few pixels (tags)
-   are first filled by a grey closing (with a square footprint when the sequence is tagged, which
-   reaches the bright tissue diagonally across a grid's crossings); in the image where the edges are
-   sought only when the sequence is tagged (``is_tagged``), since the closing would fill the
-   chemical-shift line too.
+   are first filled by a grey closing; in the image where the edges are sought only when the
+   sequence is tagged (``tag_peak``), since the closing would fill the chemical-shift line too.
 4. Over the cycle (a cine is periodic) the endocardial radius and the wall thickness are running
    medians over three frames; frames where no ring is found, or whose epicardium met an edge along
    far fewer rays than the rest (``Segmentation.confidence``), take their neighbours' contours.
@@ -409,19 +407,13 @@ def grow_pool(image: np.ndarray, center_rc, settings: SegmentSettings, spacing_m
 
 
 def _prepare(image: np.ndarray, settings: SegmentSettings, spacing_mm: float, smoothing_mm: float | None = None,
-             line_removal_mm: float | None = None, tagged: bool = False):
+             line_removal_mm: float | None = None):
     image = np.asarray(image, dtype=np.float64)
     radius = int(round((settings.line_removal_mm if line_removal_mm is None else line_removal_mm) / spacing_mm))
     if radius > 0:
-        # Grey closing fills dark lines thinner than the footprint (tag lines) and keeps the
-        # edges of regions wider than it (pool, wall). A tagging grid's lines cross: at a crossing
-        # the nearest bright tissue lies diagonally, beyond a small disk's reach (skimage's disk(2)
-        # reaches 1.4 px along a diagonal), so a tagged image is closed with the square, which
-        # reaches radius x sqrt(2) there (a tagged filling phantom's pool under tags 0.8 deep, one-off:
-        # left at 0.45-0.78 of its level by the disk, 0.9-0.95 by the square; the endocardium's bias
-        # 1.2 -> 0.65 mm, scripts/experiment_register_tagged.py).
-        footprint = np.ones((2 * radius + 1,) * 2, bool) if tagged else disk(radius).astype(bool)
-        image = ndimage.grey_closing(image, footprint=footprint)
+        # Grey closing fills dark lines thinner than the disk (tag lines) and keeps the
+        # edges of regions wider than it (pool, wall).
+        image = ndimage.grey_closing(image, footprint=disk(radius).astype(bool))
     sigma = settings.smoothing_mm if smoothing_mm is None else smoothing_mm
     return ndimage.gaussian_filter(image, sigma / spacing_mm)
 
@@ -883,13 +875,7 @@ def _checked_and_prepared(magnitude, settings: SegmentSettings, spacing_mm: floa
     for t, image in enumerate(magnitude):
         if not np.isfinite(image).all() or np.ptp(image) <= 1e-12 * max(abs(float(image.max())), 1.0):
             raise ValueError(f"frame {t} is empty or constant: nothing to segment")
-    tagged = is_tagged(magnitude, settings, spacing_mm)
-    return magnitude, np.stack([_prepare(image, settings, spacing_mm, tagged=tagged) for image in magnitude])
-
-
-def is_tagged(magnitude: np.ndarray, settings: SegmentSettings, spacing_mm: float) -> bool:
-    """Whether the sequence (T, H, W) is tagged: its first frame's ``tag_peak`` above ``tag_peak_ratio``."""
-    return tag_peak(magnitude[0], spacing_mm) > settings.tag_peak_ratio
+    return magnitude, np.stack([_prepare(image, settings, spacing_mm) for image in magnitude])
 
 
 def edge_images(magnitude: np.ndarray, settings: SegmentSettings, spacing_mm: float) -> np.ndarray:
@@ -897,9 +883,9 @@ def edge_images(magnitude: np.ndarray, settings: SegmentSettings, spacing_mm: fl
     wall's borders are sought."""
     # The grey closing that fills tag lines would also fill the thin dark line (chemical shift)
     # that marks the wall's border with fat: the edge image is closed only when tagged.
-    tagged = is_tagged(magnitude, settings, spacing_mm)
-    return np.stack([_prepare(image, settings, spacing_mm, settings.edge_smoothing_mm, None if tagged else 0.0,
-                              tagged=tagged) for image in magnitude])
+    tagged = tag_peak(magnitude[0], spacing_mm) > settings.tag_peak_ratio
+    return np.stack([_prepare(image, settings, spacing_mm, settings.edge_smoothing_mm, None if tagged else 0.0)
+                     for image in magnitude])
 
 
 def _segment_located(magnitude: np.ndarray, frames: np.ndarray, center, settings: SegmentSettings,

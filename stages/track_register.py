@@ -11,8 +11,7 @@ For magnitude-only (cine) studies. Unknown: the Lagrangian displacement u_t(X) o
 
 * r_t is frame t sampled at X + u_t less frame 0: a cine's tissue keeps its intensity as it moves.
   Tags fade over the cycle (T1 recovery), so on a tagged sequence r_t is frame t less a local affine
-  map of frame 0 fitted in a Gaussian window (``window_mm``), from the second level on over the reference
-  wall's pixels only (the wall's tags are the ones that move with it), which reads no fading as motion, summed
+  map of frame 0 fitted in a Gaussian window (``window_mm``), which reads no fading as motion, summed
   over the wall less its edge pixels (the pool's and surroundings' tags do not move with it); it is
   not used on cine, where it was measured to lose capture range on a systole (a 25-frame beat:
   endpoint error 0.61 mm plain, 0.69-1.1 mm locally normalised). s_I is the image noise (median
@@ -144,7 +143,7 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
     frame_interval_s : s; spacing_mm : (row, col) mm
     periodic : the sequence is one beat (an ED-triggered cine): the last frame runs on into the first
     tagged : compare intensities locally normalised (tags fade); default: detected from frame 0's spectrum
-        as the segmenter does (``segment.is_tagged``)
+        as the segmenter does (``segment.tag_peak``)
     progress : ``progress(done, total)`` after each level
     device : torch device; default the GPU when torch sees one
     """
@@ -168,9 +167,9 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
     row_mm, col_mm = (float(s) for s in spacing_mm)
     pixel_mm = min(row_mm, col_mm)
     if tagged is None:
-        from elastomap.stages.segment import SegmentSettings, is_tagged
+        from elastomap.stages.segment import SegmentSettings, tag_peak
 
-        tagged = is_tagged(magnitude, SegmentSettings(), pixel_mm)
+        tagged = tag_peak(magnitude[0], pixel_mm) > SegmentSettings().tag_peak_ratio
     margin_px = int(np.ceil(settings.margin_mm / pixel_mm))
     rows, cols = crop_box(wall0, margin_px)
     h, w = rows.stop - rows.start, cols.stop - cols.start
@@ -220,21 +219,11 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
     w_time = 1.0 / acceleration_px**2
     w_contour = 1.0 / settings.contour_std_px**2
 
-    def local_fit(window_mm, within_wall):
-        """The local intensity fit's window (a Gaussian, ``within_wall``: weighted to the reference wall,
-        a blur that averages the wall's pixels only) and frame 0's local mean, deviation and variance in it."""
+    def local_fit(window_mm):
+        """The Gaussian blur of the local intensity fit and frame 0's local mean, deviation and variance."""
         sigma = window_mm / pixel_mm
         kernel = 2 * int(np.ceil(3 * sigma)) + 1
-        gaussian = lambda z: gaussian_blur2d(z[:, None], (kernel, kernel), (sigma, sigma))[:, 0]  # noqa: E731
-        # Only the wall's tags move with the wall, so only they tell its gain: the pool's and the
-        # surroundings' in the window biased it (tagged filling phantoms on their true wall: mean
-        # endpoint error 0.090 -> 0.054 mm weighted on every level; scripts/experiment_register_tagged.py).
-        if not within_wall:
-            blur = gaussian
-        else:
-            weight = wall_t.to(dtype)[None]
-            coverage = gaussian(weight).clamp_min(1e-6)
-            blur = lambda z: gaussian(z * weight) / coverage  # noqa: E731
+        blur = lambda z: gaussian_blur2d(z[:, None], (kernel, kernel), (sigma, sigma))[:, 0]  # noqa: E731
         mean = blur(reference[None])
         return blur, mean, reference[None] - mean, blur(reference[None] ** 2) - mean**2
 
@@ -282,10 +271,8 @@ def track_register(magnitude: np.ndarray, masks: np.ndarray, frame_interval_s: f
                                       line_search_fn="strong_wolfe", tolerance_grad=1e-7, tolerance_change=1e-10)
         base = field
         # On a coarse grid the local fit's window is at least two control spacings wide, so that a
-        # gross misalignment is not absorbed by the local gain (capture range); for the same reason the
-        # first level's window is not narrowed to the wall (a tagged beat's 5-8 mm systole: endpoint error
-        # 0.66 mm weighted on every level, 0.54 mm from the second, 0.54 mm never).
-        fit = local_fit(max(settings.window_mm, 2.0 * spacing), within_wall=level > 0) if tagged else None
+        # gross misalignment is not absorbed by the local gain (capture range).
+        fit = local_fit(max(settings.window_mm, 2.0 * spacing)) if tagged else None
 
         def closure():
             optimizer.zero_grad()

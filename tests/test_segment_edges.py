@@ -111,27 +111,6 @@ def test_tagged_sequences_are_told_from_untagged_ones(tmp_path, tags):
     assert peak > 10 * ratio if tags else peak < ratio / 5, peak
 
 
-
-def test_a_tagging_grid_at_full_depth_does_not_pull_the_endocardium_into_the_wall(tmp_path):
-    """At frame 0 the tags are deepest (0.8): a closing that cannot fill the grid's crossings leaves the pool
-    striped, its level low, and the endocardium is read inside the wall (the disk closing: 1.22 mm beyond the
-    true border at frame 0 against 0.62 mm at the last, the tags faded; the square: 0.71 and 0.51)."""
-    from scipy import ndimage
-
-    from elastomap.pipeline.load import load_study
-
-    make_phantom(tmp_path / "s", frames=8, seed=3, tags=True)
-    sequence = load_study(tmp_path / "s")
-    truth = np.load(tmp_path / "s" / "truth" / "myocardium_mask.npy")
-    found = segment(sequence.magnitude, spacing_mm=1.0).myocardium
-
-    def endo_radius(mask):
-        return np.sqrt((ndimage.binary_fill_holes(mask) & ~mask).sum() / np.pi)
-
-    bias = np.array([endo_radius(found[t]) - endo_radius(truth[t]) for t in range(len(truth))])
-    assert abs(bias[0]) < 0.9, bias  # measured 0.71 mm (the disk closing 1.22)
-    assert np.ptp(bias) < 0.4, bias  # measured 0.20 mm over the fade (the disk closing 0.60)
-
 def test_ray_levels_equal_numpys_nanpercentile():
     import warnings
 

@@ -76,43 +76,6 @@ def test_the_contour_term_alone_moves_a_ring_to_a_displaced_ring():
         np.testing.assert_allclose(mean, s * shift, atol=0.15)  # measured within 0.03 px
 
 
-
-def tag_grid(xx, yy, period=6.0, fwhm=2.0):
-    """A SPAMM grid at points (x, y) px: 1 on a line, ~0 between (the two families' union)."""
-    lines = [np.exp(-4 * np.log(2) * ((c - period * np.round(c / period)) / fwhm) ** 2) for c in (xx, yy)]
-    return 1 - (1 - lines[0]) * (1 - lines[1])
-
-
-def test_fading_tags_are_tracked_by_the_wall_s_own_tags_not_the_pool_s():
-    """The wall's tags move with it, the pool's and the background's stay where they were laid, and all fade
-    (0.8 -> 0.3 deep): the local fit that absorbs the fading must read its gain from the wall alone."""
-    pytest.importorskip("kornia")
-    from elastomap.stages.track_register import track_register
-
-    yy, xx = np.mgrid[:SIZE, :SIZE].astype(float)
-    r = np.hypot(xx - CENTRE, yy - CENTRE)
-    T, inner, peak = 6, 11.0, 1.0
-    fields = []
-    for t in range(T):
-        # Area-preserving radial motion (r'^2 - r^2 the same everywhere), the endocardium moved by up to ``peak``.
-        grown = np.sqrt(r**2 + ((inner + peak) ** 2 - inner**2) * t / (T - 1)) - r
-        fields.append(np.stack([grown * (xx - CENTRE), grown * (yy - CENTRE)]) / np.maximum(r, 1e-6))
-    wall = ring_mask(inner=inner)
-    rng = np.random.default_rng(0)
-    frames, masks = [], []
-    for t, u in enumerate(fields):
-        depth = 0.8 - 0.5 * t / (T - 1)
-        inside = warped_forward(wall.astype(float), u)
-        moving = warped_forward(0.45 * (1 - depth * tag_grid(xx, yy)), u)
-        still = np.where(r < 15, 1.0, 0.15) * (1 - depth * tag_grid(xx, yy))  # pool inside, background outside
-        frames.append(inside * moving + (1 - inside) * still + 0.01 * rng.standard_normal(r.shape))
-        masks.append(inside > 0.5)
-    out = track_register(np.stack(frames), np.stack(masks), 0.04, (1.0, 1.0), tagged=True)
-    core = ndimage.binary_erosion(wall, iterations=2)
-    error = np.hypot(*(out.displacement - np.stack(fields)).transpose(1, 0, 2, 3))[:, core]
-    assert error.mean() < 0.075, error.mean()  # measured 0.051 px of 0.38 (the window over the crop: 0.107)
-    assert error[-1].mean() < 0.15, error[-1].mean()  # measured 0.086 px of 0.75 (the window over the crop: 0.273)
-
 @pytest.mark.skipif(not SAMPLE.exists(), reason="sample_data/phantom_default is not in this checkout")
 def test_registration_beats_optical_flow_on_the_untagged_filling_phantom():
     pytest.importorskip("kornia")
